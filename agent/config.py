@@ -1,0 +1,45 @@
+"""The one protocol configuration object, with the paper's parameters as named fields.
+
+Every field carries its unit in its name. Defaults follow the paper where it gives a value
+(Δ = 4T, safe altitude 75 m, safety radius 15 m) and are chosen for a LAN-sized swarm
+of small multicopters elsewhere; docs/protocol.md explains each choice.
+"""
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class ProtocolConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    heartbeat_period_s: float = Field(1.0, gt=0, le=60, description="T: period of heartbeat broadcast")
+    lost_after_periods: float = Field(4.0, ge=1, le=100, description="Δ/T: a UAV is lost after Δ = this × T without fresh information")
+    distance_tolerance_m: float = Field(2.0, ge=0, le=1000, description="Δd: tolerance of the nearest-UAV distance check (above GPS error)")
+    conflict_time_interval_s: float = Field(2.0, ge=0, le=600, description="time_interval: wait per rank among equal-cost contenders")
+    safe_altitude_m: float = Field(75.0, gt=0, le=1000, description="height a cut-off UAV climbs to and holds")
+    cruise_speed_mps: float = Field(5.0, gt=0, le=50, description="horizontal speed to targets")
+    arrival_radius_m: float = Field(3.0, gt=0, le=100, description="a UAV is at a target point within this horizontal distance")
+    control_period_s: float = Field(0.2, gt=0, le=10, description="period of the protocol/control tick")
+    datagram_budget_bytes: int = Field(1400, ge=128, le=65000, description="largest heartbeat datagram; bigger tables are split")
+    max_swarm_size: int = Field(256, ge=1, le=4096, description="bound on the peer table (memory and CPU bound under floods)")
+    max_future_skew_s: float = Field(2.0, ge=0, le=3600, description="relayed entries stamped further than this in the future are dropped")
+    safety_radius_m: float = Field(15.0, ge=0, le=1000, description="avoidance: each UAV's protected radius (pairs keep 2× this)")
+    layer_separation_m: float = Field(10.0, ge=0, le=1000, description="avoidance: UAVs further apart vertically are on other layers")
+    avoidance_enabled: bool = Field(True, description="fly velocity-obstacle-safe velocities instead of straight setpoints")
+
+    @property
+    def lost_after_s(self) -> float:
+        """Δ, seconds."""
+        return self.lost_after_periods * self.heartbeat_period_s
+
+    @model_validator(mode="after")
+    def _tick_fits_period(self) -> "ProtocolConfig":
+        if self.control_period_s > self.heartbeat_period_s:
+            raise ValueError("control_period_s must not exceed heartbeat_period_s")
+        return self
+
+    def summary(self) -> dict:
+        """Parameters as they appear in a run's summary.json."""
+        d = self.model_dump()
+        d["lost_after_s"] = self.lost_after_s
+        return d
