@@ -1,0 +1,329 @@
+"""Heartbeat transport: real UDP sockets for broadcast, multicast or a unicast peer list.
+
+The transport moves opaque datagrams. It never decodes a heartbeat (the core does); it only
+drops what is certainly not for the core and counts it:
+
+* our own datagrams coming back (broadcast and multicast loop back to the sender),
+* datagrams larger than the heartbeat budget,
+* datagrams from a sender outside the accepted set (in unicast mode: the peer hosts).
+
+Addressing modes (``--peers``):
+
+``A.B.C.255:PORT`` or ``255.255.255.255:PORT``
+    broadcast. A receive socket bound to ``(broadcast address, PORT)`` with SO_REUSEPORT, so
+    several agents on one host share the port; a separate send socket with SO_BROADCAST bound
+    to ``(bind host, ephemeral port)``, whose address identifies our own datagrams.
+``224.0.0.0/4:PORT`` (e.g. ``239.1.2.3:47000``)
+    multicast. The receive socket joins the group on the bind host's interface; the send
+    socket sends on that interface with loopback enabled and TTL 1.
+``HOST:PORT,HOST:PORT,...``
+    unicast list (a static peer list or a radio-medium relay). One socket bound to
+    ``--bind HOST:PORT`` both receives and sends; a datagram is sent to every peer except
+    ourselves.
+"""
+from __future__ import annotations
+
+import asyncio
+import ipaddress
+import socket
+import struct
+from dataclasses import dataclass, field
+from typing import Callable
+
+Address = tuple[str, int]
+
+DEFAULT_PEERS = "127.255.255.255:47000"
+MAX_UDP_PAYLOAD = 65507
+
+
+class EndpointError(ValueError):
+    """A malformed HOST:PORT or peer specification; the message names the problem."""
+
+
+def parse_hostport(text: str, *, default_port: int | None = None, what: str = "address") -> Address:
+    """``HOST:PORT`` (or ``HOST`` when a default port is given) to ``(ip, port)``.
+
+    Only numeric IPv4 addresses and ``localhost`` are accepted: the agent never resolves
+    names at run time.
+    """
+    text = text.strip()
+    if not text:
+        raise EndpointError(f"{what}: empty")
+    host, sep, port_s = text.rpartition(":")
+    if not sep:
+        host, port_s = text, ""
+    if not port_s:
+        if default_port is None:
+            raise EndpointError(f"{what} {text!r}: expected HOST:PORT")
+        port = default_port
+    else:
+        try:
+            port = int(port_s)
+        except ValueError:
+            raise EndpointError(f"{what} {text!r}: port {port_s!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise EndpointError(f"{what} {text!r}: port {port} out of range 0..65535")
+    if host in ("", "*"):
+        host = "0.0.0.0"
+    elif host == "localhost":
+        host = "127.0.0.1"
+    try:
+        ipaddress.IPv4Address(host)
+    except ValueError:
+        raise EndpointError(f"{what} {text!r}: {host!r} is not an IPv4 address") from None
+    return host, port
+
+
+@dataclass(frozen=True)
+class PeerSpec:
+    mode: str  # "broadcast" | "multicast" | "unicast"
+    addresses: tuple[Address, ...]
+
+    @property
+    def port(self) -> int:
+        return self.addresses[0][1]
+
+    def __str__(self) -> str:
+        return ",".join(f"{h}:{p}" for h, p in self.addresses)
+
+
+def parse_peers(text: str) -> PeerSpec:
+    """Classify ``--peers``: one broadcast address, one multicast group, or a unicast list."""
+    parts = [p for p in (s.strip() for s in text.split(",")) if p]
+    if not parts:
+        raise EndpointError("peers: empty")
+    addrs = tuple(parse_hostport(p, what="peer") for p in parts)
+    for h, p in addrs:
+        if p == 0:
+            raise EndpointError(f"peer {h}:{p}: port 0 is not a destination")
+        if h == "0.0.0.0":
+            raise EndpointError(f"peer {h}:{p}: 0.0.0.0 is not a destination")
+    if len(addrs) == 1:
+        ip = ipaddress.IPv4Address(addrs[0][0])
+        if ip.is_multicast:
+            return PeerSpec("multicast", addrs)
+        if _is_broadcast(ip):
+            return PeerSpec("broadcast", addrs)
+    for h, p in addrs:
+        ip = ipaddress.IPv4Address(h)
+        if ip.is_multicast or (len(addrs) > 1 and _is_broadcast(ip)):
+            raise EndpointError(f"peer {h}:{p}: a broadcast or multicast address must be the only peer")
+    return PeerSpec("unicast", addrs)
+
+
+def _is_broadcast(ip: ipaddress.IPv4Address) -> bool:
+    """255.255.255.255 or the last address of a /8../30 subnet ending in .255 (A.B.C.255, A.255.255.255)."""
+    return int(ip) & 0xFF == 0xFF
+
+
+@dataclass
+class TransportCounters:
+    datagrams_in: int = 0
+    datagrams_out: int = 0
+    bytes_in: int = 0
+    bytes_out: int = 0
+    own_ignored: int = 0
+    dropped_oversize: int = 0
+    dropped_unknown_sender: int = 0
+    dropped_malformed: int = 0  # raised by the consumer (the core rejected it with an exception)
+    send_errors: int = 0
+    receive_errors: int = 0
+    senders: set = field(default_factory=set)
+
+    def as_dict(self) -> dict:
+        return {
+            "datagrams_in": self.datagrams_in,
+            "datagrams_out": self.datagrams_out,
+            "bytes_in": self.bytes_in,
+            "bytes_out": self.bytes_out,
+            "own_ignored": self.own_ignored,
+            "dropped_oversize": self.dropped_oversize,
+            "dropped_unknown_sender": self.dropped_unknown_sender,
+            "dropped_malformed": self.dropped_malformed,
+            "dropped": self.dropped_oversize + self.dropped_unknown_sender + self.dropped_malformed,
+            "send_errors": self.send_errors,
+            "receive_errors": self.receive_errors,
+            "sender_addresses": len(self.senders),
+        }
+
+
+class _Proto(asyncio.DatagramProtocol):
+    def __init__(self, owner: "UdpTransport") -> None:
+        self.owner = owner
+
+    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+        self.owner._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP errors (e.g. port unreachable for a unicast peer that is down): counted, not fatal.
+        self.owner.counters.receive_errors += 1
+
+
+class UdpTransport:
+    """Sends heartbeat datagrams to the peers and delivers accepted ones to ``on_datagram``.
+
+    ``on_datagram(data, (host, port))`` is called synchronously from the event loop. If it
+    raises, the datagram is counted as malformed and the transport keeps running.
+    """
+
+    def __init__(
+        self,
+        peers: PeerSpec,
+        on_datagram: Callable[[bytes, Address], None],
+        *,
+        bind: Address | None = None,
+        max_datagram_bytes: int = 1400,
+        accept_from: list[str] | None = None,
+        multicast_ttl: int = 1,
+    ) -> None:
+        self.peers = peers
+        self.on_datagram = on_datagram
+        self.bind_host, self.bind_port = bind if bind is not None else ("0.0.0.0", 0)
+        self.max_datagram_bytes = max_datagram_bytes
+        self.multicast_ttl = multicast_ttl
+        self.counters = TransportCounters()
+        self.sending = True
+        self._accept_nets = [ipaddress.IPv4Network(a, strict=False) for a in (accept_from or [])]
+        self._peer_hosts = {h for h, _ in peers.addresses}
+        self._rx: asyncio.DatagramTransport | None = None
+        self._tx: asyncio.DatagramTransport | None = None
+        self._own: set[Address] = set()
+        self._own_port: int | None = None
+        self._own_hosts: set[str] = set()
+        self.on_error: Callable[[str, Exception], None] | None = None
+
+    # -- set-up ------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        mode = self.peers.mode
+        if mode == "unicast":
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((self.bind_host, self.bind_port))
+            sock.setblocking(False)
+            self._rx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=sock)
+            self._tx = self._rx
+        else:
+            group, port = self.peers.addresses[0]
+            rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            if mode == "broadcast":
+                rx.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            # Bound to the group/broadcast address: only datagrams to it are received.
+            rx.bind((group, port))
+            if mode == "multicast":
+                iface = self.bind_host if self.bind_host != "0.0.0.0" else "0.0.0.0"
+                mreq = struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton(iface))
+                rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            rx.setblocking(False)
+
+            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            if mode == "broadcast":
+                tx.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            else:
+                tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, self.multicast_ttl)
+                tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+                if self.bind_host != "0.0.0.0":
+                    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(self.bind_host))
+            tx.bind((self.bind_host, self.bind_port if self.bind_port != port else 0))
+            tx.setblocking(False)
+            try:
+                self._rx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=rx)
+                self._tx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=tx)
+            except BaseException:
+                rx.close()
+                tx.close()
+                raise
+        host, port = self._tx.get_extra_info("sockname")[:2]
+        self._own_port = port
+        self._own_hosts = {host} if host != "0.0.0.0" else _local_ipv4_addresses()
+
+    @property
+    def local_address(self) -> Address | None:
+        """Address our datagrams are sent from."""
+        if self._tx is None:
+            return None
+        return tuple(self._tx.get_extra_info("sockname")[:2])  # type: ignore[return-value]
+
+    @property
+    def receive_address(self) -> Address | None:
+        if self._rx is None:
+            return None
+        return tuple(self._rx.get_extra_info("sockname")[:2])  # type: ignore[return-value]
+
+    def close(self) -> None:
+        self.sending = False
+        for t in {id(self._rx): self._rx, id(self._tx): self._tx}.values():
+            if t is not None:
+                t.close()
+        self._rx = self._tx = None
+
+    # -- data path ---------------------------------------------------------------------
+
+    def send(self, data: bytes) -> None:
+        """Send one datagram to the peers. Oversize datagrams are refused and counted."""
+        if not self.sending or self._tx is None:
+            return
+        if len(data) > self.max_datagram_bytes or len(data) > MAX_UDP_PAYLOAD:
+            self.counters.send_errors += 1
+            return
+        own = self.local_address
+        for addr in self.peers.addresses:
+            if self.peers.mode == "unicast" and own is not None and self._is_own(addr):
+                continue
+            try:
+                self._tx.sendto(data, addr)
+            except OSError as exc:
+                self.counters.send_errors += 1
+                if self.on_error:
+                    self.on_error("send", exc)
+                continue
+            self.counters.datagrams_out += 1
+            self.counters.bytes_out += len(data)
+
+    def _is_own(self, addr: Address) -> bool:
+        return addr[1] == self._own_port and addr[0] in self._own_hosts
+
+    def _accepted_sender(self, host: str) -> bool:
+        if self._accept_nets:
+            ip = ipaddress.IPv4Address(host)
+            return any(ip in n for n in self._accept_nets)
+        if self.peers.mode == "unicast":
+            return host in self._peer_hosts
+        return True
+
+    def _on_datagram(self, data: bytes, addr) -> None:
+        host, port = addr[0], addr[1]
+        if self._is_own((host, port)):
+            self.counters.own_ignored += 1
+            return
+        if len(data) > self.max_datagram_bytes:
+            self.counters.dropped_oversize += 1
+            return
+        try:
+            ok = self._accepted_sender(host)
+        except ValueError:
+            ok = False
+        if not ok:
+            self.counters.dropped_unknown_sender += 1
+            return
+        self.counters.datagrams_in += 1
+        self.counters.bytes_in += len(data)
+        if len(self.counters.senders) < 4096:
+            self.counters.senders.add((host, port))
+        try:
+            self.on_datagram(data, (host, port))
+        except Exception:  # noqa: BLE001 - a bad datagram must never take the daemon down
+            self.counters.dropped_malformed += 1
+
+
+def _local_ipv4_addresses() -> set[str]:
+    addrs = {"127.0.0.1"}
+    try:
+        for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET):
+            addrs.add(info[4][0])
+    except OSError:
+        pass
+    return addrs

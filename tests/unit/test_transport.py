@@ -1,0 +1,228 @@
+"""UdpTransport over real loopback sockets: broadcast, multicast and unicast."""
+from __future__ import annotations
+
+import asyncio
+import random
+import socket
+
+import pytest
+
+from agent.transport import EndpointError, UdpTransport, parse_hostport, parse_peers
+
+WAIT_S = 10.0
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def wait_for(pred, timeout: float = WAIT_S) -> None:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while not pred():
+        if loop.time() > deadline:
+            raise AssertionError("condition not met in time")
+        await asyncio.sleep(0.01)
+
+
+class Sink:
+    def __init__(self) -> None:
+        self.got: list[tuple[bytes, tuple[str, int]]] = []
+
+    def __call__(self, data: bytes, addr) -> None:
+        self.got.append((data, addr))
+
+    @property
+    def payloads(self) -> list[bytes]:
+        return [d for d, _ in self.got]
+
+
+# -- parsing ------------------------------------------------------------------------------
+
+
+def test_parse_peers_modes() -> None:
+    assert parse_peers("127.255.255.255:47000").mode == "broadcast"
+    assert parse_peers("255.255.255.255:47000").mode == "broadcast"
+    assert parse_peers("239.1.2.3:47000").mode == "multicast"
+    spec = parse_peers("127.0.0.1:47100, 127.0.0.1:47101")
+    assert spec.mode == "unicast"
+    assert spec.addresses == (("127.0.0.1", 47100), ("127.0.0.1", 47101))
+    assert parse_peers("localhost:5").addresses == (("127.0.0.1", 5),)
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("", "empty"),
+        ("127.0.0.1", "HOST:PORT"),
+        ("127.0.0.1:abc", "not a number"),
+        ("127.0.0.1:70000", "out of range"),
+        ("example.org:47000", "not an IPv4 address"),
+        ("239.1.2.3:47000,127.0.0.1:47001", "only peer"),
+        ("0.0.0.0:47000", "not a destination"),
+    ],
+)
+def test_parse_peers_errors(text: str, fragment: str) -> None:
+    with pytest.raises(EndpointError, match=fragment):
+        parse_peers(text)
+
+
+def test_parse_hostport_default_port() -> None:
+    assert parse_hostport("127.0.0.1", default_port=9) == ("127.0.0.1", 9)
+    assert parse_hostport(":9") == ("0.0.0.0", 9)
+
+
+# -- broadcast ----------------------------------------------------------------------------
+
+
+async def test_broadcast_shared_port_and_own_datagrams_ignored() -> None:
+    port = free_udp_port()
+    peers = parse_peers(f"127.255.255.255:{port}")
+    sinks = [Sink() for _ in range(3)]
+    ts = [UdpTransport(peers, s, bind=("127.0.0.1", 0)) for s in sinks]
+    for t in ts:
+        await t.start()  # SO_REUSEPORT: all three share the port
+    try:
+        for i, t in enumerate(ts):
+            t.send(f"hb-{i}".encode())
+        await wait_for(lambda: all(len(s.got) == 2 for s in sinks) and all(t.counters.own_ignored == 1 for t in ts))
+        for i, s in enumerate(sinks):
+            assert sorted(s.payloads) == sorted(f"hb-{j}".encode() for j in range(3) if j != i)
+            # the sender address is the other transport's send socket
+            assert {a for _, a in s.got} == {ts[j].local_address for j in range(3) if j != i}
+        assert ts[0].counters.datagrams_out == 1
+        assert ts[0].counters.datagrams_in == 2
+    finally:
+        for t in ts:
+            t.close()
+
+
+async def test_oversize_dropped_and_counted() -> None:
+    port = free_udp_port()
+    peers = parse_peers(f"127.255.255.255:{port}")
+    sink = Sink()
+    t = UdpTransport(peers, sink, bind=("127.0.0.1", 0), max_datagram_bytes=200)
+    await t.start()
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    try:
+        raw.sendto(b"x" * 201, ("127.255.255.255", port))
+        raw.sendto(b"y" * 200, ("127.255.255.255", port))
+        await wait_for(lambda: t.counters.dropped_oversize == 1 and len(sink.got) == 1)
+        assert sink.payloads == [b"y" * 200]
+        # sending oversize is refused too, not truncated
+        t.send(b"z" * 201)
+        assert t.counters.datagrams_out == 0 and t.counters.send_errors == 1
+    finally:
+        raw.close()
+        t.close()
+
+
+async def test_consumer_exception_counted_not_raised() -> None:
+    port = free_udp_port()
+    peers = parse_peers(f"127.255.255.255:{port}")
+    seen: list[bytes] = []
+
+    def picky(data: bytes, addr) -> None:
+        if data.startswith(b"bad"):
+            raise ValueError("malformed heartbeat")
+        seen.append(data)
+
+    t = UdpTransport(peers, picky, bind=("127.0.0.1", 0))
+    await t.start()
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    try:
+        for payload in (b"bad1", b"good", b"bad2", bytes(random.randrange(256) for _ in range(64))):
+            raw.sendto(payload, ("127.255.255.255", port))
+        await wait_for(lambda: t.counters.datagrams_in == 4)
+        assert t.counters.dropped_malformed == 2
+        assert b"good" in seen
+    finally:
+        raw.close()
+        t.close()
+
+
+# -- multicast ----------------------------------------------------------------------------
+
+
+async def test_multicast_on_loopback() -> None:
+    port = free_udp_port()
+    group = f"239.{random.randrange(1, 254)}.{random.randrange(1, 254)}.{random.randrange(1, 254)}"
+    peers = parse_peers(f"{group}:{port}")
+    a, b = Sink(), Sink()
+    ta = UdpTransport(peers, a, bind=("127.0.0.1", 0))
+    tb = UdpTransport(peers, b, bind=("127.0.0.1", 0))
+    await ta.start()
+    await tb.start()
+    try:
+        ta.send(b"from-a")
+        tb.send(b"from-b")
+        await wait_for(lambda: a.payloads == [b"from-b"] and b.payloads == [b"from-a"])
+        await wait_for(lambda: ta.counters.own_ignored == 1 and tb.counters.own_ignored == 1)
+    finally:
+        ta.close()
+        tb.close()
+
+
+# -- unicast ------------------------------------------------------------------------------
+
+
+async def test_unicast_list_skips_self_and_rejects_unknown_senders() -> None:
+    pa, pb = free_udp_port(), free_udp_port()
+    peers = parse_peers(f"127.0.0.1:{pa},127.0.0.1:{pb}")
+    a, b = Sink(), Sink()
+    ta = UdpTransport(peers, a, bind=("127.0.0.1", pa))
+    tb = UdpTransport(peers, b, bind=("127.0.0.1", pb))
+    await ta.start()
+    await tb.start()
+    try:
+        ta.send(b"hello-b")
+        await wait_for(lambda: b.payloads == [b"hello-b"])
+        assert ta.counters.datagrams_out == 1  # not sent to itself
+        assert a.got == []
+        # a sender on a host outside the peer list is dropped
+        stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        stranger.bind(("127.0.0.2", 0))
+        try:
+            stranger.sendto(b"who", ("127.0.0.1", pb))
+            await wait_for(lambda: tb.counters.dropped_unknown_sender == 1)
+            assert b.payloads == [b"hello-b"]
+        finally:
+            stranger.close()
+    finally:
+        ta.close()
+        tb.close()
+
+
+async def test_accept_from_networks() -> None:
+    port = free_udp_port()
+    peers = parse_peers(f"127.255.255.255:{port}")
+    sink = Sink()
+    t = UdpTransport(peers, sink, bind=("127.0.0.1", 0), accept_from=["127.0.0.3/32"])
+    await t.start()
+    s1 = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s1.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    s1.bind(("127.0.0.3", 0))
+    s2 = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s2.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    s2.bind(("127.0.0.4", 0))
+    try:
+        s2.sendto(b"no", ("127.255.255.255", port))
+        s1.sendto(b"yes", ("127.255.255.255", port))
+        await wait_for(lambda: sink.payloads == [b"yes"] and t.counters.dropped_unknown_sender == 1)
+    finally:
+        s1.close()
+        s2.close()
+        t.close()
+
+
+async def test_close_stops_sending() -> None:
+    port = free_udp_port()
+    t = UdpTransport(parse_peers(f"127.255.255.255:{port}"), Sink(), bind=("127.0.0.1", 0))
+    await t.start()
+    t.close()
+    t.send(b"late")
+    assert t.counters.datagrams_out == 0
