@@ -1,0 +1,376 @@
+"""The agent's sans-IO state machine: (now, event) in; datagrams, a setpoint and events out.
+
+No clock, socket, thread or unseeded randomness here: the daemon, the virtual-time swarm
+and the launcher feed the same ``Agent`` with GPS time and bytes, so every protocol
+decision is made in this one place (docs/architecture.md).
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from agent import heartbeat as hb
+from agent.config import ProtocolConfig
+from agent.detection import SelfWatch, suspect_stale
+from agent.fusion import HeartbeatTable
+from agent.heartbeat import COST, NONE_ID, VX, VY, VZ, X, Y, Z, Mode, Status
+from agent.mission import Mission, TargetTracker
+from agent.recovery import Recovery
+from agent.replacement import Peer, Replacement
+
+US = 1_000_000
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleSample:
+    """Own vehicle state in the mission frame (ENU metres about the origin)."""
+
+    x: float
+    y: float
+    z: float
+    vx: float = 0.0
+    vy: float = 0.0
+    vz: float = 0.0
+    airborne: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """What the vehicle should fly. kind: goto | velocity | rtl."""
+
+    kind: str
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    vx: float = 0.0
+    vy: float = 0.0
+    vz: float = 0.0
+    speed: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    t: float
+    kind: str
+    uav: int
+    fields: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"t": round(self.t, 6), "kind": self.kind, "uav": self.uav, **self.fields}
+
+
+@dataclass
+class Output:
+    datagrams: list[bytes] = field(default_factory=list)
+    setpoint: Setpoint | None = None
+    events: list[Event] = field(default_factory=list)
+
+
+def _opt(v: int) -> int | None:
+    return None if v == NONE_ID else int(v)
+
+
+class Agent:
+    """One UAV's protocol state: heartbeat table, lost set, target, contention, recovery."""
+
+    def __init__(
+        self,
+        uav_id: int,
+        mission: Mission,
+        config: ProtocolConfig,
+        tagger: Callable[[bytes], bytes] | None = None,
+        verifier: Callable[[hb.Datagram], str | None] | None = None,
+    ) -> None:
+        self.id = uav_id
+        self.mission = mission
+        self.cfg = config
+        self.tagger = tagger
+        self.verifier = verifier  # returns a rejection reason, or None when the datagram is authentic
+        self.table = HeartbeatTable(uav_id, config.max_swarm_size)
+        self.target: int | None = mission.initial_targets.get(uav_id)
+        self.tracker = TargetTracker(mission.targets[self.target]) if self.target is not None else None
+        self.claim_cost = 0.0
+        self.replaced: int | None = None
+        self.sample: VehicleSample | None = None
+        self.sample_t = 0.0
+        self.link_up = True
+        self.watch = SelfWatch(config.lost_after_s)
+        self.cut_off = False
+        self.rtl = False
+        self.arrived = False
+        self.replacement = Replacement(uav_id, mission, config)
+        self.recovery = Recovery(settle_s=config.heartbeat_period_s)
+        self.hold_xy: tuple[float, float] | None = None
+        self.direct: dict[int, float] = {}
+        self.next_hb: float | None = None
+        self.seq = 0
+        self.counters: Counter[str] = Counter()
+        self._events: list[Event] = []
+        self._lost_us = int(config.lost_after_s * US)
+
+    # -- inputs ----------------------------------------------------------------
+    def receive(self, now: float, data: bytes) -> None:
+        """A datagram from the network. Anything malformed or unauthentic is dropped and counted."""
+        self.counters["datagrams_in"] += 1
+        try:
+            dg = hb.decode(data, self.cfg.datagram_budget_bytes)
+        except hb.HeartbeatDecodeError as err:
+            self.counters[f"dropped_{err.reason}"] += 1
+            return
+        if self.verifier is not None:
+            reason = self.verifier(dg)
+            if reason is not None:
+                self.counters[f"dropped_{reason}"] += 1
+                return
+        self.receive_decoded(now, [dg])
+
+    def receive_decoded(self, now: float, datagrams: Iterable[hb.Datagram]) -> None:
+        """Fuse already decoded and verified datagrams (a batch fuses like one at a time)."""
+        parts = []
+        for dg in datagrams:
+            if dg.header.sender == self.id:
+                self.counters["dropped_own"] += 1
+                continue
+            self.direct[dg.header.sender] = now
+            parts.append(dg.entries)
+        if not parts:
+            return
+        self.counters["datagrams_fused"] += len(parts)
+        entries = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        self.watch.heard(now)
+        changed, was_lost = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US))
+        if len(changed):
+            self._report_lost_changes(now, changed, was_lost)
+
+    def _report_lost_changes(self, now: float, slots: np.ndarray, was_lost: np.ndarray) -> None:
+        rows = self.table.rows
+        now_lost = (rows["status"][slots] & Status.LOST) != 0
+        for slot, before, after in zip(slots.tolist(), was_lost.tolist(), now_lost.tolist()):
+            if before != after:
+                uav = int(rows["uav"][slot])
+                self._emit(now, "lost" if after else "cleared", subject=uav, via="heartbeat")
+
+    def update_vehicle(self, now: float, sample: VehicleSample) -> None:
+        self.sample, self.sample_t = sample, now
+        if not self.link_up:
+            self.set_vehicle_link(now, True)
+
+    def set_vehicle_link(self, now: float, up: bool) -> None:
+        """A down vehicle link freezes the own entry's GPS time: the swarm sees it go stale."""
+        if up != self.link_up:
+            self.link_up = up
+            self._emit(now, "vehicle_link_up" if up else "vehicle_link_down")
+
+    def command_rtl(self, now: float) -> None:
+        if not self.rtl:
+            self.rtl = True
+            self.replacement.abandon()
+            self._emit(now, "rtl")
+
+    # -- the tick ----------------------------------------------------------------
+    def tick(self, now: float) -> Output:
+        self._detect(now)
+        self._watch_self(now)
+        sp = None
+        if self.sample is not None:
+            fly_to, waiting = (None, False) if (self.cut_off or self.rtl) else self._protocol(now)
+            sp = self._setpoint(fly_to, waiting)
+        out = Output(setpoint=sp)
+        if self.next_hb is None or now >= self.next_hb:
+            out.datagrams = self._heartbeat(now)
+            self.next_hb = (now if self.next_hb is None else self.next_hb) + self.cfg.heartbeat_period_s
+            if self.next_hb <= now:  # we fell behind (paused process): do not burst
+                self.next_hb = now + self.cfg.heartbeat_period_s
+        out.events, self._events = self._events, []
+        return out
+
+    def _detect(self, now: float) -> None:
+        for uav in suspect_stale(self.table, int(now * US), self._lost_us).tolist():
+            self._emit(now, "suspected", subject=uav)
+            self._emit(now, "lost", subject=uav, via="timeout")
+
+    def _watch_self(self, now: float) -> None:
+        cut = self.watch.cut_off(now, self.table.echo_lost)
+        if cut and not self.cut_off:
+            self.cut_off = True
+            self._emit(now, "self_cut_off", target=self.target, echo_lost=self.table.echo_lost)
+            self._drop_target()
+            self.recovery.finish()
+            self.hold_xy = self._xy()
+        elif not cut and self.cut_off:
+            self.cut_off = False
+            self._emit(now, "reconnected")
+            self._emit(now, "recovery_started", **self.recovery.start(now, "reconnected"))
+
+    def _protocol(self, now: float) -> tuple[int | None, bool]:
+        """Auto-replacement and recovery for this tick; returns (contention target to fly to, waiting)."""
+        if self.target is None and not self.recovery.active:
+            if self.watch.last_heard_s is None:
+                return None, False  # alone: wait to hear the swarm before choosing anything
+            self._emit(now, "recovery_started", **self.recovery.start(now, "unassigned"))
+        if self.recovery.active and not self.recovery.ready(now):
+            return None, False
+        if not self._worth_a_look():
+            return None, False
+        me, peers = self._peers()
+        d = self.replacement.step(now, me, peers)
+        for kind, fields in d.events:
+            self._emit(now, kind, **fields)
+        if d.yielded is not None:
+            self._drop_target()
+            self.hold_xy = self._xy()
+            self._emit(now, "recovery_started", **self.recovery.start(now, "yielded"))
+        if d.took is not None:
+            self._take(now, d.took, d.took_cost)
+        return d.fly_to, d.waiting
+
+    def _worth_a_look(self) -> bool:
+        """Cheap test before building the peer view: contention, a free better target, or a double claim."""
+        if self.replacement.contention is not None or self.target is None:
+            return True
+        view = self.table.view
+        live = (view["status"] & (Status.LOST | Status.CUT_OFF)) == 0
+        held = view["target"][live]
+        if (held == self.target).any():
+            return True
+        tier = self.mission.tier_of(self.target)
+        held_set = set(held.tolist())
+        return any(t.priority < tier and tid not in held_set and tid != self.target for tid, t in self.mission.targets.items())
+
+    def _peers(self) -> tuple[Peer, list[Peer]]:
+        x, y = self._xy()
+        me = Peer(self.id, x, y, self.target, self.replacement.want, self._cost(), self.mission.tier_of(self.target), True)
+        view = self.table.view
+        peers = []
+        for row in view[(view["status"] & Status.LOST) == 0]:
+            target = _opt(row["target"])
+            active = not (row["status"] & Status.CUT_OFF) and row["mode"] != Mode.RTL
+            peers.append(Peer(int(row["uav"]), float(row["f"][X]), float(row["f"][Y]), target, _opt(row["want"]), float(row["f"][COST]), self.mission.tier_of(target), active))
+        return me, peers
+
+    def _cost(self) -> float:
+        c = self.replacement.cost
+        return c if c is not None else self.claim_cost
+
+    def _take(self, now: float, target: int, cost: float) -> None:
+        old = self.target
+        self.replaced = self._last_holder(target)
+        self.target = target
+        self.claim_cost = cost
+        self.tracker = TargetTracker(self.mission.targets[target])
+        self.arrived = True
+        self._emit(now, "target_taken", target=target, previous=old, replaced=self.replaced, cost=self.claim_cost)
+        if self.recovery.active:
+            self.recovery.finish()
+            self._emit(now, "recovery_done", target=target)
+
+    def _last_holder(self, target: int) -> int | None:
+        view = self.table.view
+        rows = view[view["target"] == target]
+        return int(rows["uav"][np.argmax(rows["gps_us"])]) if len(rows) else None
+
+    def _drop_target(self) -> None:
+        self.target = None
+        self.tracker = None
+        self.claim_cost = 0.0
+        self.replaced = None
+        self.arrived = False
+        self.replacement.abandon()
+
+    # -- outputs ---------------------------------------------------------------
+    def _xy(self) -> tuple[float, float]:
+        s = self.sample
+        return (s.x, s.y) if s is not None else self.mission.homes.get(self.id, (0.0, 0.0))
+
+    def _setpoint(self, fly_to: int | None, waiting: bool) -> Setpoint:
+        alt = self.mission.altitude_m
+        speed = self.cfg.cruise_speed_mps
+        if self.rtl:
+            hx, hy = self.mission.homes.get(self.id, self._xy())
+            return Setpoint("rtl", hx, hy, alt, speed=speed)
+        if self.cut_off:
+            hx, hy = self.hold_xy or self._xy()
+            return Setpoint("goto", hx, hy, self.cfg.safe_altitude_m, speed=speed)
+        x, y = self._xy()
+        if fly_to is not None:
+            rx, ry = self.mission.targets[fly_to].reference
+            return Setpoint("goto", rx, ry, alt, speed=speed)
+        if waiting or self.tracker is None:
+            hx, hy = self.hold_xy or (x, y)
+            self.hold_xy = (hx, hy)
+            return Setpoint("goto", hx, hy, alt, speed=speed)
+        self.hold_xy = None
+        wx, wy = self.tracker.waypoint(x, y, self.cfg.arrival_radius_m)
+        if not self.arrived and math.hypot(self.tracker.target.reference[0] - x, self.tracker.target.reference[1] - y) <= self.cfg.arrival_radius_m:
+            self.arrived = True
+        return Setpoint("goto", wx, wy, alt, speed=speed)
+
+    def mode(self) -> Mode:
+        if self.rtl:
+            return Mode.RTL
+        if self.cut_off:
+            return Mode.SAFE_HOLD
+        if self.replacement.contention is not None:
+            return Mode.CONTENDING
+        if self.target is None:
+            return Mode.UNASSIGNED
+        if self.sample is not None and not self.sample.airborne:
+            return Mode.GROUND
+        return Mode.ON_TARGET if self.arrived else Mode.TRANSIT
+
+    def own_entry(self, now: float) -> np.ndarray:
+        e = hb.empty_entries(1)
+        s = self.sample or VehicleSample(*self._xy(), 0.0)
+        e["uav"] = self.id
+        e["valency"] = min(0xFFFF, sum(1 for t in self.direct.values() if now - t <= self.cfg.lost_after_s))
+        e["total"] = min(0xFFFF, 1 + int((~self.table.lost_mask()).sum()))
+        e["mode"] = self.mode()
+        status = Status.NONE
+        if self.cut_off:
+            status |= Status.CUT_OFF
+        if not self.link_up:
+            status |= Status.LINK_STALE
+        e["status"] = status
+        e["f"] = (s.x, s.y, s.z, s.vx, s.vy, s.vz, self._cost())
+        e["gps_us"] = int((now if self.link_up else self.sample_t) * US)
+        e["replacement"] = NONE_ID if self.replaced is None else self.replaced
+        e["target"] = NONE_ID if self.target is None else self.target
+        e["want"] = NONE_ID if self.replacement.want is None else self.replacement.want
+        return e
+
+    def _heartbeat(self, now: float) -> list[bytes]:
+        if self.sample is None:
+            return []  # nothing true to say about ourselves yet
+        own = self.own_entry(now)
+        others = self.table.view
+        dgs = hb.encode(self.id, self.seq, int(now * US), own, others, self.cfg.datagram_budget_bytes, self.tagger)
+        self.seq = (self.seq + len(dgs)) & 0xFFFFFFFF
+        self.counters["datagrams_out"] += len(dgs)
+        return dgs
+
+    def _emit(self, now: float, kind: str, **fields: Any) -> None:
+        self._events.append(Event(now, kind, self.id, fields))
+
+    # -- introspection -----------------------------------------------------------
+    def lost(self) -> set[int]:
+        view = self.table.view
+        return {int(u) for u in view["uav"][self.table.lost_mask()]}
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "uav": self.id,
+            "mode": self.mode().name,
+            "target": self.target,
+            "want": self.replacement.want,
+            "cost": self._cost(),
+            "replaced": self.replaced,
+            "cut_off": self.cut_off,
+            "peers": sorted(int(u) for u in self.table.view["uav"]),
+            "lost": sorted(self.lost()),
+            "vehicle_link": self.link_up,
+            "counters": dict(self.counters),
+        }

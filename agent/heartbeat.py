@@ -1,0 +1,164 @@
+"""Heartbeat record (Table 1) and its wire format.
+
+A datagram is a fixed header followed by fixed-size little-endian entries, one per UAV,
+the sender's own entry first, and optionally an authentication tag. Entries are a numpy
+structured dtype so a whole datagram decodes, validates and fuses without a Python loop.
+
+Layout (docs/protocol.md has the byte table)::
+
+    header  magic "UH" | version u8 | flags u8 | key_id u8 | reserved u8 |
+            sender u16 | count u16 | seq u32 | sent_us u64              (22 bytes)
+    entry   uav u16 | valency u16 | total u16 | mode u8 | status u8 |
+            x y z vx vy vz cost f32×7 | gps_us u64 |
+            replacement u16 | target u16 | want u16                     (50 bytes)
+    tag     16 bytes, present when flags & FLAG_TAG
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from enum import IntEnum, IntFlag
+
+import numpy as np
+
+MAGIC = b"UH"
+VERSION = 1
+FLAG_TAG = 0x01
+TAG_LEN = 16
+NONE_ID = 0xFFFF  # "no UAV" / "no target" in the 16-bit ID fields
+
+HEADER = struct.Struct("<2sBBBBHHIQ")
+HEADER_LEN = HEADER.size
+
+ENTRY_DTYPE = np.dtype(
+    [
+        ("uav", "<u2"),
+        ("valency", "<u2"),
+        ("total", "<u2"),
+        ("mode", "u1"),
+        ("status", "u1"),
+        ("f", "<f4", (7,)),  # x, y, z, vx, vy, vz, cost: contiguous so one isfinite covers all
+        ("gps_us", "<u8"),
+        ("replacement", "<u2"),
+        ("target", "<u2"),
+        ("want", "<u2"),
+    ]
+)
+ENTRY_LEN = ENTRY_DTYPE.itemsize
+X, Y, Z, VX, VY, VZ, COST = range(7)
+
+
+class Mode(IntEnum):
+    """What the UAV is doing (the 'UAV mode' field)."""
+
+    GROUND = 0
+    TRANSIT = 1  # flying to its own target
+    ON_TARGET = 2  # hovering, patrolling or orbiting its target
+    CONTENDING = 3  # flying (or waiting) toward a vacated target
+    SAFE_HOLD = 4  # cut off: holding at the safe altitude
+    RTL = 5
+    UNASSIGNED = 6  # connected, seeking a free target (recovery)
+
+
+class Status(IntFlag):
+    """The 'UAV status' field: bits about the entry's subject."""
+
+    NONE = 0
+    LOST = 0x01  # the relayer holds this UAV lost (Table 2 suspicion, travelling)
+    CUT_OFF = 0x02  # the UAV knows it is cut off from the swarm
+    LINK_STALE = 0x04  # the UAV's own vehicle link is down; its state is not fresh
+
+
+class HeartbeatDecodeError(ValueError):
+    """Any reason an untrusted datagram is refused. ``reason`` is a short counter key."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+@dataclass(frozen=True, slots=True)
+class Header:
+    version: int
+    flags: int
+    key_id: int
+    sender: int
+    count: int
+    seq: int
+    sent_us: int
+
+
+@dataclass(frozen=True, slots=True)
+class Datagram:
+    """A decoded, validated datagram. ``entries`` is read-only and may be shared."""
+
+    header: Header
+    entries: np.ndarray
+    signed: bytes  # the bytes the tag covers (header + entries)
+    tag: bytes
+
+
+def max_entries(budget_bytes: int, with_tag: bool = True) -> int:
+    """How many entries fit in one datagram of ``budget_bytes``."""
+    room = budget_bytes - HEADER_LEN - (TAG_LEN if with_tag else 0)
+    return max(1, room // ENTRY_LEN)
+
+
+def empty_entries(n: int = 0) -> np.ndarray:
+    return np.zeros(n, dtype=ENTRY_DTYPE)
+
+
+def encode(
+    sender: int,
+    seq: int,
+    sent_us: int,
+    own: np.ndarray,
+    others: np.ndarray,
+    budget_bytes: int = 1400,
+    tagger=None,
+    key_id: int = 0,
+) -> list[bytes]:
+    """Split the table over as many datagrams as the budget needs, own entry first in each.
+
+    ``tagger(bytes) -> bytes`` (TAG_LEN bytes) authenticates each datagram when given.
+    Sequence numbers increase by one per datagram.
+    """
+    per = max_entries(budget_bytes, with_tag=True) - 1  # room left beside the own entry
+    own_bytes = own.tobytes()
+    chunks = [others[i : i + per] for i in range(0, len(others), per)] or [others[:0]]
+    flags = FLAG_TAG if tagger is not None else 0
+    out = []
+    for k, chunk in enumerate(chunks):
+        head = HEADER.pack(MAGIC, VERSION, flags, key_id, 0, sender, 1 + len(chunk), (seq + k) & 0xFFFFFFFF, sent_us)
+        body = head + own_bytes + chunk.tobytes()
+        out.append(body + tagger(body) if tagger is not None else body)
+    return out
+
+
+def decode(data: bytes, budget_bytes: int = 1400) -> Datagram:
+    """Parse and validate untrusted bytes; raise HeartbeatDecodeError and nothing else."""
+    n = len(data)
+    if n > budget_bytes:
+        raise HeartbeatDecodeError("oversize", f"{n} > {budget_bytes} bytes")
+    if n < HEADER_LEN + ENTRY_LEN:
+        raise HeartbeatDecodeError("truncated", f"{n} bytes")
+    magic, version, flags, key_id, _res, sender, count, seq, sent_us = HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise HeartbeatDecodeError("malformed", "bad magic")
+    if version != VERSION:
+        raise HeartbeatDecodeError("unknown_version", str(version))
+    if flags & ~FLAG_TAG:
+        raise HeartbeatDecodeError("malformed", f"unknown flags {flags:#x}")
+    tag_len = TAG_LEN if flags & FLAG_TAG else 0
+    end = HEADER_LEN + count * ENTRY_LEN
+    if count == 0 or end + tag_len != n:
+        raise HeartbeatDecodeError("malformed", f"count {count} does not match {n} bytes")
+    entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=count, offset=HEADER_LEN)
+    if not np.isfinite(entries["f"]).all():
+        raise HeartbeatDecodeError("malformed", "non-finite number")
+    if entries["uav"][0] != sender or sender == NONE_ID:
+        raise HeartbeatDecodeError("malformed", "first entry is not the sender's")
+    if (entries["uav"] == NONE_ID).any():
+        raise HeartbeatDecodeError("malformed", "reserved UAV ID")
+    header = Header(version, flags, key_id, sender, count, seq, sent_us)
+    return Datagram(header, entries, data[:end], data[end:])

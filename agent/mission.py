@@ -1,0 +1,220 @@
+"""Targets, priorities and mission modes (Table 4, §6), and the mission/scenario file schema.
+
+One TOML file describes a mission: origin, altitude, targets with priorities and modes,
+the UAVs with their homes and first targets, static obstacles, protocol parameters, and
+(for the launcher) radio conditions and timed events. The agent reads the same file as the
+launcher, so every UAV agrees on target IDs, priorities and waypoints.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from agent.config import ProtocolConfig
+from sitl.model import Origin
+
+UNASSIGNED_TIER = 1_000_000  # tier of a UAV with no target: below every priority
+
+
+class MissionFileError(Exception):
+    """A mission file that cannot be used; the message names the file, the field and the problem."""
+
+
+class TargetMode(str, Enum):
+    HOVER = "hover"
+    PATROL = "patrol"
+    ORBIT = "orbit"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class OriginSpec(_Strict):
+    lat: float = Field(1.2966, ge=-90, le=90)
+    lon: float = Field(103.7764, ge=-180, le=180)
+    alt: float = Field(0.0, ge=-500, le=9000, description="metres AMSL")
+
+
+class MissionSpec(_Strict):
+    altitude_m: float = Field(60.0, gt=0, le=1000, description="flight layer of every UAV on its mission")
+    orbit_points: int = Field(4, ge=3, le=64, description="k: points approximating an orbit (§6 uses 4)")
+
+
+class TargetSpec(_Strict):
+    id: int = Field(ge=0, lt=0xFFFF)
+    name: str | None = None
+    priority: int = Field(ge=1, le=255, description="1 is the highest; the paper uses 1 (high) and 3 (low)")
+    mode: TargetMode = TargetMode.HOVER
+    points: list[tuple[float, float]] = Field(min_length=1, description="hover point, patrol waypoints or orbit centre, metres ENU")
+    radius_m: float = Field(10.0, gt=0, le=10_000, description="orbit radius")
+
+    @model_validator(mode="after")
+    def _points_fit_mode(self) -> "TargetSpec":
+        if self.mode is TargetMode.PATROL and len(self.points) < 2:
+            raise ValueError("a patrol target needs at least 2 points")
+        if self.mode is not TargetMode.PATROL and len(self.points) != 1:
+            raise ValueError(f"a {self.mode.value} target has exactly 1 point")
+        return self
+
+
+class UavSpec(_Strict):
+    id: int = Field(ge=0, lt=0xFFFF)
+    home: tuple[float, float] = Field(description="take-off point, metres ENU about the origin")
+    target: int | None = Field(None, description="first target; none: the UAV joins unassigned (recovery)")
+
+
+class ObstacleSpec(_Strict):
+    center: tuple[float, float]
+    radius_m: float = Field(gt=0, le=10_000)
+
+
+class MissionFile(_Strict):
+    name: str = "mission"
+    description: str = ""
+    duration_s: float = Field(600.0, gt=0, le=86_400)
+    seed: int = 0
+    origin: OriginSpec = OriginSpec()
+    mission: MissionSpec = MissionSpec()
+    protocol: ProtocolConfig = ProtocolConfig()
+    targets: list[TargetSpec] = Field(min_length=1)
+    uavs: list[UavSpec] = Field(min_length=1)
+    obstacles: list[ObstacleSpec] = []
+    radio: dict[str, Any] = {}  # validated by the launcher
+    events: list[dict[str, Any]] = []  # validated by the launcher
+
+    @field_validator("targets")
+    @classmethod
+    def _unique_targets(cls, v: list[TargetSpec]) -> list[TargetSpec]:
+        ids = [t.id for t in v]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"target ids repeat: {sorted(ids)}")
+        return v
+
+    @model_validator(mode="after")
+    def _uavs_fit_targets(self) -> "MissionFile":
+        ids = [u.id for u in self.uavs]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"uav ids repeat: {sorted(ids)}")
+        known = {t.id for t in self.targets}
+        taken: dict[int, int] = {}
+        for u in self.uavs:
+            if u.target is None:
+                continue
+            if u.target not in known:
+                raise ValueError(f"uav {u.id}: unknown target {u.target}")
+            if u.target in taken:
+                raise ValueError(f"uavs {taken[u.target]} and {u.id} both start on target {u.target}")
+            taken[u.target] = u.id
+        return self
+
+
+def _format_validation(path: Path | str, err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        lines.append(f"{path}: field '{loc}': {e['msg']}")
+    return "\n".join(lines)
+
+
+def parse_mission(data: dict[str, Any], source: str = "<mission>") -> MissionFile:
+    try:
+        return MissionFile.model_validate(data)
+    except ValidationError as err:
+        raise MissionFileError(_format_validation(source, err)) from None
+
+
+def read_mission_file(path: str | Path) -> MissionFile:
+    """Load and validate a mission/scenario TOML file."""
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise MissionFileError(f"{p}: file not found") from None
+    except tomllib.TOMLDecodeError as err:
+        raise MissionFileError(f"{p}: not valid TOML: {err}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise MissionFileError(f"{p}: cannot read: {err}") from None
+    return parse_mission(raw, str(p))
+
+
+@dataclass(frozen=True)
+class Target:
+    """A mission target as the protocol sees it."""
+
+    id: int
+    priority: int
+    mode: TargetMode
+    waypoints: tuple[tuple[float, float], ...]
+    reference: tuple[float, float]  # where distances are measured to: hover point, first patrol point, orbit centre
+    name: str
+
+
+def build_target(spec: TargetSpec, orbit_points: int) -> Target:
+    if spec.mode is TargetMode.ORBIT:
+        cx, cy = spec.points[0]
+        wps = tuple(
+            (cx + spec.radius_m * math.cos(2 * math.pi * k / orbit_points), cy + spec.radius_m * math.sin(2 * math.pi * k / orbit_points))
+            for k in range(orbit_points)
+        )
+    else:
+        wps = tuple(tuple(p) for p in spec.points)
+    return Target(spec.id, spec.priority, spec.mode, wps, tuple(spec.points[0]), spec.name or f"T{spec.id}")
+
+
+@dataclass(frozen=True)
+class Mission:
+    """What one agent needs from the mission file."""
+
+    targets: dict[int, Target]
+    altitude_m: float
+    origin: Origin
+    homes: dict[int, tuple[float, float]]
+    initial_targets: dict[int, int | None]
+    obstacles: tuple[tuple[float, float, float], ...]  # (x, y, radius)
+
+    @classmethod
+    def from_file(cls, mf: MissionFile) -> "Mission":
+        return cls(
+            targets={t.id: build_target(t, mf.mission.orbit_points) for t in mf.targets},
+            altitude_m=mf.mission.altitude_m,
+            origin=Origin(mf.origin.lat, mf.origin.lon, mf.origin.alt),
+            homes={u.id: u.home for u in mf.uavs},
+            initial_targets={u.id: u.target for u in mf.uavs},
+            obstacles=tuple((o.center[0], o.center[1], o.radius_m) for o in mf.obstacles),
+        )
+
+    def tier_of(self, target_id: int | None) -> int:
+        """Priority number of a UAV's current target; unassigned UAVs rank below every target."""
+        t = self.targets.get(target_id) if target_id is not None else None
+        return t.priority if t is not None else UNASSIGNED_TIER
+
+
+def load_mission(path: str | Path, uav_id: int | None = None) -> tuple[Mission, ProtocolConfig, MissionFile]:
+    """Mission, protocol config and raw file for an agent; ``uav_id`` must be in the file if given."""
+    mf = read_mission_file(path)
+    if uav_id is not None and uav_id not in {u.id for u in mf.uavs}:
+        raise MissionFileError(f"{path}: field 'uavs': no entry with id {uav_id}")
+    return Mission.from_file(mf), mf.protocol, mf
+
+
+class TargetTracker:
+    """Which waypoint of a held target to fly next: patrol and orbit loop, hover stays."""
+
+    def __init__(self, target: Target) -> None:
+        self.target = target
+        self.index = 0
+
+    def waypoint(self, x: float, y: float, arrival_radius_m: float) -> tuple[float, float]:
+        wps = self.target.waypoints
+        if len(wps) > 1:
+            wx, wy = wps[self.index]
+            if math.hypot(wx - x, wy - y) <= arrival_radius_m:
+                self.index = (self.index + 1) % len(wps)
+        return wps[self.index]

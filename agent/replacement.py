@@ -1,0 +1,200 @@
+"""Auto-replacement (§4.3, Figs. 4-6, Table 3) and the steady-state uniqueness rule.
+
+Who takes part: a UAV on a target of lower priority than a vacated one, or unassigned.
+Only the lowest tier present moves first (Fig. 4). Task A: the UAV picks the free target
+of the highest priority, nearest first, and must be the nearest of its tier within Δd
+(Lemma 4.3.1). Task B, contention: it announces want-to-target and its cost, with
+cost(0) = d(0) and cost(k) = min(cost(k-1), d(k)) (Lemma 4.3.2), and withdraws as soon as
+another contender's announced cost is lower. Since costs only fall, an old cost of a rival
+bounds its present one, so a withdrawal is never wrong (Lemma 4.3.3). Conflict prevention:
+contenders with the same cost and the same previous-target priority wait
+time_interval × rank, rank by ascending ID (Lemma 4.3.4). The replacer takes the target
+when it reaches it.
+
+Latency can still leave two UAVs both sure they won (the paper's case ii of Lemma 4.3.3),
+and a healed partition can bring two holders of one target together. Uniqueness rule: of
+two live UAVs holding the same target, the one with the larger (cost, ID) yields and runs
+recovery. Both compare the same wire values, so exactly one yields.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.config import ProtocolConfig
+from agent.mission import Mission, Target
+
+
+def f32(x: float) -> float:
+    """Round as the wire does, so a UAV compares its own cost exactly as others see it."""
+    return float(np.float32(x))
+
+
+@dataclass(frozen=True, slots=True)
+class Peer:
+    """A live UAV as the contention sees it (from the fused table, or oneself)."""
+
+    uav: int
+    x: float
+    y: float
+    target: int | None
+    want: int | None
+    cost: float
+    tier: int
+    active: bool  # takes part in the mission (not cut off, not returning home)
+
+
+@dataclass
+class Contention:
+    target: int
+    cost: float
+    entered_at: float
+    wait_until: float | None = None  # conflict prevention: hold still until then
+
+
+@dataclass
+class Decision:
+    """What the contention concluded this tick."""
+
+    fly_to: int | None = None  # target to fly toward (None: hold position while contending, or not contending)
+    waiting: bool = False
+    took: int | None = None
+    took_cost: float = 0.0
+    yielded: int | None = None
+    events: list[tuple[str, dict]] = field(default_factory=list)
+
+
+def distance(p: Peer, t: Target) -> float:
+    return math.hypot(t.reference[0] - p.x, t.reference[1] - p.y)
+
+
+class Replacement:
+    """One UAV's side of the contention for vacated targets."""
+
+    def __init__(self, own_id: int, mission: Mission, config: ProtocolConfig) -> None:
+        self.own_id = own_id
+        self.mission = mission
+        self.cfg = config
+        self.contention: Contention | None = None
+        self.withdrawn: dict[int, int] = {}  # target -> rival we withdrew for
+
+    # -- Task A -------------------------------------------------------------
+    def free_targets(self, me: Peer, peers: list[Peer]) -> list[Target]:
+        held = {p.target for p in peers if p.target is not None} | ({me.target} if me.target is not None else set())
+        return [t for tid, t in self.mission.targets.items() if tid not in held]
+
+    def candidates(self, me: Peer, free: list[Target]) -> list[Target]:
+        """Free targets worth moving for: higher priority than one's own, any if unassigned."""
+        return [t for t in free if t.priority < me.tier]
+
+    def pick(self, me: Peer, cands: list[Target]) -> Target | None:
+        """The free target of the highest priority, nearest first, lowest ID on exact ties."""
+        if not cands:
+            return None
+        return min(cands, key=lambda t: (t.priority, f32(distance(me, t)), t.id))
+
+    def my_turn(self, me: Peer, t: Target, peers: list[Peer]) -> bool:
+        """Fig. 4 gate: only the lowest tier below the target moves, and only its nearest within Δd."""
+        tiers = [p.tier for p in peers if p.active and p.tier > t.priority]
+        if tiers and max(tiers) > me.tier:
+            return False
+        mine = distance(me, t)
+        for p in peers:
+            if p.active and p.tier == me.tier and (p.want is None or p.want == t.id):
+                if mine > distance(p, t) + self.cfg.distance_tolerance_m:
+                    return False
+        return True
+
+    def _blocked(self, t: Target, peers: list[Peer]) -> bool:
+        rival = self.withdrawn.get(t.id)
+        if rival is None:
+            return False
+        if any(p.uav == rival and (p.want == t.id or p.target == t.id) for p in peers):
+            return True
+        del self.withdrawn[t.id]
+        return False
+
+    # -- the tick -----------------------------------------------------------
+    def step(self, now: float, me: Peer, peers: list[Peer]) -> Decision:
+        """Run one iteration of Fig. 4-6 for this UAV; ``peers`` are the other live UAVs."""
+        d = Decision()
+        if me.target is not None and self._must_yield(me, peers, d):
+            return d
+        if self.contention is None:
+            self._maybe_enter(now, me, peers, d)
+        if self.contention is not None:
+            self._contend(now, me, peers, d)
+        return d
+
+    def _must_yield(self, me: Peer, peers: list[Peer], d: Decision) -> bool:
+        rivals = [p for p in peers if p.active and p.target == me.target]
+        if rivals and any((p.cost, p.uav) < (me.cost, me.uav) for p in rivals):
+            keeper = min(rivals, key=lambda p: (p.cost, p.uav))
+            d.yielded = me.target
+            d.events.append(("claim_yielded", {"target": me.target, "to": keeper.uav, "cost": me.cost}))
+            self.abandon()
+            return True
+        return False
+
+    def _maybe_enter(self, now: float, me: Peer, peers: list[Peer], d: Decision) -> None:
+        cands = [t for t in self.candidates(me, self.free_targets(me, peers)) if not self._blocked(t, peers)]
+        t = self.pick(me, cands)
+        if t is None or not self.my_turn(me, t, peers):
+            return
+        cost = f32(distance(me, t))
+        self.contention = Contention(t.id, cost, now)
+        d.events.append(("contention_entered", {"target": t.id, "cost": cost}))
+
+    def _contend(self, now: float, me: Peer, peers: list[Peer], d: Decision) -> None:
+        c = self.contention
+        assert c is not None
+        t = self.mission.targets[c.target]
+        holders = [p for p in peers if p.active and p.target == c.target]
+        if holders:
+            self._withdraw(d, "taken", holders[0].uav, holders[0].cost)
+            return
+        rivals = [p for p in peers if p.active and p.want == c.target]
+        lower = [p for p in rivals if p.cost < c.cost]
+        if lower:
+            best = min(lower, key=lambda p: (p.cost, p.uav))
+            self._withdraw(d, "lower_cost", best.uav, best.cost)
+            return
+        dist = distance(me, t)
+        c.cost = min(c.cost, f32(dist))
+        ties = [p for p in rivals if p.cost == c.cost and p.tier == me.tier]
+        rank = sum(1 for p in ties if p.uav < me.uav)
+        if rank and c.wait_until is None:
+            c.wait_until = now + rank * self.cfg.conflict_time_interval_s
+            d.events.append(("conflict_wait", {"target": c.target, "cost": c.cost, "rank": rank, "until": c.wait_until}))
+        d.waiting = c.wait_until is not None and now < c.wait_until
+        if d.waiting:
+            return
+        if dist <= self.cfg.arrival_radius_m:
+            d.took, d.took_cost = c.target, c.cost
+            d.events.append(("contention_won", {"target": c.target, "cost": c.cost}))
+            self.contention = None
+            self.withdrawn.pop(t.id, None)
+            return
+        d.fly_to = c.target
+
+    def _withdraw(self, d: Decision, reason: str, rival: int, rival_cost: float) -> None:
+        c = self.contention
+        assert c is not None
+        d.events.append(("contention_withdrawn", {"target": c.target, "cost": c.cost, "reason": reason, "rival": rival, "rival_cost": rival_cost}))
+        self.withdrawn[c.target] = rival
+        self.contention = None
+
+    def abandon(self) -> None:
+        """Drop any contention (cut off, mission end, yielding)."""
+        self.contention = None
+        self.withdrawn.clear()
+
+    @property
+    def want(self) -> int | None:
+        return self.contention.target if self.contention else None
+
+    @property
+    def cost(self) -> float | None:
+        return self.contention.cost if self.contention else None

@@ -1,0 +1,1 @@
+"""Swarm launcher: virtual-time swarm, real-mode bring-up, radio medium, faults and reports."""

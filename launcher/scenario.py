@@ -1,0 +1,122 @@
+"""Scenario files: a mission file plus radio conditions and timed fault events.
+
+The same file drives the virtual-time swarm and the real-mode launcher; each event is an
+action of ``uav-fault`` (or ``end`` / ``insert``) at a scenario time.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+from agent.mission import MissionFile, MissionFileError, _format_validation, read_mission_file
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RadioSpec(_Strict):
+    latency_s: float = Field(0.02, ge=0, le=10, description="one-way delay of every link")
+    jitter_s: float = Field(0.005, ge=0, le=10, description="uniform extra delay in [0, jitter]")
+    loss: float = Field(0.0, ge=0, le=1, description="probability a datagram is dropped on a link")
+
+
+class _At(_Strict):
+    at_s: float = Field(ge=0)
+
+
+class CutEvent(_At):
+    action: Literal["cut", "restore"]
+    uav: int
+
+
+class LatencyEvent(_At):
+    action: Literal["latency"]
+    latency_s: float = Field(ge=0, le=10)
+    jitter_s: float = Field(0.0, ge=0, le=10)
+    uav: int | None = None
+
+
+class LossEvent(_At):
+    action: Literal["loss"]
+    loss: float = Field(ge=0, le=1)
+    uav: int | None = None
+
+
+class PartitionEvent(_At):
+    action: Literal["partition"]
+    groups: list[list[int]] = Field(min_length=2)
+
+
+class HealEvent(_At):
+    action: Literal["heal"]
+
+
+class VehicleLinkEvent(_At):
+    action: Literal["vehicle-link"]
+    state: Literal["cut", "restore"]
+    uav: int
+
+
+class EndEvent(_At):
+    action: Literal["end"]
+
+
+class InsertEvent(_At):
+    action: Literal["insert"]
+    uav: int
+
+
+ScenarioEvent = Annotated[
+    Union[CutEvent, LatencyEvent, LossEvent, PartitionEvent, HealEvent, VehicleLinkEvent, EndEvent, InsertEvent],
+    Field(discriminator="action"),
+]
+_events = TypeAdapter(list[ScenarioEvent])
+
+
+class Scenario:
+    """A validated scenario: the mission file, its radio and its events in time order."""
+
+    def __init__(self, mf: MissionFile, radio: RadioSpec, events: list, path: str) -> None:
+        self.mission_file = mf
+        self.radio = radio
+        self.events = sorted(events, key=lambda e: e.at_s)
+        self.path = path
+
+    @property
+    def name(self) -> str:
+        return self.mission_file.name
+
+    @property
+    def inserted(self) -> set[int]:
+        """UAVs that join mid-run (an ``insert`` event) and are not flying at the start."""
+        return {e.uav for e in self.events if isinstance(e, InsertEvent)}
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    mf = read_mission_file(path)
+    try:
+        radio = RadioSpec.model_validate(mf.radio)
+    except ValidationError as err:
+        raise MissionFileError(_format_validation(path, err).replace("field '", "field 'radio.")) from None
+    try:
+        events = _events.validate_python(mf.events)
+    except ValidationError as err:
+        raise MissionFileError(_format_validation(path, err).replace("field '", "field 'events.")) from None
+    ids = {u.id for u in mf.uavs}
+    for i, e in enumerate(events):
+        for uav in _uavs_named(e):
+            if uav not in ids:
+                raise MissionFileError(f"{path}: field 'events.{i}': unknown uav {uav}")
+        if e.at_s > mf.duration_s:
+            raise MissionFileError(f"{path}: field 'events.{i}.at_s': {e.at_s} is after duration_s {mf.duration_s}")
+    return Scenario(mf, radio, events, str(path))
+
+
+def _uavs_named(e) -> list[int]:
+    if isinstance(e, PartitionEvent):
+        return [u for g in e.groups for u in g]
+    u = getattr(e, "uav", None)
+    return [] if u is None else [u]

@@ -1,0 +1,145 @@
+"""A run's summary.json, computed the same way from either mode's events and telemetry.
+
+Inputs are plain records (event dicts and telemetry rows in scenario seconds), so the
+virtual swarm and the real-mode launcher share every rule of what counts as a detection,
+a replacement, a recovery or a violation.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+
+from launcher.scenario import CutEvent, Scenario
+
+AIRBORNE_M = 10.0  # pairs count for separation once both are this high
+
+
+def _first(events: list[dict], pred) -> dict | None:
+    return next((e for e in events if pred(e)), None)
+
+
+def _targets_at(telemetry: list[tuple], t: float) -> dict[int, int | None]:
+    """Each UAV's target at the last telemetry sample not after t."""
+    out: dict[int, int | None] = {}
+    for row in telemetry:
+        if row[0] > t + 1e-9:
+            break
+        out[row[1]] = None if row[9] < 0 else row[9]
+    return out
+
+
+def losses(scn: Scenario, events: list[dict], telemetry: list[tuple]) -> list[dict]:
+    cuts = [e for e in scn.events if isinstance(e, CutEvent) and e.action == "cut"]
+    out = []
+    for cut in cuts:
+        q, t0 = cut.uav, cut.at_s
+        restore = next((e.at_s for e in scn.events if isinstance(e, CutEvent) and e.action == "restore" and e.uav == q and e.at_s > t0), None)
+        detected: dict[str, float] = {}
+        for e in events:
+            if e.get("kind") == "lost" and e.get("subject") == q and e["t"] >= t0 and (restore is None or e["t"] <= restore):
+                detected.setdefault(str(e["uav"]), e["t"])
+        lost_target = _targets_at(telemetry, t0).get(q)
+        replacement = None
+        if lost_target is not None:
+            took = _first(events, lambda e: e.get("kind") == "target_taken" and e.get("target") == lost_target and e["uav"] != q and e["t"] >= t0)
+            if took is not None:
+                entered = [e["t"] for e in events if e.get("kind") == "contention_entered" and e["uav"] == took["uav"] and e.get("target") == lost_target and t0 <= e["t"] <= took["t"]]
+                replacement = {"target": lost_target, "uav": took["uav"], "decided_at_s": entered[-1] if entered else took["t"], "arrived_at_s": took["t"]}
+        recovery = None
+        if restore is not None:
+            rec = _first(events, lambda e: e.get("kind") == "target_taken" and e["uav"] == q and e["t"] >= restore)
+            if rec is not None:
+                recovery = {"target": rec["target"], "arrived_at_s": rec["t"]}
+        out.append({"uav": q, "target": lost_target, "cut_at_s": t0, "restored_at_s": restore, "detected_at_s": detected, "replacement": replacement, "recovery": recovery})
+    return out
+
+
+def min_separation(telemetry: list[tuple], layer_separation_m: float) -> tuple[float | None, list[dict]]:
+    """Minimum horizontal distance of same-layer airborne pairs, and where it was."""
+    by_t: dict[float, list[tuple]] = defaultdict(list)
+    for row in telemetry:
+        by_t[row[0]].append(row)
+    best = math.inf
+    where: dict | None = None
+    for t, rows in by_t.items():
+        a = np.array([(r[2], r[3], r[4]) for r in rows])
+        if len(a) < 2:
+            continue
+        dx = a[:, None, 0] - a[None, :, 0]
+        dy = a[:, None, 1] - a[None, :, 1]
+        dz = np.abs(a[:, None, 2] - a[None, :, 2])
+        hd = np.hypot(dx, dy)
+        up = a[:, 2] >= AIRBORNE_M
+        ok = (dz <= layer_separation_m) & up[:, None] & up[None, :]
+        np.fill_diagonal(ok, False)
+        if ok.any():
+            i, j = np.unravel_index(np.argmin(np.where(ok, hd, np.inf)), hd.shape)
+            if hd[i, j] < best:
+                best = float(hd[i, j])
+                where = {"t": t, "uavs": [rows[i][1], rows[j][1]]}
+    return (None if best == math.inf else round(best, 3)), ([where] if where else [])
+
+
+def final_assignment(scn: Scenario, telemetry: list[tuple]) -> dict[str, int | None]:
+    last = _targets_at(telemetry, math.inf)
+    out: dict[str, int | None] = {str(t.id): None for t in scn.mission_file.targets}
+    for uav, tgt in sorted(last.items()):
+        if tgt is not None:
+            key = str(tgt)
+            out[key] = uav if out[key] is None else out[key]
+    return out
+
+
+def check_invariants(scn: Scenario, events: list[dict], telemetry: list[tuple], loss_list: list[dict], min_sep: float | None) -> list[str]:
+    cfg = scn.mission_file.protocol
+    v = []
+    last = _targets_at(telemetry, math.inf)
+    holders: dict[int, list[int]] = defaultdict(list)
+    for uav, tgt in last.items():
+        if tgt is not None:
+            holders[tgt].append(uav)
+    for tgt, us in sorted(holders.items()):
+        if len(us) > 1:
+            v.append(f"target {tgt} held by {len(us)} UAVs at the end: {sorted(us)}")
+    prios = {t.id: t.priority for t in scn.mission_file.targets}
+    for tid, p in sorted(prios.items()):
+        if tid not in holders:
+            eligible = [u for u, tgt in last.items() if tgt is None or prios[tgt] > p]
+            if eligible and p < max(prios.values()):
+                v.append(f"high-priority target {tid} empty at the end while UAVs {sorted(eligible)} could take it")
+    bound = cfg.lost_after_s + cfg.heartbeat_period_s
+    for L in loss_list:
+        if L["restored_at_s"] is not None and L["restored_at_s"] - L["cut_at_s"] < bound:
+            continue
+        for obs, t in L["detected_at_s"].items():
+            if t - L["cut_at_s"] > bound + 1e-6:
+                v.append(f"UAV {obs} detected the loss of {L['uav']} after {t - L['cut_at_s']:.2f} s (> Δ+T = {bound:.2f} s)")
+    if cfg.avoidance_enabled and min_sep is not None and min_sep < 2 * cfg.safety_radius_m - 1e-6:
+        v.append(f"minimum same-layer separation {min_sep:.2f} m < {2 * cfg.safety_radius_m:.0f} m")
+    return v
+
+
+def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry: list[tuple], wall_s: float | None = None) -> dict[str, Any]:
+    mf = scn.mission_file
+    loss_list = losses(scn, events, telemetry)
+    min_sep, where = min_separation(telemetry, mf.protocol.layer_separation_m)
+    summary = {
+        "scenario": mf.name,
+        "mode": mode,
+        "seed": seed,
+        "duration_s": mf.duration_s,
+        "uavs": [u.id for u in mf.uavs],
+        "params": {"heartbeat_period_s": mf.protocol.heartbeat_period_s, "lost_after_s": mf.protocol.lost_after_s, **mf.protocol.summary()},
+        "final_assignment": final_assignment(scn, telemetry),
+        "losses": loss_list,
+        "min_separation_m": min_sep,
+        "min_separation_at": where,
+        "violations": check_invariants(scn, events, telemetry, loss_list, min_sep),
+    }
+    if wall_s is not None:
+        summary["wall_time_s"] = round(wall_s, 3)
+    return summary

@@ -1,0 +1,205 @@
+"""Virtual-time swarm: N protocol cores, the shared vehicle model and a seeded radio.
+
+Everything advances on one simulated clock, so a run is reproducible from (scenario, seed)
+and a 600 s case takes seconds. The agents are the same ``agent.core.Agent`` the daemon
+drives; this module only moves their datagrams, flies their setpoints and applies events.
+"""
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agent import heartbeat as hb
+from agent.core import Agent, Setpoint, VehicleSample
+from agent.mission import Mission
+from launcher.radio import LinkConditions, RadioModel
+from launcher.scenario import (
+    CutEvent,
+    EndEvent,
+    HealEvent,
+    InsertEvent,
+    LatencyEvent,
+    LossEvent,
+    PartitionEvent,
+    Scenario,
+    VehicleLinkEvent,
+)
+from sitl import model
+
+GPS_START_S = 1_700_000_000.0  # the swarm's GPS clock at scenario time 0 (any fixed UTC instant)
+PHYSICS_DT_S = 0.1
+
+
+@dataclass
+class SimUav:
+    uav: int
+    agent: Agent
+    state: model.State
+    inbox: list[hb.Datagram] = field(default_factory=list)
+    command: model.Command = field(default_factory=model.hold)
+    airborne_once: bool = False
+    vehicle_link: bool = True
+    landed: bool = False
+
+
+@dataclass
+class RunRecord:
+    """What a run produced, in scenario seconds: protocol events and telemetry rows."""
+
+    events: list[dict[str, Any]] = field(default_factory=list)
+    telemetry: list[tuple] = field(default_factory=list)
+
+
+TELEMETRY_COLUMNS = ("t", "uav", "x", "y", "z", "vx", "vy", "vz", "mode", "target")
+
+
+class VirtualSwarm:
+    def __init__(self, scenario: Scenario, seed: int | None = None, telemetry_period_s: float = 1.0) -> None:
+        self.scenario = scenario
+        mf = scenario.mission_file
+        self.seed = mf.seed if seed is None else seed
+        self.rng = np.random.default_rng(self.seed)
+        self.cfg = mf.protocol
+        self.mission = Mission.from_file(mf)
+        r = scenario.radio
+        self.radio = RadioModel(default=LinkConditions(r.latency_s, r.jitter_s, r.loss))
+        self.limits = model.Limits(max_speed_mps=max(self.cfg.cruise_speed_mps, model.Limits().max_speed_mps))
+        self.uavs: dict[int, SimUav] = {}
+        self.pending = [u.id for u in mf.uavs if u.id in scenario.inserted]
+        for u in mf.uavs:
+            if u.id not in scenario.inserted:
+                self._spawn(u.id)
+        self.queue: list[tuple[float, int, int, hb.Datagram]] = []  # (deliver_at, seq, receiver, datagram)
+        self._qseq = 0
+        self.t = 0.0
+        self.record = RunRecord()
+        self.telemetry_period_s = telemetry_period_s
+        self._events = list(scenario.events)
+
+    def _spawn(self, uav: int) -> None:
+        hx, hy = self.mission.homes[uav]
+        self.uavs[uav] = SimUav(uav, Agent(uav, self.mission, self.cfg), model.State(hx, hy, 0.0))
+
+    # -- scenario events -----------------------------------------------------
+    def _apply(self, e) -> None:
+        rec: dict[str, Any] = {"t": round(self.t, 6), "kind": "fault", "action": e.action}
+        if isinstance(e, CutEvent):
+            (self.radio.cut_uav if e.action == "cut" else self.radio.restore_uav)(e.uav)
+            rec["uav"] = e.uav
+        elif isinstance(e, LatencyEvent):
+            self.radio.set_latency(e.latency_s, e.jitter_s, e.uav)
+            rec.update(latency_s=e.latency_s, jitter_s=e.jitter_s, uav=e.uav)
+        elif isinstance(e, LossEvent):
+            self.radio.set_loss(e.loss, e.uav)
+            rec.update(loss=e.loss, uav=e.uav)
+        elif isinstance(e, PartitionEvent):
+            self.radio.partition(e.groups)
+            rec["groups"] = e.groups
+        elif isinstance(e, HealEvent):
+            self.radio.heal()
+        elif isinstance(e, VehicleLinkEvent):
+            u = self.uavs.get(e.uav)
+            if u:
+                u.vehicle_link = e.state == "restore"
+                if not u.vehicle_link:
+                    u.agent.set_vehicle_link(self._gps(), False)
+            rec.update(uav=e.uav, state=e.state)
+        elif isinstance(e, EndEvent):
+            for u in self.uavs.values():
+                u.agent.command_rtl(self._gps())
+        elif isinstance(e, InsertEvent):
+            if e.uav not in self.uavs:
+                self._spawn(e.uav)
+            rec["uav"] = e.uav
+        self.record.events.append(rec)
+
+    # -- the loop --------------------------------------------------------------
+    def _gps(self) -> float:
+        return GPS_START_S + self.t
+
+    def run(self) -> RunRecord:
+        duration = self.scenario.mission_file.duration_s
+        tick = self.cfg.control_period_s
+        steps_per_tick = max(1, round(tick / PHYSICS_DT_S))
+        dt = tick / steps_per_tick
+        next_tel = 0.0
+        n_ticks = int(round(duration / tick))
+        for k in range(n_ticks + 1):
+            self.t = k * tick
+            while self._events and self._events[0].at_s <= self.t + 1e-9:
+                self._apply(self._events.pop(0))
+            self._deliver()
+            self._tick_agents()
+            if self.t >= next_tel - 1e-9:
+                self._sample_telemetry()
+                next_tel += self.telemetry_period_s
+            if k < n_ticks:
+                for _ in range(steps_per_tick):
+                    self._physics(dt)
+        return self.record
+
+    def _deliver(self) -> None:
+        q = self.queue
+        while q and q[0][0] <= self.t + 1e-9:
+            _, _, r, dg = heapq.heappop(q)
+            u = self.uavs.get(r)
+            if u is not None:
+                u.inbox.append(dg)
+
+    def _tick_agents(self) -> None:
+        now = self._gps()
+        ids = sorted(self.uavs)
+        for uav in ids:
+            u = self.uavs[uav]
+            a = u.agent
+            if u.inbox:
+                a.receive_decoded(now, u.inbox)
+                u.inbox = []
+            if u.vehicle_link:
+                s = u.state
+                a.update_vehicle(now, VehicleSample(s.x, s.y, s.z, s.vx, s.vy, s.vz, s.z > 0.5))
+            out = a.tick(now)
+            for ev in out.events:
+                d = ev.to_dict()
+                d["t"] = round(ev.t - GPS_START_S, 6)
+                self.record.events.append(d)
+            if out.setpoint is not None and u.vehicle_link:
+                u.command = self._command(u, out.setpoint)
+            for data in out.datagrams:
+                dg = hb.decode(data, self.cfg.datagram_budget_bytes)  # once per datagram, shared by all receivers
+                for r, delay in self.radio.deliveries(uav, ids, self.rng):
+                    self._qseq += 1
+                    heapq.heappush(self.queue, (self.t + delay, self._qseq, r, dg))
+
+    def _command(self, u: SimUav, sp: Setpoint) -> model.Command:
+        """Fly a setpoint as the vehicle driver would: take off vertically, then track; RTL lands at home."""
+        s = u.state
+        if sp.kind == "rtl":
+            if math.hypot(sp.x - s.x, sp.y - s.y) > 1.0 and not u.landed:
+                return model.goto(sp.x, sp.y, max(s.z, 1.0), sp.speed)
+            u.landed = True
+            return model.goto(sp.x, sp.y, 0.0, sp.speed)
+        if not u.airborne_once:
+            if s.z < 0.95 * sp.z:
+                return model.goto(s.x, s.y, sp.z, sp.speed)
+            u.airborne_once = True
+        if sp.kind == "velocity":
+            return model.velocity(sp.vx, sp.vy, sp.vz)
+        return model.goto(sp.x, sp.y, sp.z, sp.speed)
+
+    def _physics(self, dt: float) -> None:
+        for u in self.uavs.values():
+            u.state = model.step(u.state, u.command, dt, self.limits)
+
+    def _sample_telemetry(self) -> None:
+        for uav in sorted(self.uavs):
+            u = self.uavs[uav]
+            s = u.state
+            a = u.agent
+            self.record.telemetry.append(
+                (round(self.t, 3), uav, round(s.x, 3), round(s.y, 3), round(s.z, 3), round(s.vx, 3), round(s.vy, 3), round(s.vz, 3), a.mode().name, -1 if a.target is None else a.target)
+            )
