@@ -1,0 +1,192 @@
+"""``uav-sitl``: serve N simulated ArduCopter vehicles over MAVLink.
+
+Exit codes: 0 after a clean stop (Ctrl-C or SIGTERM), 2 for bad arguments or a port
+that cannot be opened.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from sitl import control
+from sitl.model import Origin
+from sitl.params import ParamError, parse_param_assignment
+from sitl.server import ServerConfig, Swarm
+from sitl.vehicle import VehicleConfig
+
+log = logging.getLogger("sitl")
+
+
+class UsageError(ValueError):
+    """Arguments that parse but do not make sense together."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="uav-sitl", description=__doc__.splitlines()[0])
+    p.add_argument("--count", type=int, help="number of vehicles (default: from --ids, --homes or 1)")
+    p.add_argument("--ids", help="MAVLink system IDs, comma-separated (default 1..N)")
+    p.add_argument("--homes", help='start positions, local ENU metres "x,y;x,y;..." (default a row 10 m apart)')
+    p.add_argument("--scenario", type=Path,
+                   help='JSON file {"origin": [lat, lon, alt], "vehicles": [{"id": 514, "home": [x, y]}, ...]}')
+    p.add_argument("--origin", help="LAT,LON,ALT of the local frame origin (default 1.2966,103.7764,0)")
+    p.add_argument("--rate", type=float, default=50.0, help="physics steps per simulated second (default 50)")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulation time per wall second (default 1)")
+    p.add_argument("--bind", default="127.0.0.1", help="host the TCP servers listen on")
+    p.add_argument("--base-port", type=int, default=5760, help="TCP port of vehicle 0; vehicle i adds 10*i")
+    p.add_argument("--out-host", default="127.0.0.1", help="where the UDP streams go")
+    p.add_argument("--out-base-port", type=int, default=14550, help="UDP port of vehicle 0; vehicle i adds 10*i")
+    p.add_argument("--no-udp", action="store_true", help="serve TCP only")
+    p.add_argument("--control", default="127.0.0.1:5750", help='control interface HOST:PORT, or "off"')
+    p.add_argument("--tlog-dir", type=Path, help="write DIR/vehicle-<sysid>.tlog")
+    p.add_argument("--boot-delay", type=float, default=3.0, help="seconds until GPS fix and EKF ready (default 3)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="parameter default for every vehicle, repeatable (e.g. FS_GCS_ENABLE=1)")
+    p.add_argument("--seed", type=int, help="seed of the loss-fault randomness")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise UsageError(f"{what}: {text!r} is not {n} comma-separated numbers") from exc
+    if len(values) != n:
+        raise UsageError(f"{what}: expected {n} comma-separated numbers, got {text!r}")
+    return values
+
+
+def _parse_ids(text: str) -> list[int]:
+    try:
+        ids = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as exc:
+        raise UsageError(f"--ids: {text!r} is not a comma-separated list of integers") from exc
+    if not ids or any(not 1 <= i <= 255 for i in ids) or len(set(ids)) != len(ids):
+        raise UsageError("--ids: system IDs must be distinct integers in 1..255")
+    return ids
+
+
+def _parse_homes(text: str) -> list[tuple[float, float]]:
+    return [_floats(part, 2, "--homes") for part in text.split(";") if part.strip()]  # type: ignore[misc]
+
+
+def _load_scenario(path: Path) -> tuple[Origin | None, list[int], list[tuple[float, float]]]:
+    try:
+        data = json.loads(path.read_text())
+        origin = Origin(*map(float, data["origin"])) if "origin" in data else None
+        vehicles = data.get("vehicles", [])
+        ids = [int(v["id"]) for v in vehicles]
+        homes = [(float(v["home"][0]), float(v["home"][1])) for v in vehicles]
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+        raise UsageError(f"--scenario {path}: {exc}") from exc
+    return origin, ids, homes
+
+
+def config_from_args(args: argparse.Namespace) -> ServerConfig:
+    """Turn the command line into a server configuration, or raise UsageError."""
+    origin, ids, homes = Origin(), [], []
+    if args.scenario:
+        scenario_origin, ids, homes = _load_scenario(args.scenario)
+        origin = scenario_origin or origin
+    if args.origin:
+        origin = Origin(*_floats(args.origin, 3, "--origin"))
+    if args.ids:
+        ids = _parse_ids(args.ids)
+    if args.homes:
+        homes = _parse_homes(args.homes)
+    count = args.count or len(ids) or len(homes) or 1
+    ids = ids or list(range(1, count + 1))
+    homes = homes or [(10.0 * i, 0.0) for i in range(count)]
+    if not len(ids) == len(homes) == count:
+        raise UsageError(f"--count {count}, {len(ids)} IDs and {len(homes)} homes do not agree")
+    _parse_ids(",".join(map(str, ids)))
+    _check_numbers(args, count)
+    params = dict(parse_param_assignment(text) for text in args.param)
+    vehicles = [VehicleConfig(sysid, home, origin, args.boot_delay, params) for sysid, home in zip(ids, homes)]
+    return ServerConfig(
+        vehicles=vehicles, origin=origin, bind=args.bind, base_port=args.base_port,
+        out_host=None if args.no_udp else args.out_host, out_base_port=args.out_base_port,
+        rate_hz=args.rate, speedup=args.speedup, control=_parse_control(args.control),
+        tlog_dir=args.tlog_dir, seed=args.seed)
+
+
+def _check_numbers(args: argparse.Namespace, count: int) -> None:
+    if not 0.0 < args.rate <= 1000.0:
+        raise UsageError("--rate must be in (0, 1000] Hz")
+    if not 0.0 < args.speedup <= 100.0:
+        raise UsageError("--speedup must be in (0, 100]")
+    if args.boot_delay < 0.0:
+        raise UsageError("--boot-delay must not be negative")
+    for name, base in (("--base-port", args.base_port), ("--out-base-port", args.out_base_port)):
+        if not (1 <= base and base + 10 * (count - 1) <= 65535):
+            raise UsageError(f"{name} {base}: ports {base}..{base + 10 * (count - 1)} must lie in 1..65535")
+
+
+def _parse_control(text: str) -> tuple[str, int] | None:
+    if text.lower() == "off":
+        return None
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise UsageError(f'--control: expected HOST:PORT or "off", got {text!r}')
+    return host or "127.0.0.1", int(port)
+
+
+async def serve(config: ServerConfig) -> int:
+    """Run until SIGINT/SIGTERM; 2 if an endpoint cannot be opened."""
+    swarm = Swarm(config)
+    control_server = None
+    try:
+        await swarm.start()
+        if config.control:
+            control_server = await control.serve(swarm, *config.control)
+            log.info("control interface on %s:%d", *control_server.sockets[0].getsockname()[:2])
+    except OSError as exc:
+        print(f"uav-sitl: cannot open endpoint: {exc}", file=sys.stderr)
+        await swarm.close()
+        return 2
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    log.info("%d vehicle(s) running, %.0f Hz physics, speed-up %g", len(config.vehicles), config.rate_hz,
+             config.speedup)
+    await swarm.run(stop)
+    log.info("stopping")
+    if control_server:
+        control_server.close()
+    await swarm.close()
+    return 0
+
+
+def _run(config: ServerConfig) -> int:
+    """uvloop when importable (it is faster at many small sends), asyncio otherwise."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(serve(config))
+    return uvloop.run(serve(config))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse has printed the message
+        return int(exc.code or 0)
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        config = config_from_args(args)
+    except (UsageError, ParamError) as exc:
+        print(f"uav-sitl: error: {exc}", file=sys.stderr)
+        return 2
+    return _run(config)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,158 @@
+"""Control interface of ``uav-sitl``: JSON lines over TCP on loopback.
+
+One request per line, one JSON reply line per request; a connection may carry many.
+Requests::
+
+    {"op": "status"}
+    {"op": "fault", "uav": 514, "latency_s": 0.2, "loss": 0.3, "cut": true}
+    {"op": "fault", "uav": 514, "restore": true}
+    {"op": "param", "uav": 514, "name": "FS_GCS_ENABLE", "value": 1}
+
+``uav`` is the MAVLink system ID; a fault or param request without it applies to every
+vehicle. Fault fields are optional and only those given change; ``restore`` clears
+everything first. Every reply has ``ok``; failures carry ``error`` and never stop the
+server. The clients at the bottom (``request``, ``request_sync``) are what the launcher
+and the fault CLI use.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import socket
+from typing import TYPE_CHECKING, Any
+
+from sitl.params import ParamError
+
+if TYPE_CHECKING:
+    from sitl.link import VehicleLink
+    from sitl.server import Swarm
+
+MAX_LINE = 64 * 1024
+
+
+class ControlError(ValueError):
+    """A request that cannot be carried out; its text goes back to the client."""
+
+
+def handle_request(swarm: Swarm, request: Any) -> dict[str, Any]:
+    """Carry out one decoded request and return the reply (errors become ``ok: false``)."""
+    try:
+        if not isinstance(request, dict):
+            raise ControlError("request must be a JSON object")
+        op = request.get("op")
+        if op == "status":
+            return swarm.status()
+        if op == "fault":
+            return _fault(swarm, request)
+        if op == "param":
+            return _param(swarm, request)
+        if op == "ping":
+            return {"ok": True}
+        raise ControlError(f"unknown op {op!r} (expected status, fault, param or ping)")
+    except (ControlError, ParamError) as exc:
+        return {"ok": False, "error": str(exc)}
+
+
+def _targets(swarm: Swarm, request: dict[str, Any]) -> list[VehicleLink]:
+    uav = request.get("uav")
+    if uav is None:
+        return list(swarm.links)
+    if not isinstance(uav, int) or isinstance(uav, bool):
+        raise ControlError("uav must be an integer MAVLink system ID")
+    link = swarm.by_sysid(uav)
+    if link is None:
+        raise ControlError(f"no vehicle with system ID {uav}")
+    return [link]
+
+
+def _number(request: dict[str, Any], key: str, lo: float, hi: float) -> float | None:
+    value = request.get(key)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ControlError(f"{key} must be a number")
+    if not lo <= value <= hi:
+        raise ControlError(f"{key} must be within [{lo}, {hi}]")
+    return float(value)
+
+
+def _fault(swarm: Swarm, request: dict[str, Any]) -> dict[str, Any]:
+    links = _targets(swarm, request)
+    latency = _number(request, "latency_s", 0.0, 60.0)
+    loss = _number(request, "loss", 0.0, 1.0)
+    cut, restore = request.get("cut"), request.get("restore", False)
+    if cut is not None and not isinstance(cut, bool):
+        raise ControlError("cut must be true or false")
+    if not isinstance(restore, bool):
+        raise ControlError("restore must be true or false")
+    faults = {}
+    for link in links:
+        faults[link.vehicle.sysid] = link.set_faults(latency, loss, cut, restore).to_dict()
+    return {"ok": True, "faults": {str(k): v for k, v in faults.items()}}
+
+
+def _param(swarm: Swarm, request: dict[str, Any]) -> dict[str, Any]:
+    links = _targets(swarm, request)
+    name, value = request.get("name"), _number(request, "value", -1e9, 1e9)
+    if not isinstance(name, str) or value is None:
+        raise ControlError("param needs a name and a numeric value")
+    stored = {}
+    for link in links:
+        stored[str(link.vehicle.sysid)] = link.vehicle.params.set(name, value)
+        link.vehicle.emit(link.vehicle.msg_param(name.upper()))  # tell clients, as PARAM_SET would
+        link.flush()
+    return {"ok": True, "values": stored}
+
+
+async def serve(swarm: Swarm, host: str, port: int) -> asyncio.AbstractServer:
+    """Start the control server; raises OSError when the port is taken."""
+
+    async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while line := await reader.readline():
+                writer.write(_reply_line(swarm, line))
+                await writer.drain()
+        except (ConnectionError, asyncio.LimitOverrunError, ValueError):
+            pass
+        finally:
+            writer.close()
+
+    return await asyncio.start_server(client, host, port, limit=MAX_LINE, reuse_address=True)
+
+
+def _reply_line(swarm: Swarm, line: bytes) -> bytes:
+    try:
+        request = json.loads(line)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        reply: dict[str, Any] = {"ok": False, "error": f"invalid JSON: {exc}"}
+    else:
+        reply = handle_request(swarm, request)
+    return json.dumps(reply).encode() + b"\n"
+
+
+async def request(host: str, port: int, msg: dict[str, Any], timeout: float = 5.0) -> dict[str, Any]:
+    """Send one request to a running ``uav-sitl`` and return its reply."""
+    reader, writer = await asyncio.wait_for(asyncio.open_connection(host, port, limit=16 * MAX_LINE), timeout)
+    try:
+        writer.write(json.dumps(msg).encode() + b"\n")
+        await writer.drain()
+        line = await asyncio.wait_for(reader.readline(), timeout)
+    finally:
+        writer.close()
+    if not line:
+        raise ConnectionError("control server closed the connection without a reply")
+    return json.loads(line)
+
+
+def request_sync(host: str, port: int, msg: dict[str, Any], timeout: float = 5.0) -> dict[str, Any]:
+    """Blocking ``request`` for scripts and tests that have no event loop."""
+    with socket.create_connection((host, port), timeout=timeout) as sock:
+        sock.sendall(json.dumps(msg).encode() + b"\n")
+        data = b""
+        while not data.endswith(b"\n"):
+            chunk = sock.recv(65536)
+            if not chunk:
+                raise ConnectionError("control server closed the connection without a reply")
+            data += chunk
+    return json.loads(data)

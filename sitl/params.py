@@ -1,0 +1,123 @@
+"""The small ArduCopter parameter set the simulated autopilot really uses.
+
+Names, units and defaults follow ArduCopter so that a client written for the real
+autopilot (or a ground station) reads and sets the same parameters here. Speeds are in
+cm/s and altitudes in cm, as in ArduCopter; the vehicle converts at use.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl.model import Limits
+
+_DEFAULT_LIMITS = Limits()
+
+# ArduCopter FS_GCS_ENABLE meanings, mapped to the mode the failsafe switches to.
+# 10 is a simulator-only extension (LOITER), since ArduCopter has no "loiter" choice.
+FS_GCS_ACTIONS: dict[int, str] = {1: "RTL", 3: "RTL", 4: "LAND", 5: "LAND", 6: "RTL", 7: "BRAKE", 10: "LOITER"}
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: its default and MAVLink value type (REAL32 or an integer type)."""
+
+    default: float
+    ptype: int = mavlink.MAV_PARAM_TYPE_REAL32
+
+
+PARAM_SPECS: dict[str, ParamSpec] = {
+    "SYSID_THISMAV": ParamSpec(1, mavlink.MAV_PARAM_TYPE_INT16),
+    "SYSID_MYGCS": ParamSpec(255, mavlink.MAV_PARAM_TYPE_INT16),
+    "ARMING_CHECK": ParamSpec(1, mavlink.MAV_PARAM_TYPE_INT32),
+    "DISARM_DELAY": ParamSpec(10, mavlink.MAV_PARAM_TYPE_INT8),
+    "WPNAV_SPEED": ParamSpec(_DEFAULT_LIMITS.max_speed_mps * 100.0),
+    "WPNAV_ACCEL": ParamSpec(_DEFAULT_LIMITS.max_accel_mps2 * 100.0),
+    "WPNAV_SPEED_UP": ParamSpec(_DEFAULT_LIMITS.max_climb_mps * 100.0),
+    "WPNAV_SPEED_DN": ParamSpec(_DEFAULT_LIMITS.max_descent_mps * 100.0),
+    "PILOT_ACCEL_Z": ParamSpec(_DEFAULT_LIMITS.max_vaccel_mps2 * 100.0, mavlink.MAV_PARAM_TYPE_INT16),
+    "RTL_ALT": ParamSpec(1500, mavlink.MAV_PARAM_TYPE_INT32),
+    "RTL_ALT_FINAL": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT16),
+    "RTL_SPEED": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT16),
+    "RTL_LOIT_TIME": ParamSpec(5000, mavlink.MAV_PARAM_TYPE_INT32),
+    "LAND_SPEED": ParamSpec(50, mavlink.MAV_PARAM_TYPE_INT16),
+    "LAND_SPEED_HIGH": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT16),
+    "LAND_ALT_LOW": ParamSpec(1000, mavlink.MAV_PARAM_TYPE_INT16),
+    "FS_GCS_ENABLE": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT8),
+    "FS_GCS_TIMEOUT": ParamSpec(5.0),
+    "FS_OPTIONS": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT32),
+    "GUID_TIMEOUT": ParamSpec(3.0),
+}
+
+PARAM_NAMES: tuple[str, ...] = tuple(sorted(PARAM_SPECS))
+_INT_TYPES = {
+    mavlink.MAV_PARAM_TYPE_INT8,
+    mavlink.MAV_PARAM_TYPE_INT16,
+    mavlink.MAV_PARAM_TYPE_INT32,
+    mavlink.MAV_PARAM_TYPE_UINT8,
+}
+
+
+class ParamError(ValueError):
+    """A parameter name or value the autopilot cannot accept."""
+
+
+class Params:
+    """A vehicle's live parameter values, typed like ArduCopter's."""
+
+    def __init__(self, overrides: dict[str, float] | None = None) -> None:
+        self._values = {name: float(spec.default) for name, spec in PARAM_SPECS.items()}
+        for name, value in (overrides or {}).items():
+            self.set(name, value)
+
+    def __getitem__(self, name: str) -> float:
+        return self._values[name]
+
+    def set(self, name: str, value: float) -> float:
+        """Store ``value`` (rounded for integer parameters) and return what was stored."""
+        name = name.upper()
+        spec = PARAM_SPECS.get(name)
+        if spec is None:
+            raise ParamError(f"unknown parameter {name}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ParamError(f"{name}: value must be finite")
+        if spec.ptype in _INT_TYPES:
+            value = float(round(value))
+        self._values[name] = value
+        return value
+
+    def ptype(self, name: str) -> int:
+        return PARAM_SPECS[name].ptype
+
+    def index(self, name: str) -> int:
+        return PARAM_NAMES.index(name)
+
+    def items(self) -> list[tuple[str, float]]:
+        return [(name, self._values[name]) for name in PARAM_NAMES]
+
+    def limits(self, extra_speed_mps: float = 0.0) -> Limits:
+        """The model's envelope from WPNAV_*/LAND_* so parameter changes take effect at once."""
+        v = self._values
+        descent = max(v["WPNAV_SPEED_DN"], v["LAND_SPEED"], v["LAND_SPEED_HIGH"]) / 100.0
+        return Limits(
+            max_speed_mps=max(v["WPNAV_SPEED"] / 100.0, v["RTL_SPEED"] / 100.0, extra_speed_mps, 0.1),
+            max_accel_mps2=max(v["WPNAV_ACCEL"] / 100.0, 0.1),
+            max_climb_mps=max(v["WPNAV_SPEED_UP"] / 100.0, 0.1),
+            max_descent_mps=max(descent, 0.1),
+            max_vaccel_mps2=max(v["PILOT_ACCEL_Z"] / 100.0, 0.1),
+        )
+
+
+def parse_param_assignment(text: str) -> tuple[str, float]:
+    """``NAME=VALUE`` from the command line, checked against the known set."""
+    name, sep, value = text.partition("=")
+    name = name.strip().upper()
+    if not sep or name not in PARAM_SPECS:
+        raise ParamError(f"expected NAME=VALUE with a known parameter, got {text!r}")
+    try:
+        return name, float(value)
+    except ValueError as exc:
+        raise ParamError(f"{name}: {value!r} is not a number") from exc
