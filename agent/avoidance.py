@@ -1,0 +1,327 @@
+"""Collision avoidance (§5): the nearest safe horizontal velocity, by optimal reciprocal
+collision avoidance (ORCA, van den Berg et al. 2011), the reciprocal form of the
+velocity-obstacle method of Fiorini & Shiller (1998).
+
+Why ORCA rather than plain velocity obstacles: with a plain VO both UAVs of a pair see the
+other as a fixed-velocity obstacle and both swerve by the full amount, often to the same side,
+which makes them oscillate ("reciprocal dance"). ORCA gives each pair a pair of half-planes in
+velocity space whose boundaries are mirror images, so each UAV takes half of the avoidance
+effort and the two always turn away from each other. Static obstacles (circles from the
+mission file) get the same construction with the obstacle taking no share.
+
+The feasible set is convex (half-planes intersected with the speed disk), so the nearest safe
+velocity is the solution of a tiny 2-D linear program with a quadratic objective, solved
+exactly by the incremental method (Seidel / de Berg) with each one-dimensional step
+vectorized over the earlier constraints. If the constraints cannot all be met (a crowd, or a
+pair already too close), the velocity that violates the worst constraint least is taken.
+
+Conventions fixed here and relied on by the tests and docs/avoidance.md:
+
+* Layers: a neighbour more than ``layer_separation_m`` above or below is on another layer and
+  is ignored (a UAV at its safe altitude passes over the ones still on the mission layer).
+* Clearance: UAV centres keep ``2 * (safety_radius_m + margin_m)`` from each other and
+  ``obstacle_radius + safety_radius_m + margin_m`` from an obstacle centre. The margin absorbs
+  the acceleration lag of the airframe so that the promised ``2 * safety_radius_m`` holds.
+* Keep right: near head-on, the escape point on the velocity obstacle is turned by
+  ``keep_right_deg`` towards the right-hand side. Rotation commutes with the sign flip
+  between the two UAVs of a pair, so both turn to their own right and the pair stays
+  reciprocal. Without it an exactly head-on pair only brakes and the two stall nose to nose.
+* Right of way: within ``standoff_gap_m`` outside contact the lower ID keeps right of way:
+  it takes no share of the avoidance and, if it has come to a stop, it ignores the higher
+  ID entirely; the higher ID takes the full share and therefore gives way. Both sides
+  decide from the pair's distance and their two IDs only, so they agree. A pair already
+  overlapping is not a question of right of way: both escape with equal shares.
+* Nothing near: if the desired velocity breaks no constraint it is returned unchanged, so
+  hover and orbit setpoints are flown exactly.
+
+The function is pure: no clock, no randomness, no I/O. It reads only its arguments.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["AvoidanceParams", "choose_velocity"]
+
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class AvoidanceParams:
+    """Tuning of the avoidance step. Units are in the names; defaults suit 5 m/s multicopters."""
+
+    safety_radius_m: float = 15.0  # each UAV's protected radius; pairs keep 2x this
+    layer_separation_m: float = 10.0  # |dz| above this: other layer, ignored
+    # 8 s: at a 10 m/s closing speed avoidance starts ~110 m apart, early enough that a
+    # 2.5 m/s² airframe turns gently, short enough that a crowd is not frozen by far UAVs.
+    time_horizon_s: float = 8.0
+    max_speed_mps: float = 5.0  # cruise speed cap for the result
+    obstacle_time_horizon_s: float = 5.0  # obstacles do not move: a shorter look-ahead suffices
+    margin_m: float = 1.5  # added to safety_radius_m internally to cover acceleration lag
+    escape_time_s: float = 1.0  # an overlapping pair aims to be apart again within this
+    keep_right_deg: float = 15.0  # near head-on, the turn towards the right-hand side
+    standoff_gap_m: float = 5.0  # within this of contact the lower ID has right of way
+    standoff_speed_mps: float = 0.5  # a UAV slower than this counts as stopped
+
+
+def choose_velocity(
+    own_id: int,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    desired: np.ndarray,
+    others_ids: np.ndarray,
+    others_pos: np.ndarray,
+    others_vel: np.ndarray,
+    obstacles: np.ndarray,
+    params: AvoidanceParams,
+) -> np.ndarray:
+    """Horizontal velocity to fly: the one nearest to ``desired`` that keeps clear.
+
+    ``pos``/``vel`` are the own (3,) ENU state, ``desired`` the (2,) wanted horizontal
+    velocity, ``others_*`` the (n,) IDs and (n, 3) states of the fresh neighbours, and
+    ``obstacles`` (m, 3) rows ``[x, y, radius]``. The result is finite with norm at most
+    ``params.max_speed_mps``.
+    """
+    vmax = float(params.max_speed_mps)
+    pref = _clip_speed(_finite_or_zero(np.asarray(desired, dtype=float)[:2]), vmax)
+    own_p = np.asarray(pos, dtype=float)
+    own_v = np.asarray(vel, dtype=float)
+    if not (np.isfinite(own_p[:3]).all() and np.isfinite(own_v[:2]).all()):
+        return pref  # no trustworthy own state: nothing to avoid with
+    here = complex(own_p[0], own_p[1])
+    v_own = complex(own_v[0], own_v[1])
+    normal, offset = _constraints(own_id, here, float(own_p[2]), v_own, others_ids,
+                                  others_pos, others_vel, obstacles, params)
+    if normal.size == 0:
+        return pref
+    pref_c = complex(pref[0], pref[1])
+    if ((pref_c * normal.conj()).real >= offset - _EPS).all():
+        return pref  # the desired velocity is already safe: fly it exactly
+    best = _solve(normal, offset, pref_c, vmax)
+    return _clip_speed(_finite_or_zero(np.array((best.real, best.imag))), vmax)
+
+
+def _finite_or_zero(v: np.ndarray) -> np.ndarray:
+    """Replace a non-finite vector by zero: a stop is always a flyable answer."""
+    v = np.array(v, dtype=float)
+    return v if np.isfinite(v).all() else np.zeros(2)
+
+
+def _clip_speed(v: np.ndarray, vmax: float) -> np.ndarray:
+    """Scale ``v`` down to ``vmax``; vectors already inside are returned bit-for-bit."""
+    s = math.hypot(v[0], v[1])
+    if s <= vmax:
+        return v
+    out = v * (vmax / s)
+    return out if math.hypot(out[0], out[1]) <= vmax else out * (1.0 - 1e-12)
+
+
+# --------------------------------------------------------------------------- constraints
+#
+# Plane vectors are complex numbers (x + iy): a turn is one multiplication, a dot product
+# is Re(a * conj(b)). This halves the number of array operations, which is what the cost of
+# a step with a hundred neighbours is made of.
+
+
+def _constraints(own_id, here, z, v_own, others_ids, others_pos, others_vel, obstacles, params):
+    """Half-planes ``Re(v * conj(normal)) >= offset`` that can bind, obstacles first.
+
+    Obstacles come first because the incremental solver fits later constraints into the
+    earlier ones, and an obstacle never gives way.
+    """
+    r_own = params.safety_radius_m + params.margin_m
+    groups = [g for g in (_obstacle_terms(here, v_own, obstacles, r_own, params),
+                          _neighbour_terms(own_id, here, z, v_own, others_ids, others_pos,
+                                           others_vel, r_own, params)) if g is not None]
+    if not groups:
+        return np.empty(0, complex), np.empty(0)
+    rel_p, rel_v, radius, inv_tau, share = (
+        np.concatenate(parts) for parts in zip(*groups)) if len(groups) > 1 else groups[0]
+    normal, u_n = _orca(rel_p, rel_v, radius, inv_tau, params)
+    offset = (v_own * normal.conj()).real + share * u_n
+    keep = offset > -params.max_speed_mps  # else the whole speed disk already satisfies it
+    return normal[keep], offset[keep]
+
+
+def _obstacle_terms(here, v_own, obstacles, r_own, params):
+    """Relative geometry of the static circles reachable within their horizon, or None."""
+    obs = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+    if obs.shape[0] == 0:
+        return None
+    rel_p = obs[:, 0] + 1j * obs[:, 1] - here
+    radius = np.abs(obs[:, 2]) + r_own
+    tau = params.obstacle_time_horizon_s
+    near = np.flatnonzero(np.abs(rel_p) < radius + tau * params.max_speed_mps)  # NaN: False
+    if near.size == 0:
+        return None
+    rel_p = _nudge_coincident(rel_p[near], np.ones(near.size))
+    k = near.size
+    return rel_p, np.full(k, v_own), radius[near], np.full(k, 1.0 / tau), np.ones(k)
+
+
+def _neighbour_terms(own_id, here, z, v_own, others_ids, others_pos, others_vel, r_own, params):
+    """Relative geometry and own share of the same-layer neighbours that could be met in time.
+
+    A neighbour further than the two UAVs can close within the horizon, each at the larger
+    of its speed and the cruise speed, cannot matter and is left out. Returns None if none
+    is left, so the common case costs almost nothing.
+    """
+    op = np.asarray(others_pos, dtype=float).reshape(-1, 3)
+    if op.shape[0] == 0:
+        return None
+    ov = np.asarray(others_vel, dtype=float).reshape(-1, 3)
+    rel_p = op[:, 0] + 1j * op[:, 1] - here
+    v_other = ov[:, 0] + 1j * ov[:, 1]
+    radius = 2.0 * r_own
+    vmax = params.max_speed_mps
+    reach = radius + params.time_horizon_s * (vmax + np.maximum(np.abs(v_other), vmax))
+    dist = np.abs(rel_p)
+    near = np.flatnonzero((dist < reach) & (np.abs(op[:, 2] - z) <= params.layer_separation_m))
+    if near.size == 0:
+        return None
+    ids = np.asarray(others_ids).reshape(-1)[near]
+    lower = own_id < ids
+    d_near = dist[near]
+    # Overlapping pairs both escape (equal shares); right of way applies only just outside.
+    standoff = (d_near < radius + params.standoff_gap_m) & (d_near > radius)
+    share = np.where(standoff, np.where(lower, 0.0, 1.0), 0.5)
+    rel_p = _nudge_coincident(rel_p[near], np.where(lower, 1.0, -1.0))
+    rel_v = v_own - v_other[near]
+    if abs(v_own) < params.standoff_speed_mps and (standoff & lower).any():
+        # A stopped UAV with right of way ignores those that must give way, or nobody moves.
+        keep = ~(standoff & lower)
+        rel_p, rel_v, share = rel_p[keep], rel_v[keep], share[keep]
+    k = rel_p.size
+    if k == 0:
+        return None
+    return rel_p, rel_v, np.full(k, radius), np.full(k, 1.0 / params.time_horizon_s), share
+
+
+def _nudge_coincident(rel_p: np.ndarray, side: np.ndarray) -> np.ndarray:
+    """Give coincident centres a direction to part in: east or west, opposite for a pair."""
+    same = np.abs(rel_p) < 1e-6
+    if same.any():
+        rel_p = np.where(same, 1e-6 * side, rel_p)
+    return rel_p
+
+
+def _orca(rel_p, rel_v, radius, inv_tau, params):
+    """Outward normal of the truncated VO at the escape point, and ``u . normal``.
+
+    ``u`` is the change of relative velocity that leaves the VO. The escape point is the
+    nearest one on a cone leg, or on the cutoff arc turned right by ``keep_right_deg``; an
+    overlapping pair instead aims to be apart within ``escape_time_s``. A turned point is
+    still on the boundary of the (convex) VO and the normal is the tangent there, so each
+    half-plane still excludes the whole VO; past the arc's end the right leg takes over.
+    """
+    dist = np.abs(rel_p)
+    overlap = dist <= radius
+    inv_t = np.where(overlap, 1.0 / params.escape_time_s, inv_tau)
+    w = rel_v - rel_p * inv_t
+    w_len = np.abs(w)
+    p_conj_hat = rel_p.conj() / dist
+    wp = w * p_conj_hat  # real part: w . p_hat, imaginary part: det(p_hat, w)
+    w_dot_p = wp.real
+    on_arc = overlap | ((w_dot_p < 0.0) & (w_dot_p * w_dot_p > (radius * w_len / dist) ** 2))
+    sin_a = np.minimum(radius / dist, 1.0)
+    # (sin a + i cos a) / conj(p_hat) is -i * (p_hat turned right by a): the right leg's normal.
+    leg_turn = sin_a + 1j * np.sqrt(1.0 - sin_a * sin_a)
+    right_n = -leg_turn / p_conj_hat
+    left_n = -leg_turn.conj() / p_conj_hat
+    tiny = w_len < 1e-12
+    unit_w = w / np.where(tiny, 1.0, w_len)
+    if tiny.any():
+        unit_w = np.where(tiny, -1.0 / p_conj_hat, unit_w)  # no relative motion: straight out
+    turned = unit_w * _turn(params.keep_right_deg)
+    past_end = on_arc & ~overlap & ((turned * p_conj_hat).real > -sin_a)
+    normal = np.where(on_arc, np.where(overlap, unit_w, turned), np.where(wp.imag > 0.0, left_n, right_n))
+    normal = np.where(past_end, right_n, normal)
+    n_conj = normal.conj()
+    # Leg tangents pass through the apex of the cone; arc tangents touch the cutoff circle.
+    u_n = np.where(~on_arc | past_end, -(rel_v * n_conj).real, radius * inv_t - (w * n_conj).real)
+    return normal, u_n
+
+
+def _turn(degrees: float) -> complex:
+    """Unit complex number turning a vector left (counter-clockwise) by ``degrees``."""
+    rad = math.radians(degrees)
+    return complex(math.cos(rad), math.sin(rad))
+
+
+# --------------------------------------------------------------------------- linear program
+
+
+def _solve(normal: np.ndarray, offset: np.ndarray, pref: complex, vmax: float) -> complex:
+    """Nearest point to ``pref`` in the speed disk meeting every half-plane, else least-bad.
+
+    Incremental 2-D programme: while the current best point meets the constraints it stays
+    optimal; at the first one it breaks, the new optimum lies on that constraint's line.
+    """
+    v = pref
+    i, k = 0, normal.size
+    while i < k:
+        bad = np.flatnonzero((v * normal[i:].conj()).real < offset[i:] - _EPS)
+        if bad.size == 0:
+            return v
+        i += int(bad[0])
+        step = _on_line(i, normal, offset, pref, vmax)
+        if step is None:
+            return _least_violation(normal, offset, pref, vmax)
+        v = step
+        i += 1
+    return v
+
+
+def _on_line(i: int, normal: np.ndarray, offset: np.ndarray, pref: complex, vmax: float) -> complex | None:
+    """Best point on line ``i`` inside the disk and constraints ``0..i-1``; None if empty."""
+    n, b = complex(normal[i]), float(offset[i])
+    if abs(b) > vmax:
+        return None
+    origin, along = b * n, n * 1j  # the line is origin + t * along, origin ⟂ along
+    half = math.sqrt(vmax * vmax - b * b)
+    lo, hi = -half, half
+    if i:
+        denom = (along * normal[:i].conj()).real
+        numer = offset[:i] - (origin * normal[:i].conj()).real
+        flat = np.abs(denom) < 1e-12
+        if (flat & (numer > _EPS)).any():
+            return None  # parallel and wholly on the forbidden side
+        t = numer / np.where(flat, 1.0, denom)
+        up, down = (denom > 0.0) & ~flat, (denom < 0.0) & ~flat
+        if up.any():
+            lo = max(lo, float(t[up].max()))
+        if down.any():
+            hi = min(hi, float(t[down].min()))
+        if lo > hi + 1e-9:
+            return None
+    t_best = min(max(((pref - origin) * along.conjugate()).real, lo), hi)
+    return origin + t_best * along
+
+
+# Search patterns of the fallback, for a unit speed disk: rings, then a 5 x 5 square.
+_RINGS = (np.array([1.0, 2.0, 3.0])[:, None] / 3.0
+          * np.exp(1j * np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False))).ravel()
+_SQUARE = (np.linspace(-1.0, 1.0, 5)[:, None] + 1j * np.linspace(-1.0, 1.0, 5)[None, :]).ravel()
+
+
+def _least_violation(normal: np.ndarray, offset: np.ndarray, pref: complex, vmax: float) -> complex:
+    """Velocity in the disk whose worst constraint is broken least, when none meets them all.
+
+    A deterministic coarse-to-fine search: rings over the whole disk, then two finer squares
+    around the best point so far. Ties go to the point nearer the desired velocity.
+    """
+    best = _best_candidate(np.concatenate(((0.0, pref), vmax * _RINGS)), normal, offset, pref)
+    for scale in (0.2 * vmax, 0.05 * vmax):
+        cand = np.concatenate(((best,), best + scale * _SQUARE))
+        size = np.abs(cand)
+        cand = np.where(size > vmax, cand * (vmax / np.maximum(size, 1e-300)), cand)
+        best = _best_candidate(cand, normal, offset, pref)
+    return best
+
+
+def _best_candidate(cand: np.ndarray, normal: np.ndarray, offset: np.ndarray, pref: complex) -> complex:
+    slack = (cand[:, None] * normal.conj()[None, :]).real - offset[None, :]
+    score = slack.min(axis=1) - 1e-6 * np.abs(cand - pref)
+    return complex(cand[int(np.argmax(score))])

@@ -1,0 +1,89 @@
+"""Time one avoidance step: 100 same-layer neighbours and 10 static obstacles.
+
+Run: .venv/bin/python benchmarks/bench_avoidance.py
+Prints the median microseconds per call of agent.avoidance.choose_velocity for a few
+scenes built from a fixed seed, so figures are comparable between runs and machines.
+"""
+from __future__ import annotations
+
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agent.avoidance import AvoidanceParams, choose_velocity  # noqa: E402
+
+N_NEIGHBOURS = 100
+N_OBSTACLES = 10
+CALLS = 5000
+
+
+def scene(rng: np.random.Generator, spacing_m: float, patrol: bool) -> tuple:
+    """Own UAV at the origin heading east; neighbours on a jittered grid on its layer.
+
+    ``spacing_m`` sets how crowded it is. With ``patrol`` the neighbours fly a common
+    northward patrol (headings within ±30°), as a working swarm does; without it every
+    neighbour flies a random heading, a stress case in which the constraints conflict.
+    """
+    side = int(np.ceil(np.sqrt(N_NEIGHBOURS + 1)))
+    xs = (np.arange(side) - side // 2) * spacing_m
+    grid = np.array([(x, y) for x in xs for y in xs if (x, y) != (0.0, 0.0)])[:N_NEIGHBOURS]
+    grid = grid + rng.uniform(-0.2, 0.2, grid.shape) * spacing_m
+    if patrol:
+        heading = np.pi / 2 + rng.uniform(-np.pi / 6, np.pi / 6, N_NEIGHBOURS)
+    else:
+        heading = rng.uniform(0.0, 2.0 * np.pi, N_NEIGHBOURS)
+    speed = rng.uniform(0.0, 5.0, N_NEIGHBOURS)
+    others_pos = np.column_stack((grid, 60.0 + rng.uniform(-3.0, 3.0, N_NEIGHBOURS)))
+    others_vel = np.column_stack((speed * np.cos(heading), speed * np.sin(heading), np.zeros(N_NEIGHBOURS)))
+    half_width = 0.5 * side * spacing_m
+    obstacles = np.column_stack((rng.uniform(-half_width, half_width, (N_OBSTACLES, 2)),
+                                 rng.uniform(10.0, 40.0, N_OBSTACLES)))
+    ids = np.arange(515, 515 + N_NEIGHBOURS)
+    return ids, others_pos, others_vel, obstacles
+
+
+def _active(args: tuple) -> int:
+    """How many half-planes survived the cheap filters: what the solver had to consider."""
+    from agent import avoidance
+
+    own_id, pos, vel, _, ids, op, ov, obs, params = args
+    normal, _ = avoidance._constraints(own_id, complex(pos[0], pos[1]), float(pos[2]), complex(vel[0], vel[1]),
+                                       ids, op, ov, obs, params)
+    return int(normal.size)
+
+
+def time_scene(name: str, ids, others_pos, others_vel, obstacles) -> float:
+    params = AvoidanceParams()
+    pos = np.array([0.0, 0.0, 60.0])
+    vel = np.array([4.0, 0.5, 0.0])
+    desired = np.array([5.0, 0.0])
+    args = (514, pos, vel, desired, ids, others_pos, others_vel, obstacles, params)
+    for _ in range(200):  # warm caches and the allocator
+        choose_velocity(*args)
+    samples = []
+    clock = time.perf_counter_ns
+    for _ in range(CALLS):
+        t0 = clock()
+        choose_velocity(*args)
+        samples.append(clock() - t0)
+    med = statistics.median(samples) / 1000.0
+    print(f"{name:<42s} {med:7.1f} us/call (median of {CALLS}), {_active(args)} binding-capable constraints")
+    return med
+
+
+def main() -> None:
+    rng = np.random.default_rng(20240514)
+    print(f"choose_velocity, {N_NEIGHBOURS} neighbours + {N_OBSTACLES} obstacles")
+    time_scene("patrolling swarm, 60 m grid (reference)", *scene(rng, 60.0, patrol=True))
+    time_scene("patrolling swarm, 100 m grid", *scene(rng, 100.0, patrol=True))
+    time_scene("stress: random headings, 40 m grid", *scene(rng, 40.0, patrol=False))
+    time_scene("stress: random headings, 31 m grid", *scene(rng, 31.0, patrol=False))
+
+
+if __name__ == "__main__":
+    main()
