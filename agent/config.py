@@ -16,6 +16,7 @@ class ProtocolConfig(BaseModel):
     lost_after_periods: float = Field(4.0, ge=1, le=100, description="Δ/T: a UAV is lost after Δ = this × T without fresh information")
     distance_tolerance_m: float = Field(2.0, ge=0, le=1000, description="Δd: tolerance of the nearest-UAV distance check (above GPS error)")
     conflict_time_interval_s: float = Field(2.0, ge=0, le=600, description="time_interval: wait per rank among equal-cost contenders")
+    contention_settle_periods: float = Field(2.0, ge=0, le=100, description="a new contender holds still this many T so rivals' costs reach it before ranks are set")
     safe_altitude_m: float = Field(75.0, gt=0, le=1000, description="height a cut-off UAV climbs to and holds")
     cruise_speed_mps: float = Field(5.0, gt=0, le=50, description="horizontal speed to targets")
     arrival_radius_m: float = Field(3.0, gt=0, le=100, description="a UAV is at a target point within this horizontal distance")

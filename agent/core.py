@@ -23,6 +23,9 @@ from agent.recovery import Recovery
 from agent.replacement import Peer, Replacement
 
 US = 1_000_000
+_LOST = int(Status.LOST)
+_CUT_OFF = int(Status.CUT_OFF)
+_GONE = _LOST | _CUT_OFF
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,6 +114,8 @@ class Agent:
         self.counters: Counter[str] = Counter()
         self._events: list[Event] = []
         self._lost_us = int(config.lost_after_s * US)
+        self._quiet = (-1, None)  # (table version, target) for which _worth_a_look found nothing to do
+        self._next_stale_us: tuple[int, int | None] = (-1, None)  # (table version, earliest timeout)
 
     # -- inputs ----------------------------------------------------------------
     def receive(self, now: float, data: bytes) -> None:
@@ -140,7 +145,7 @@ class Agent:
         if not parts:
             return
         self.counters["datagrams_fused"] += len(parts)
-        entries = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        entries = parts[0] if len(parts) == 1 else np.frombuffer(b"".join(p.tobytes() for p in parts), hb.ENTRY_DTYPE)
         self.watch.heard(now)
         changed, was_lost = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US))
         if len(changed):
@@ -148,7 +153,7 @@ class Agent:
 
     def _report_lost_changes(self, now: float, slots: np.ndarray, was_lost: np.ndarray) -> None:
         rows = self.table.rows
-        now_lost = (rows["status"][slots] & Status.LOST) != 0
+        now_lost = (rows["status"][slots] & _LOST) != 0
         for slot, before, after in zip(slots.tolist(), was_lost.tolist(), now_lost.tolist()):
             if before != after:
                 uav = int(rows["uav"][slot])
@@ -189,7 +194,15 @@ class Agent:
         return out
 
     def _detect(self, now: float) -> None:
-        for uav in suspect_stale(self.table, int(now * US), self._lost_us).tolist():
+        now_us = int(now * US)
+        version, due = self._next_stale_us
+        if version != self.table.version:
+            oldest = self.table.oldest_alive_gps_us()
+            due = None if oldest is None else oldest + self._lost_us
+            self._next_stale_us = (self.table.version, due)
+        if due is None or now_us - due <= 0:
+            return
+        for uav in suspect_stale(self.table, now_us, self._lost_us).tolist():
             self._emit(now, "suspected", subject=uav)
             self._emit(now, "lost", subject=uav, via="timeout")
 
@@ -232,21 +245,26 @@ class Agent:
         """Cheap test before building the peer view: contention, a free better target, or a double claim."""
         if self.replacement.contention is not None or self.target is None:
             return True
+        if self._quiet == (self.table.version, self.target):
+            return False
         view = self.table.view
-        live = (view["status"] & (Status.LOST | Status.CUT_OFF)) == 0
+        live = (view["status"] & _GONE) == 0
         held = view["target"][live]
         if (held == self.target).any():
             return True
         tier = self.mission.tier_of(self.target)
         held_set = set(held.tolist())
-        return any(t.priority < tier and tid not in held_set and tid != self.target for tid, t in self.mission.targets.items())
+        if any(t.priority < tier and tid not in held_set and tid != self.target for tid, t in self.mission.targets.items()):
+            return True
+        self._quiet = (self.table.version, self.target)
+        return False
 
     def _peers(self) -> tuple[Peer, list[Peer]]:
         x, y = self._xy()
         me = Peer(self.id, x, y, self.target, self.replacement.want, self._cost(), self.mission.tier_of(self.target), True)
         view = self.table.view
         peers = []
-        for row in view[(view["status"] & Status.LOST) == 0]:
+        for row in view[(view["status"] & _LOST) == 0]:
             target = _opt(row["target"])
             active = not (row["status"] & Status.CUT_OFF) and row["mode"] != Mode.RTL
             peers.append(Peer(int(row["uav"]), float(row["f"][X]), float(row["f"][Y]), target, _opt(row["want"]), float(row["f"][COST]), self.mission.tier_of(target), active))

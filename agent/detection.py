@@ -17,11 +17,13 @@ import numpy as np
 from agent.fusion import HeartbeatTable
 from agent.heartbeat import Status
 
+_LOST = int(Status.LOST)
+
 
 def suspect_stale(table: HeartbeatTable, now_us: int, lost_after_us: int) -> np.ndarray:
     """Task 1: mark every not-yet-lost UAV whose newest information is older than Δ; return their IDs."""
     view = table.view
-    stale = (now_us - view["gps_us"].astype(np.int64) > lost_after_us) & ((view["status"] & Status.LOST) == 0)
+    stale = (now_us - view["gps_us"].astype(np.int64) > lost_after_us) & ((view["status"] & _LOST) == 0)
     if not stale.any():
         return np.empty(0, np.uint16)
     slots = np.nonzero(stale)[0]

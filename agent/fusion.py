@@ -11,7 +11,7 @@ import numpy as np
 
 from agent.heartbeat import ENTRY_DTYPE, NONE_ID, Status
 
-_LOST = np.uint8(Status.LOST)
+_LOST = np.uint8(int(Status.LOST))
 
 
 class HeartbeatTable:
@@ -23,6 +23,7 @@ class HeartbeatTable:
         self.rows = np.zeros(capacity, dtype=ENTRY_DTYPE)
         self._slot = np.full(0x10000, -1, dtype=np.int32)
         self.n = 0
+        self.version = 0  # bumped on every change, so readers can cache what they derive
         self.rejected_full = 0  # entries about new UAVs dropped because the table is full
         # newest echo of our own entry relayed back to us, and whether it carried LOST
         self.echo_gps_us = 0
@@ -89,6 +90,8 @@ class HeartbeatTable:
             self.rows[slots[newer]] = entries[newer]
         if same.any():
             self.rows["status"][slots[same]] |= _LOST
+        if len(changed):
+            self.version += 1
         return changed, was_lost
 
     def _note_echo(self, mine: np.ndarray) -> None:
@@ -104,6 +107,13 @@ class HeartbeatTable:
 
     def mark_lost(self, slots: np.ndarray) -> None:
         self.rows["status"][slots] |= _LOST
+        self.version += 1
+
+    def oldest_alive_gps_us(self) -> int | None:
+        """GPS time of the stalest entry not yet lost: nothing can time out before it + Δ."""
+        view = self.view
+        alive = (view["status"] & _LOST) == 0
+        return int(view["gps_us"][alive].min()) if alive.any() else None
 
     def lost_mask(self) -> np.ndarray:
         return (self.view["status"] & _LOST) != 0

@@ -51,7 +51,8 @@ class Contention:
     target: int
     cost: float
     entered_at: float
-    wait_until: float | None = None  # conflict prevention: hold still until then
+    wait_until: float  # hold still until then: settle, then conflict prevention
+    ranked: bool = False
 
 
 @dataclass
@@ -144,7 +145,8 @@ class Replacement:
         if t is None or not self.my_turn(me, t, peers):
             return
         cost = f32(distance(me, t))
-        self.contention = Contention(t.id, cost, now)
+        settle = self.cfg.contention_settle_periods * self.cfg.heartbeat_period_s
+        self.contention = Contention(t.id, cost, now, now + settle)
         d.events.append(("contention_entered", {"target": t.id, "cost": cost}))
 
     def _contend(self, now: float, me: Peer, peers: list[Peer], d: Decision) -> None:
@@ -163,12 +165,9 @@ class Replacement:
             return
         dist = distance(me, t)
         c.cost = min(c.cost, f32(dist))
-        ties = [p for p in rivals if p.cost == c.cost and p.tier == me.tier]
-        rank = sum(1 for p in ties if p.uav < me.uav)
-        if rank and c.wait_until is None:
-            c.wait_until = now + rank * self.cfg.conflict_time_interval_s
-            d.events.append(("conflict_wait", {"target": c.target, "cost": c.cost, "rank": rank, "until": c.wait_until}))
-        d.waiting = c.wait_until is not None and now < c.wait_until
+        if not c.ranked and now >= c.wait_until:
+            self._rank(c, me, rivals, d)
+        d.waiting = now < c.wait_until
         if d.waiting:
             return
         if dist <= self.cfg.arrival_radius_m:
@@ -178,6 +177,15 @@ class Replacement:
             self.withdrawn.pop(t.id, None)
             return
         d.fly_to = c.target
+
+    def _rank(self, c: Contention, me: Peer, rivals: list[Peer], d: Decision) -> None:
+        """Conflict prevention: among equal costs and equal previous priority, wait time_interval × rank."""
+        c.ranked = True
+        ties = [p for p in rivals if p.cost == c.cost and p.tier == me.tier]
+        rank = sum(1 for p in ties if p.uav < me.uav)
+        if rank:
+            c.wait_until += rank * self.cfg.conflict_time_interval_s
+            d.events.append(("conflict_wait", {"target": c.target, "cost": c.cost, "rank": rank, "until": round(c.wait_until, 6)}))
 
     def _withdraw(self, d: Decision, reason: str, rival: int, rival_cost: float) -> None:
         c = self.contention

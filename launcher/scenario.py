@@ -10,7 +10,7 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from agent.mission import MissionFile, MissionFileError, _format_validation, read_mission_file
+from agent.mission import MissionFile, MissionFileError, _format_validation, parse_mission, read_mission_file
 
 
 class _Strict(BaseModel):
@@ -96,7 +96,15 @@ class Scenario:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    mf = read_mission_file(path)
+    return _validate(read_mission_file(path), str(path))
+
+
+def scenario_from_dict(data: dict, source: str = "<scenario>") -> Scenario:
+    """A scenario built in code (tests, benchmarks), validated exactly like a file."""
+    return _validate(parse_mission(data, source), source)
+
+
+def _validate(mf: MissionFile, path: str) -> Scenario:
     try:
         radio = RadioSpec.model_validate(mf.radio)
     except ValidationError as err:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import heapq
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -121,7 +121,8 @@ class VirtualSwarm:
     def _gps(self) -> float:
         return GPS_START_S + self.t
 
-    def run(self) -> RunRecord:
+    def run(self, on_tick: Callable[["VirtualSwarm"], None] | None = None) -> RunRecord:
+        """Run the whole scenario; ``on_tick`` (tests) sees the swarm after every control tick."""
         duration = self.scenario.mission_file.duration_s
         tick = self.cfg.control_period_s
         steps_per_tick = max(1, round(tick / PHYSICS_DT_S))
@@ -134,6 +135,8 @@ class VirtualSwarm:
                 self._apply(self._events.pop(0))
             self._deliver()
             self._tick_agents()
+            if on_tick is not None:
+                on_tick(self)
             if self.t >= next_tel - 1e-9:
                 self._sample_telemetry()
                 next_tel += self.telemetry_period_s

@@ -1,0 +1,98 @@
+"""Algorithm 1: the newest GPS time wins per UAV; own entry stays own; LOST marks travel and clear."""
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from agent.fusion import HeartbeatTable
+from agent.heartbeat import NONE_ID, Status, empty_entries
+
+FAR = 10**15
+
+
+def e(uav, gps, x=0.0, status=0):
+    r = empty_entries(1)
+    r["uav"], r["gps_us"], r["status"] = uav, gps, status
+    r["target"] = r["want"] = NONE_ID
+    r["f"][0, 0] = x
+    return r
+
+
+def cat(*rows):
+    return np.concatenate(rows)
+
+
+def test_newest_gps_time_wins_whatever_the_order():
+    t = HeartbeatTable(1, 16)
+    t.merge(cat(e(2, 200, x=2.0)), FAR)
+    t.merge(cat(e(2, 100, x=1.0)), FAR)  # older, relayed late
+    assert t.get(2)["f"][0] == 2.0
+    t.merge(cat(e(2, 300, x=3.0)), FAR)
+    assert t.get(2)["f"][0] == 3.0
+
+
+def test_own_entry_is_never_taken_from_others():
+    t = HeartbeatTable(1, 16)
+    t.merge(cat(e(1, 10**12, x=9.0), e(2, 5)), FAR)
+    assert t.get(1) is None and t.get(2) is not None
+
+
+def test_relayed_entry_keeps_an_unheard_uav_known():
+    t = HeartbeatTable(1, 16)
+    t.merge(cat(e(2, 100), e(3, 90)), FAR)  # UAV 2 relays what it heard from 3
+    assert t.get(3)["gps_us"] == 90
+
+
+def test_lost_mark_travels_at_equal_time_and_fresher_news_clears_it():
+    t = HeartbeatTable(1, 16)
+    t.merge(cat(e(3, 90)), FAR)
+    changed, was = t.merge(cat(e(2, 100), e(3, 90, status=Status.LOST)), FAR)
+    assert t.get(3)["status"] & Status.LOST
+    t.merge(cat(e(3, 80)), FAR)  # older news does not clear
+    assert t.get(3)["status"] & Status.LOST
+    t.merge(cat(e(3, 91)), FAR)
+    assert not t.get(3)["status"] & Status.LOST
+
+
+def test_entries_from_the_future_are_ignored():
+    t = HeartbeatTable(1, 16)
+    t.merge(cat(e(2, 100), e(3, 5000)), max_gps_us=1000)
+    assert t.get(3) is None and t.get(2) is not None
+
+
+def test_table_is_bounded():
+    t = HeartbeatTable(1, 4)
+    t.merge(cat(*[e(u, 10) for u in range(2, 50)]), FAR)
+    assert t.n == 4 and t.rejected_full == 44
+
+
+def test_echo_of_own_entry_marked_lost_is_noticed():
+    t = HeartbeatTable(1, 8)
+    t.merge(cat(e(2, 100), e(1, 50, status=Status.LOST)), FAR)
+    assert t.echo_lost
+    t.merge(cat(e(3, 100), e(1, 60)), FAR)
+    assert not t.echo_lost
+
+
+entry_st = st.tuples(st.integers(2, 8), st.integers(1, 30), st.booleans())
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.lists(entry_st, min_size=1, max_size=6), min_size=1, max_size=6))
+def test_batch_fusion_equals_one_datagram_at_a_time(datagrams):
+    """Fusion is order-free: a whole batch fuses to the same table as sequential merges."""
+    def rows(dg):
+        return cat(*[e(u, g, x=float(g), status=Status.LOST if lost else 0) for u, g, lost in dg])
+
+    seq = HeartbeatTable(1, 16)
+    for dg in datagrams:
+        seq.merge(rows(dg), FAR)
+    batch = HeartbeatTable(1, 16)
+    batch.merge(cat(*[rows(dg) for dg in datagrams]), FAR)
+    for uav in range(2, 9):
+        a, b = seq.get(uav), batch.get(uav)
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert a["gps_us"] == b["gps_us"] and (a["status"] & 1) == (b["status"] & 1)
+            # the newest time wins, and LOST is set iff some entry at that time carried it
+            newest = max(g for dg in datagrams for u, g, _ in dg if u == uav)
+            lost = any(lost for dg in datagrams for u, g, lost in dg if u == uav and g == newest)
+            assert a["gps_us"] == newest and bool(a["status"] & 1) == lost

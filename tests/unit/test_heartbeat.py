@@ -1,0 +1,106 @@
+"""Wire format: round trips, splitting, and refusal of every kind of bad datagram."""
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from agent import heartbeat as hb
+
+
+def entries(ids, gps=1_000_000):
+    e = hb.empty_entries(len(ids))
+    e["uav"] = ids
+    e["gps_us"] = gps
+    e["target"] = hb.NONE_ID
+    e["want"] = hb.NONE_ID
+    e["f"] = np.arange(7, dtype=np.float32)
+    return e
+
+
+def test_round_trip_keeps_every_field():
+    own = entries([514], 123)
+    own["valency"], own["total"], own["mode"], own["status"] = 5, 6, hb.Mode.CONTENDING, hb.Status.LOST
+    own["replacement"], own["target"], own["want"] = 515, 1, 2
+    own["f"] = [1.5, -2.5, 60.0, 0.1, 0.2, -0.3, 42.0]
+    others = entries([515, 516], 99)
+    [data] = hb.encode(514, 7, 555, own, others)
+    dg = hb.decode(data)
+    assert dg.header.sender == 514 and dg.header.seq == 7 and dg.header.sent_us == 555 and dg.header.count == 3
+    assert dg.entries[0].tobytes() == own[0].tobytes()
+    assert list(dg.entries["uav"]) == [514, 515, 516]
+
+
+def test_large_table_is_split_with_own_entry_first_in_each():
+    own = entries([600])
+    others = entries(list(range(1, 80)))
+    dgs = hb.encode(600, 0, 0, own, others, budget_bytes=1400)
+    per = hb.max_entries(1400) - 1
+    assert len(dgs) == -(-79 // per)
+    seen = []
+    for k, data in enumerate(dgs):
+        assert len(data) <= 1400
+        dg = hb.decode(data)
+        assert dg.entries["uav"][0] == 600
+        assert dg.header.seq == k
+        seen += list(dg.entries["uav"][1:])
+    assert seen == list(range(1, 80))
+
+
+def _valid():
+    return hb.encode(514, 0, 0, entries([514]), entries([515]))[0]
+
+
+@pytest.mark.parametrize(
+    "mutate,reason",
+    [
+        (lambda d: d[:10], "truncated"),
+        (lambda d: b"XX" + d[2:], "malformed"),
+        (lambda d: d[:2] + bytes([9]) + d[3:], "unknown_version"),
+        (lambda d: d[:-1], "malformed"),
+        (lambda d: d + b"\0" * 50, "malformed"),
+        (lambda d: d[:3] + bytes([0x80]) + d[4:], "malformed"),
+        (lambda d: d + b"\0" * 2000, "oversize"),
+    ],
+)
+def test_bad_datagrams_are_refused_with_a_reason(mutate, reason):
+    with pytest.raises(hb.HeartbeatDecodeError) as err:
+        hb.decode(mutate(_valid()))
+    assert err.value.reason == reason
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
+def test_non_finite_numbers_are_refused(value):
+    own = entries([514])
+    own["f"][0, 3] = value
+    data = hb.encode(514, 0, 0, own, entries([]))[0]
+    with pytest.raises(hb.HeartbeatDecodeError, match="non-finite"):
+        hb.decode(data)
+
+
+def test_first_entry_must_be_the_sender():
+    data = bytearray(_valid())
+    struct.pack_into("<H", data, 6, 777)  # header sender field
+    with pytest.raises(hb.HeartbeatDecodeError, match="sender"):
+        hb.decode(bytes(data))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=1500))
+def test_random_bytes_raise_only_the_typed_error(data):
+    try:
+        dg = hb.decode(data)
+    except hb.HeartbeatDecodeError:
+        return
+    assert np.isfinite(dg.entries["f"]).all()
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 200), st.integers(0, 255), st.integers(0, 7))
+def test_single_bit_flips_never_escape_as_other_errors(pos, byte, bit):
+    data = bytearray(_valid())
+    data[pos % len(data)] ^= 1 << bit
+    try:
+        hb.decode(bytes(data))
+    except hb.HeartbeatDecodeError:
+        pass
