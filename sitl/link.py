@@ -147,7 +147,11 @@ class VehicleLink:
         packets = []
         t_us = self.gps_us() if self.tlog else 0
         for msg in outbox:
-            packet = msg.pack(mav)
+            try:
+                packet = msg.pack(mav)
+            except (struct.error, ValueError, TypeError) as exc:  # a field out of range: skip the message
+                log.error("vehicle %d: cannot pack %s: %s", self.vehicle.sysid, msg.get_type(), exc)
+                continue
             mav.seq = (mav.seq + 1) % 256
             if self.tlog:
                 self.tlog.write(t_us, packet)

@@ -100,8 +100,12 @@ class Swarm:
         now = self.sim_time
         for link in self.links:
             vehicle = link.vehicle
-            vehicle.tick(now, dt)
-            vehicle.due(now)
+            try:
+                vehicle.tick(now, dt)
+                vehicle.due(now)
+            except Exception:  # noqa: BLE001 - one vehicle's bug must not stop the others
+                log.exception("vehicle %d: step failed", vehicle.sysid)
+                vehicle.outbox.clear()
             link.flush()
 
     async def run(self, stop: asyncio.Event) -> None:

@@ -135,6 +135,7 @@ class Vehicle:
         self.guided_set_at = 0.0
         self.guided_speed: float | None = None
         self.rtl = Rtl()
+        self.land_xy = config.home
         self.controller: int | None = None  # system ID of the client that commands us
         self.controller_heard: float | None = None
         self.failsafe = False
@@ -432,6 +433,8 @@ class Vehicle:
         if name == "GUIDED":
             self._set_guided(model.goto(self.state.x, self.state.y, self.state.z) if not self.landed
                              else model.hold())
+        elif name == "LAND":
+            self.land_xy = self._stopping_point()
         elif name == "RTL":
             rtl_alt = max(self.params["RTL_ALT"] / 100.0, self.state.z)
             self.rtl = Rtl("climb", rtl_alt, self.now)
@@ -474,10 +477,21 @@ class Vehicle:
         return model.hold()
 
     def _land_command(self) -> Command:
+        """Descend at LAND_SPEED_HIGH (or WPNAV_SPEED_DN), then LAND_SPEED below LAND_ALT_LOW, over land_xy.
+
+        The target height is one second of descent below us, so the position controller asks
+        for exactly the landing speed while holding the horizontal point.
+        """
         low = self.state.z <= self.params["LAND_ALT_LOW"] / 100.0
         fast = self.params["LAND_SPEED_HIGH"] or self.params["WPNAV_SPEED_DN"]
-        speed = (self.params["LAND_SPEED"] if low else fast) / 100.0
-        return model.velocity(0.0, 0.0, -abs(speed))
+        speed = abs(self.params["LAND_SPEED"] if low else fast) / 100.0
+        return model.goto(self.land_xy[0], self.land_xy[1], self.state.z - speed)
+
+    def _stopping_point(self) -> tuple[float, float]:
+        """Where braking at WPNAV_ACCEL from the current velocity ends, as ArduCopter's LAND holds."""
+        s, a = self.state, self._limits.max_accel_mps2
+        speed = math.hypot(s.vx, s.vy)
+        return s.x + s.vx * speed / (2.0 * a), s.y + s.vy * speed / (2.0 * a)
 
     def _rtl_command(self) -> Command:
         rtl, s, hx, hy = self.rtl, self.state, self.home[0], self.home[1]
@@ -495,6 +509,7 @@ class Vehicle:
         if rtl.stage == "final":
             return model.goto(hx, hy, self.params["RTL_ALT_FINAL"] / 100.0, speed)
         if rtl.stage == "land":
+            self.land_xy = (hx, hy)
             return self._land_command()
         return model.goto(hx, hy, rtl.alt, speed)
 
@@ -610,7 +625,7 @@ class Vehicle:
     def msg_vfr_hud(self) -> mavlink.MAVLink_message:
         s = self.state
         speed = math.hypot(s.vx, s.vy)
-        throttle = 0 if not self.armed else (10 if self.landed else int(min(100, 45 + 10 * s.vz)))
+        throttle = 0 if not self.armed else (10 if self.landed else int(min(100.0, max(5.0, 45.0 + 10.0 * s.vz))))
         return self.mav.vfr_hud_encode(speed, speed, self._heading_cdeg() // 100, throttle,
                                        self.origin.alt + s.z, s.vz)
 
