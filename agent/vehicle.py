@@ -1023,15 +1023,22 @@ class VehicleDriver:
         self._speed_task = asyncio.get_running_loop().create_task(change())
 
     async def _request_streams(self) -> None:
+        legacy = False
         for msg_id, hz in STREAMS.items():
             try:
                 await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, timeout_s=1.0, retries=2)
+            except CommandRefused as exc:
+                # FAILED: the vehicle does not send this message; UNSUPPORTED: it lacks the command
+                self.log.warning("stream_request_failed", message=msg_id, detail=str(exc))
+                legacy = legacy or exc.result == mavlink.MAV_RESULT_UNSUPPORTED
             except CommandFailed as exc:
                 self.log.warning("stream_request_failed", message=msg_id, detail=str(exc))
-                # legacy fallback, no ACK defined
-                self._send(self.mav.request_data_stream_encode(
-                    self.target_system, self.target_component, mavlink.MAV_DATA_STREAM_ALL, int(hz), 1
-                ))
+                legacy = True
+        if legacy:
+            # older autopilots: REQUEST_DATA_STREAM (no ACK defined), position at the highest rate
+            self._send(self.mav.request_data_stream_encode(
+                self.target_system, self.target_component, mavlink.MAV_DATA_STREAM_ALL, int(max(STREAMS.values())), 1
+            ))
 
 
 def _point(sp: Any) -> tuple[float | None, float | None, float | None]:

@@ -1,0 +1,177 @@
+"""uav-agent: the agent daemon on a UAV's companion computer.
+
+    uav-agent --id 514 --mavlink udpin:127.0.0.1:14550 --mission mission.toml \\
+              --peers 127.255.255.255:47000 --bind 127.0.0.1 --status 127.0.0.1:47514
+
+Exit codes: 0 after a clean shutdown (SIGINT/SIGTERM), 1 if the daemon could not run
+(e.g. a port already in use), 2 for a command-line or mission-file error; every such
+error is one line naming the option or the file and field, and the problem.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import sys
+from pathlib import Path
+
+from agent.transport import DEFAULT_PEERS, EndpointError, parse_hostport, parse_peers
+from agent.vehicle import ConnectionError_, parse_connection
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="uav-agent", description="UAV swarm agent: loss detection and auto-replacement daemon")
+    p.add_argument("--id", required=True, help="this UAV's ID (as in the mission file's [[uavs]])")
+    p.add_argument("--mavlink", required=True, metavar="CONN",
+                   help="vehicle connection: udp:/udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, DEVICE,BAUD")
+    p.add_argument("--mission", required=True, metavar="FILE", help="mission/scenario TOML file")
+    p.add_argument("--peers", default=DEFAULT_PEERS,
+                   help=f"heartbeat destination: broadcast A.B.C.255:PORT, multicast group 239.x.y.z:PORT, "
+                        f"or unicast HOST:PORT,HOST:PORT,... (default {DEFAULT_PEERS})")
+    p.add_argument("--bind", metavar="HOST[:PORT]",
+                   help="local address of the heartbeat sockets; broadcast/multicast: the interface address "
+                        "(default 0.0.0.0); unicast: HOST:PORT we receive on (required)")
+    p.add_argument("--accept-from", action="append", default=[], metavar="CIDR",
+                   help="accept heartbeats only from these networks (repeatable)")
+    p.add_argument("--status", default="off", metavar="HOST:PORT",
+                   help='JSON-lines status socket (UDP) on loopback, e.g. 127.0.0.1:47514, or "off" (default)')
+    p.add_argument("--safe-state", choices=("hold", "rtl"), default="hold",
+                   help="what the vehicle does when the agent stops: hold (LOITER) or rtl (default hold)")
+    p.add_argument("--key-file", metavar="FILE", help="heartbeat authentication key (reserved)")
+    p.add_argument("--clock-wait", type=float, default=30.0, metavar="S",
+                   help="seconds to wait for GPS time from the vehicle before using system time (default 30)")
+    p.add_argument("--loop", choices=("auto", "uvloop", "asyncio"), default="auto",
+                   help="event loop: uvloop when available (auto, default) or asyncio")
+    p.add_argument("--log-format", choices=("json", "console"), help="default: json unless stderr is a terminal")
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info")
+    p.add_argument("--log-file", metavar="FILE", help="append logs here instead of stderr")
+    return p
+
+
+def parse_options(argv: list[str] | None):
+    """Parse and validate everything; raise UsageError with a one-line message."""
+    from agent.daemon import DaemonOptions
+    from agent.mission import MissionFileError, load_mission
+
+    args = build_parser().parse_args(argv)
+    try:
+        uav_id = int(args.id)
+    except ValueError:
+        raise UsageError(f"--id: {args.id!r} is not an integer") from None
+    if not 0 <= uav_id < 0xFFFF:
+        raise UsageError(f"--id: {uav_id} out of range 0..65534")
+    try:
+        conn = parse_connection(args.mavlink)
+    except ConnectionError_ as exc:
+        raise UsageError(f"--mavlink: {exc}") from None
+    try:
+        peers = parse_peers(args.peers)
+    except EndpointError as exc:
+        raise UsageError(f"--peers: {exc}") from None
+    bind = None
+    try:
+        if args.bind:
+            bind = parse_hostport(args.bind, default_port=0, what="bind address")
+        if peers.mode == "unicast" and (bind is None or bind[1] == 0):
+            raise UsageError("--bind: unicast peers need HOST:PORT to receive on")
+        status = None if args.status.lower() == "off" else parse_hostport(args.status, what="status address")
+    except EndpointError as exc:
+        raise UsageError(f"--bind/--status: {exc}") from None
+    if args.clock_wait < 0:
+        raise UsageError("--clock-wait: must not be negative")
+    import ipaddress
+
+    for net in args.accept_from:
+        try:
+            ipaddress.IPv4Network(net, strict=False)
+        except ValueError as exc:
+            raise UsageError(f"--accept-from: {exc}") from None
+    key_file = None
+    if args.key_file:
+        key_file = Path(args.key_file)
+        try:
+            if not key_file.read_bytes():
+                raise UsageError(f"--key-file {key_file}: file is empty")
+        except OSError as exc:
+            raise UsageError(f"--key-file {key_file}: cannot read: {exc.strerror or exc}") from None
+    try:
+        mission, protocol, mf = load_mission(args.mission, uav_id)
+    except MissionFileError as exc:
+        raise UsageError(str(exc)) from None
+    opts = DaemonOptions(
+        uav_id=uav_id,
+        mission_path=Path(args.mission),
+        mission=mission,
+        protocol=protocol,
+        duration_s=mf.duration_s,
+        connection=conn,
+        peers=peers,
+        bind=bind,
+        status=status,
+        safe_state=args.safe_state,
+        clock_wait_s=args.clock_wait,
+        accept_from=list(args.accept_from),
+        key_file=key_file,
+    )
+    return args, opts
+
+
+def _log_stream(path: str | None):
+    if path is None:
+        return sys.stderr
+    try:
+        return open(path, "a", encoding="utf-8", buffering=1)
+    except OSError as exc:
+        raise UsageError(f"--log-file {path}: cannot open: {exc.strerror or exc}") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args, opts = parse_options(argv)
+        stream = _log_stream(args.log_file)
+    except UsageError as exc:
+        print(f"uav-agent: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+    from agent import logging as agent_logging
+    from agent.daemon import Daemon
+
+    agent_logging.configure(args.log_format, args.log_level, stream)
+    runner = None
+    if args.loop in ("auto", "uvloop"):
+        try:
+            import uvloop
+
+            runner = uvloop.run
+            opts.loop_name = "uvloop"
+        except ImportError:
+            if args.loop == "uvloop":
+                print("uav-agent: error: --loop uvloop: uvloop is not installed", file=sys.stderr)
+                return EXIT_USAGE
+    if runner is None:
+        runner = asyncio.run
+        opts.loop_name = "asyncio"
+
+    async def _main() -> int:
+        return await Daemon(opts).run()
+
+    try:
+        return runner(_main())
+    except KeyboardInterrupt:  # a second Ctrl-C during shutdown
+        return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

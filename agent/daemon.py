@@ -1,0 +1,349 @@
+"""The asyncio shell around the protocol core: timers, heartbeat transport, vehicle, status.
+
+Every protocol decision is the core's (``agent.core.Agent``). The daemon only
+
+* keeps the clock: GPS time from the vehicle (SYSTEM_TIME / GPS_RAW_INT) carried forward
+  on the monotonic clock between reports,
+* feeds the core: heartbeat datagrams from the transport, vehicle samples and link state,
+* ticks the core every ``control_period_s`` and carries out its Output: datagrams to the
+  transport, the setpoint to the vehicle driver (which streams it at the same fixed rate),
+  events to the log (one structured line each),
+* commands RTL at mission end (``duration_s`` after the vehicle first reached flight) or on
+  request from the status socket,
+* answers the status socket and SIGUSR1, and shuts down on SIGINT/SIGTERM: stop sending,
+  put the vehicle in the configured safe state, exit 0 within a second.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from agent.core import Agent, Setpoint, VehicleSample
+from agent.logging import get_logger, log_event
+from agent.mission import Mission
+from agent.config import ProtocolConfig
+from agent.transport import Address, PeerSpec, UdpTransport
+from agent.vehicle import ConnectionSpec, VehicleDriver
+from agent.vehicle import VehicleSample as DriverSample
+
+
+@dataclass
+class DaemonOptions:
+    uav_id: int
+    mission_path: Path
+    mission: Mission
+    protocol: ProtocolConfig
+    duration_s: float | None
+    connection: ConnectionSpec
+    peers: PeerSpec
+    bind: Address | None = None
+    status: Address | None = None
+    safe_state: str = "hold"  # hold | rtl
+    clock_wait_s: float = 30.0
+    accept_from: list[str] = field(default_factory=list)
+    key_file: Path | None = None
+    loop_name: str = "asyncio"
+
+
+class GpsClock:
+    """GPS time (UTC seconds) carried forward on the monotonic clock between vehicle reports.
+
+    Small differences between reports are slewed in (never backwards); a jump of more
+    than ``step_s`` (e.g. the vehicle rebooted, or the first report after the system-time
+    fallback) is stepped and logged.
+    """
+
+    def __init__(self, log: Any, step_s: float = 1.0) -> None:
+        self.log = log
+        self.step_s = step_s
+        self.offset: float | None = None
+        self.source = "none"
+        self.steps = 0
+        self._last = -float("inf")
+
+    @property
+    def ready(self) -> bool:
+        return self.offset is not None
+
+    def observe(self, gps_s: float, mono_s: float) -> None:
+        off = gps_s - mono_s
+        if self.offset is None or abs(off - self.offset) > self.step_s:
+            if self.offset is not None:
+                self.steps += 1
+                self.log.warning("clock_step", source="gps", step_s=round(off - self.offset, 6))
+                self._last = -float("inf")
+            else:
+                self.log.info("clock_set", source="gps", gps_time=round(gps_s, 3))
+            self.offset = off
+        else:
+            self.offset += 0.2 * (off - self.offset)
+        self.source = "gps"
+
+    def use_system_time(self) -> None:
+        self.offset = time.time() - time.monotonic()
+        self.source = "system"
+        self.log.warning("clock_fallback", source="system", detail="no GPS time from the vehicle")
+
+    def now(self) -> float:
+        assert self.offset is not None
+        t = time.monotonic() + self.offset
+        if t < self._last:
+            t = self._last
+        self._last = t
+        return t
+
+
+class _StatusProto(asyncio.DatagramProtocol):
+    def __init__(self, daemon: "Daemon") -> None:
+        self.daemon = daemon
+        self.transport: asyncio.DatagramTransport | None = None
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+        reply = self.daemon.handle_status_request(data)
+        if self.transport is not None:
+            try:
+                self.transport.sendto((json.dumps(reply, default=str) + "\n").encode(), addr)
+            except OSError:
+                pass
+
+
+class Daemon:
+    def __init__(self, opts: DaemonOptions) -> None:
+        self.opts = opts
+        self.cfg = opts.protocol
+        self.log = get_logger(uav=opts.uav_id)
+        self.core = Agent(opts.uav_id, opts.mission, opts.protocol)
+        self.clock = GpsClock(self.log)
+        self.transport = UdpTransport(
+            opts.peers,
+            self._on_datagram,
+            bind=opts.bind,
+            max_datagram_bytes=opts.protocol.datagram_budget_bytes,
+            accept_from=opts.accept_from or None,
+        )
+        self.transport.on_error = lambda what, exc: self.log.warning("transport_error", what=what, detail=str(exc))
+        self.vehicle = VehicleDriver(
+            opts.connection,
+            opts.mission.origin,
+            takeoff_altitude_m=opts.mission.altitude_m,
+            setpoint_period_s=opts.protocol.control_period_s,
+            on_sample=self._on_sample,
+            on_link=self._on_vehicle_link,
+            on_time=self.clock.observe,
+            log=self.log.bind(src="vehicle"),
+        )
+        self.stopping = asyncio.Event()
+        self.started_mono = time.monotonic()
+        self.mission_start: float | None = None  # GPS time the vehicle first reached flight
+        self.rtl_commanded = False
+        self.dropped_before_clock = 0
+        self.ticks = 0
+        self.late_ticks = 0
+        self.last_setpoint: Setpoint | None = None
+        self._status_transport: asyncio.DatagramTransport | None = None
+        self.status_address: Address | None = None
+
+    # -- inputs to the core ------------------------------------------------------------
+
+    def _on_datagram(self, data: bytes, addr: Address) -> None:
+        if not self.clock.ready:
+            self.dropped_before_clock += 1
+            return
+        self.core.receive(self.clock.now(), data)
+
+    def _on_sample(self, s: DriverSample) -> None:
+        if not self.clock.ready:
+            return
+        self.core.update_vehicle(self.clock.now(), VehicleSample(s.x, s.y, s.z, s.vx, s.vy, s.vz, s.airborne))
+
+    def _on_vehicle_link(self, up: bool) -> None:
+        if self.clock.ready:
+            self.core.set_vehicle_link(self.clock.now(), up)
+
+    # -- status ------------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        core = self.core.status()
+        return {
+            **core,
+            "transport": {
+                **self.transport.counters.as_dict(),
+                "peers": str(self.opts.peers),
+                "mode": self.opts.peers.mode,
+                "local": self.transport.local_address,
+                "dropped_before_clock": self.dropped_before_clock,
+            },
+            "vehicle": self.vehicle.status(),
+            "clock": {
+                "source": self.clock.source,
+                "gps_time": round(self.clock.now(), 3) if self.clock.ready else None,
+                "steps": self.clock.steps,
+            },
+            "daemon": {
+                "pid": os.getpid(),
+                "loop": self.opts.loop_name,
+                "uptime_s": round(time.monotonic() - self.started_mono, 3),
+                "ticks": self.ticks,
+                "late_ticks": self.late_ticks,
+                "mission_start": self.mission_start,
+                "rtl_commanded": self.rtl_commanded,
+                "setpoint": None if self.last_setpoint is None else self.last_setpoint.kind,
+            },
+        }
+
+    def handle_status_request(self, data: bytes) -> dict[str, Any]:
+        try:
+            req = json.loads(data.decode("utf-8"))
+            op = req.get("op") if isinstance(req, dict) else None
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            return {"ok": False, "error": "request is not a JSON object"}
+        if op == "status":
+            return {"ok": True, **self.status()}
+        if op == "rtl":
+            self._command_rtl("status socket")
+            return {"ok": True}
+        if op == "ping":
+            return {"ok": True}
+        return {"ok": False, "error": f"unknown op {op!r} (expected status, rtl or ping)"}
+
+    def log_status(self) -> None:
+        s = self.status()
+        self.log.info(
+            "status",
+            src="daemon",
+            mode=s["mode"],
+            target=s["target"],
+            peers=s["peers"],
+            lost=s["lost"],
+            vehicle_link=s["vehicle"]["link"],
+            vehicle_phase=s["vehicle"]["phase"],
+            datagrams_in=s["transport"]["datagrams_in"],
+            datagrams_out=s["transport"]["datagrams_out"],
+            dropped=s["transport"]["dropped"],
+            core_counters=s["counters"],
+            clock=s["clock"]["source"],
+        )
+
+    # -- control -----------------------------------------------------------------------
+
+    def _command_rtl(self, why: str) -> None:
+        if self.clock.ready and not self.rtl_commanded:
+            self.rtl_commanded = True
+            self.log.info("rtl_commanded", src="daemon", reason=why)
+            self.core.command_rtl(self.clock.now())
+
+    async def _wait_for_clock(self) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.opts.clock_wait_s
+        while not self.clock.ready and not self.stopping.is_set():
+            if loop.time() >= deadline:
+                self.clock.use_system_time()
+                return
+            await asyncio.sleep(0.05)
+
+    async def _tick_loop(self) -> None:
+        await self._wait_for_clock()
+        if self.stopping.is_set():
+            return
+        loop = asyncio.get_running_loop()
+        period = self.cfg.control_period_s
+        next_t = loop.time()
+        while not self.stopping.is_set():
+            now = self.clock.now()
+            out = self.core.tick(now)
+            self.ticks += 1
+            for dg in out.datagrams:
+                self.transport.send(dg)
+            if out.setpoint is not None:
+                self.vehicle.set_setpoint(out.setpoint)
+                self.last_setpoint = out.setpoint
+            for ev in out.events:
+                log_event(self.log, ev)
+            if self.mission_start is None and self.vehicle.phase == "flying":
+                self.mission_start = now
+                self.log.info("mission_started", src="daemon", gps_time=round(now, 3), duration_s=self.opts.duration_s)
+            if (
+                self.mission_start is not None
+                and self.opts.duration_s is not None
+                and now - self.mission_start >= self.opts.duration_s
+            ):
+                self._command_rtl("mission end")
+            next_t += period
+            delay = next_t - loop.time()
+            if delay < -period:  # paused (SIGSTOP) or overloaded: do not burst to catch up
+                self.late_ticks += 1
+                next_t = loop.time()
+                delay = 0.0
+            await asyncio.sleep(max(0.0, delay))
+
+    async def _start_status(self) -> None:
+        if self.opts.status is None:
+            return
+        loop = asyncio.get_running_loop()
+        self._status_transport, _ = await loop.create_datagram_endpoint(
+            lambda: _StatusProto(self), local_addr=self.opts.status
+        )
+        self.status_address = tuple(self._status_transport.get_extra_info("sockname")[:2])  # type: ignore[assignment]
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        try:
+            await self.transport.start()
+            await self._start_status()
+        except OSError as exc:
+            self.log.error("startup_failed", src="daemon", detail=str(exc))
+            self.transport.close()
+            return 1
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self.stopping.set)
+        loop.add_signal_handler(signal.SIGUSR1, self.log_status)
+        self.log.info(
+            "agent_started",
+            src="daemon",
+            mission=str(self.opts.mission_path),
+            mavlink=str(self.opts.connection),
+            peers=str(self.opts.peers),
+            peers_mode=self.opts.peers.mode,
+            heartbeat_from=self.transport.local_address,
+            status=self.status_address,
+            loop=self.opts.loop_name,
+            heartbeat_period_s=self.cfg.heartbeat_period_s,
+            lost_after_s=self.cfg.lost_after_s,
+            pid=os.getpid(),
+        )
+        if self.opts.key_file is not None:
+            self.log.warning("key_file_unused", src="daemon", path=str(self.opts.key_file),
+                             detail="heartbeat authentication is not enabled in this version")
+        vehicle_task = asyncio.create_task(self.vehicle.run(), name="vehicle")
+        tick_task = asyncio.create_task(self._tick_loop(), name="tick")
+        stop_task = asyncio.create_task(self.stopping.wait())
+        done, _ = await asyncio.wait({vehicle_task, tick_task, stop_task}, return_when=asyncio.FIRST_COMPLETED)
+        code = 0
+        for t in (vehicle_task, tick_task):
+            if t in done and t.exception() is not None:
+                self.log.error("task_failed", src="daemon", task=t.get_name(), detail=repr(t.exception()))
+                code = 1
+        # shutdown: stop sending first, then the vehicle's safe state, bounded in time
+        self.stopping.set()
+        self.transport.close()
+        tick_task.cancel()
+        try:
+            result = await asyncio.wait_for(self.vehicle.safe_stop(self.opts.safe_state, timeout_s=0.5), 0.7)
+        except asyncio.TimeoutError:
+            result = "timeout"
+        vehicle_task.cancel()
+        await asyncio.wait({vehicle_task, tick_task}, timeout=0.2)
+        if self._status_transport is not None:
+            self._status_transport.close()
+        self.log.info("agent_stopped", src="daemon", safe_state=self.opts.safe_state, result=result,
+                      transport=self.transport.counters.as_dict())
+        return code
