@@ -172,16 +172,19 @@ class Vehicle:
     def _on_command_long(self, msg: mavlink.MAVLink_message) -> None:
         self._take_control(msg)
         p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
-        self._ack(msg, msg.command, self._run_command(msg.command, p, None))
+        at = len(self.outbox)
+        self._ack(msg, msg.command, self._run_command(msg.command, p, None), at)
 
     def _on_command_int(self, msg: mavlink.MAVLink_message) -> None:
         self._take_control(msg)
         p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x / 1e7, msg.y / 1e7, msg.z)
-        self._ack(msg, msg.command, self._run_command(msg.command, p, msg.frame))
+        at = len(self.outbox)
+        self._ack(msg, msg.command, self._run_command(msg.command, p, msg.frame), at)
 
-    def _ack(self, msg: mavlink.MAVLink_message, command: int, result: int) -> None:
-        self.emit(self.mav.command_ack_encode(
-            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+    def _ack(self, msg: mavlink.MAVLink_message, command: int, result: int, at: int | None = None) -> None:
+        """COMMAND_ACK to the sender, placed ahead of what the command itself produced (at ``at``)."""
+        ack = self.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        self.outbox.insert(len(self.outbox) if at is None else at, ack)
 
     def _run_command(self, command: int, p: tuple[float, ...], frame: int | None) -> int:
         handler = _COMMANDS.get(command)
@@ -599,7 +602,7 @@ class Vehicle:
     def msg_gps_raw_int(self) -> mavlink.MAVLink_message:
         lat, lon, alt = self.geodetic()
         s = self.state
-        fix, sats = (mavlink.GPS_FIX_TYPE_3D_FIX, 10) if self.ready else (mavlink.GPS_FIX_TYPE_NO_FIX, 0)
+        fix, sats = (mavlink.GPS_FIX_TYPE_3D_FIX, 10) if self.ready else (mavlink.GPS_FIX_TYPE_NO_GPS, 0)
         return self.mav.gps_raw_int_encode(self._gps_us(), fix, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
                                            121, 200, int(math.hypot(s.vx, s.vy) * 100), self._heading_cdeg(), sats)
 
