@@ -85,37 +85,30 @@ def choose_velocity(
     ``params.max_speed_mps``.
     """
     vmax = float(params.max_speed_mps)
-    pref = _clip_speed(_finite_or_zero(np.asarray(desired, dtype=float)[:2]), vmax)
-    own_p = np.asarray(pos, dtype=float)
-    own_v = np.asarray(vel, dtype=float)
-    if not (np.isfinite(own_p[:3]).all() and np.isfinite(own_v[:2]).all()):
-        return pref  # no trustworthy own state: nothing to avoid with
-    here = complex(own_p[0], own_p[1])
-    v_own = complex(own_v[0], own_v[1])
-    normal, offset = _constraints(own_id, here, float(own_p[2]), v_own, others_ids,
+    pref = _clip_speed(_finite_or_zero(float(desired[0]), float(desired[1])), vmax)
+    px, py, pz = float(pos[0]), float(pos[1]), float(pos[2])
+    v_own = _finite_or_zero(float(vel[0]), float(vel[1]))
+    if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
+        return np.array((pref.real, pref.imag))  # own position unknown: nothing to avoid with
+    normal, offset = _constraints(own_id, complex(px, py), pz, v_own, others_ids,
                                   others_pos, others_vel, obstacles, params)
-    if normal.size == 0:
-        return pref
-    pref_c = complex(pref[0], pref[1])
-    if ((pref_c * normal.conj()).real >= offset - _EPS).all():
-        return pref  # the desired velocity is already safe: fly it exactly
-    best = _solve(normal, offset, pref_c, vmax)
-    return _clip_speed(_finite_or_zero(np.array((best.real, best.imag))), vmax)
+    best = _solve(normal, offset, pref, vmax) if normal.size else pref
+    best = _clip_speed(_finite_or_zero(best.real, best.imag), vmax)
+    return np.array((best.real, best.imag))
 
 
-def _finite_or_zero(v: np.ndarray) -> np.ndarray:
-    """Replace a non-finite vector by zero: a stop is always a flyable answer."""
-    v = np.array(v, dtype=float)
-    return v if np.isfinite(v).all() else np.zeros(2)
+def _finite_or_zero(x: float, y: float) -> complex:
+    """The plane vector (x, y), or zero if not finite: a stop is always a flyable answer."""
+    return complex(x, y) if math.isfinite(x) and math.isfinite(y) else 0j
 
 
-def _clip_speed(v: np.ndarray, vmax: float) -> np.ndarray:
+def _clip_speed(v: complex, vmax: float) -> complex:
     """Scale ``v`` down to ``vmax``; vectors already inside are returned bit-for-bit."""
-    s = math.hypot(v[0], v[1])
+    s = abs(v)
     if s <= vmax:
         return v
     out = v * (vmax / s)
-    return out if math.hypot(out[0], out[1]) <= vmax else out * (1.0 - 1e-12)
+    return out if abs(out) <= vmax else out * (1.0 - 1e-12)  # rounding must not exceed the cap
 
 
 # --------------------------------------------------------------------------- constraints
@@ -153,10 +146,11 @@ def _obstacle_terms(here, v_own, obstacles, r_own, params):
     rel_p = obs[:, 0] + 1j * obs[:, 1] - here
     radius = np.abs(obs[:, 2]) + r_own
     tau = params.obstacle_time_horizon_s
-    near = np.flatnonzero(np.abs(rel_p) < radius + tau * params.max_speed_mps)  # NaN: False
+    near = (np.abs(rel_p) < radius + tau * params.max_speed_mps).nonzero()[0]  # NaN: False
     if near.size == 0:
         return None
-    rel_p = _nudge_coincident(rel_p[near], np.ones(near.size))
+    rel_p = rel_p[near]
+    rel_p = _nudge_coincident(rel_p, np.abs(rel_p), True)
     k = near.size
     return rel_p, np.full(k, v_own), radius[near], np.full(k, 1.0 / tau), np.ones(k)
 
@@ -165,30 +159,31 @@ def _neighbour_terms(own_id, here, z, v_own, others_ids, others_pos, others_vel,
     """Relative geometry and own share of the same-layer neighbours that could be met in time.
 
     A neighbour further than the two UAVs can close within the horizon, each at the larger
-    of its speed and the cruise speed, cannot matter and is left out. Returns None if none
-    is left, so the common case costs almost nothing.
+    of its speed and the cruise speed, cannot matter and is left out before any other work
+    (non-finite rows fail the comparisons and go too). Returns None if none is left.
     """
     op = np.asarray(others_pos, dtype=float).reshape(-1, 3)
     if op.shape[0] == 0:
         return None
     ov = np.asarray(others_vel, dtype=float).reshape(-1, 3)
-    rel_p = op[:, 0] + 1j * op[:, 1] - here
-    v_other = ov[:, 0] + 1j * ov[:, 1]
+    rel = op - (here.real, here.imag, z)
+    sq = rel * rel
     radius = 2.0 * r_own
-    vmax = params.max_speed_mps
-    reach = radius + params.time_horizon_s * (vmax + np.maximum(np.abs(v_other), vmax))
-    dist = np.abs(rel_p)
-    near = np.flatnonzero((dist < reach) & (np.abs(op[:, 2] - z) <= params.layer_separation_m))
+    vmax, tau = params.max_speed_mps, params.time_horizon_s
+    speed = np.sqrt(np.maximum(ov[:, 0] * ov[:, 0] + ov[:, 1] * ov[:, 1], vmax * vmax))
+    reach = (radius + tau * vmax) + tau * speed
+    near = ((sq[:, 0] + sq[:, 1] < reach * reach)
+            & (sq[:, 2] <= params.layer_separation_m ** 2)).nonzero()[0]
     if near.size == 0:
         return None
-    ids = np.asarray(others_ids).reshape(-1)[near]
-    lower = own_id < ids
-    d_near = dist[near]
+    rel_p = rel[near, 0] + 1j * rel[near, 1]
+    rel_v = v_own - (ov[near, 0] + 1j * ov[near, 1])
+    lower = own_id < np.asarray(others_ids).reshape(-1)[near]
+    dist = np.abs(rel_p)
     # Overlapping pairs both escape (equal shares); right of way applies only just outside.
-    standoff = (d_near < radius + params.standoff_gap_m) & (d_near > radius)
+    standoff = (dist < radius + params.standoff_gap_m) & (dist > radius)
     share = np.where(standoff, np.where(lower, 0.0, 1.0), 0.5)
-    rel_p = _nudge_coincident(rel_p[near], np.where(lower, 1.0, -1.0))
-    rel_v = v_own - v_other[near]
+    rel_p = _nudge_coincident(rel_p, dist, lower)
     if abs(v_own) < params.standoff_speed_mps and (standoff & lower).any():
         # A stopped UAV with right of way ignores those that must give way, or nobody moves.
         keep = ~(standoff & lower)
@@ -196,14 +191,14 @@ def _neighbour_terms(own_id, here, z, v_own, others_ids, others_pos, others_vel,
     k = rel_p.size
     if k == 0:
         return None
-    return rel_p, rel_v, np.full(k, radius), np.full(k, 1.0 / params.time_horizon_s), share
+    return rel_p, rel_v, np.full(k, radius), np.full(k, 1.0 / tau), share
 
 
-def _nudge_coincident(rel_p: np.ndarray, side: np.ndarray) -> np.ndarray:
+def _nudge_coincident(rel_p: np.ndarray, dist: np.ndarray, lower) -> np.ndarray:
     """Give coincident centres a direction to part in: east or west, opposite for a pair."""
-    same = np.abs(rel_p) < 1e-6
+    same = dist < 1e-6
     if same.any():
-        rel_p = np.where(same, 1e-6 * side, rel_p)
+        rel_p = np.where(same, np.where(lower, 1e-6, -1e-6), rel_p)
     return rel_p
 
 
@@ -226,18 +221,20 @@ def _orca(rel_p, rel_v, radius, inv_tau, params):
     w_dot_p = wp.real
     on_arc = overlap | ((w_dot_p < 0.0) & (w_dot_p * w_dot_p > (radius * w_len / dist) ** 2))
     sin_a = np.minimum(radius / dist, 1.0)
-    # (sin a + i cos a) / conj(p_hat) is -i * (p_hat turned right by a): the right leg's normal.
+    # (sin a + i cos a) * p_hat is -i * (p_hat turned right by a): the right leg's outward
+    # normal; its mirror image, the left leg's, uses the conjugate turn.
     leg_turn = sin_a + 1j * np.sqrt(1.0 - sin_a * sin_a)
-    right_n = -leg_turn / p_conj_hat
-    left_n = -leg_turn.conj() / p_conj_hat
+    is_left = wp.imag > 0.0
+    leg_n = np.where(is_left, leg_turn.conj(), leg_turn) / -p_conj_hat
     tiny = w_len < 1e-12
     unit_w = w / np.where(tiny, 1.0, w_len)
     if tiny.any():
         unit_w = np.where(tiny, -1.0 / p_conj_hat, unit_w)  # no relative motion: straight out
     turned = unit_w * _turn(params.keep_right_deg)
+    normal = np.where(on_arc, np.where(overlap, unit_w, turned), leg_n)
     past_end = on_arc & ~overlap & ((turned * p_conj_hat).real > -sin_a)
-    normal = np.where(on_arc, np.where(overlap, unit_w, turned), np.where(wp.imag > 0.0, left_n, right_n))
-    normal = np.where(past_end, right_n, normal)
+    if past_end.any():
+        normal = np.where(past_end, leg_turn / -p_conj_hat, normal)
     n_conj = normal.conj()
     # Leg tangents pass through the apex of the cone; arc tangents touch the cutoff circle.
     u_n = np.where(~on_arc | past_end, -(rel_v * n_conj).real, radius * inv_t - (w * n_conj).real)
@@ -259,13 +256,15 @@ def _solve(normal: np.ndarray, offset: np.ndarray, pref: complex, vmax: float) -
     Incremental 2-D programme: while the current best point meets the constraints it stays
     optimal; at the first one it breaks, the new optimum lies on that constraint's line.
     """
-    v = pref
+    v = pref  # kept exactly when nothing binds: hover and orbit setpoints stay exact
     i, k = 0, normal.size
+    n_conj = normal.conj()
     while i < k:
-        bad = np.flatnonzero((v * normal[i:].conj()).real < offset[i:] - _EPS)
-        if bad.size == 0:
+        bad = (v * n_conj[i:]).real < offset[i:] - _EPS
+        first = int(bad.argmax())
+        if not bad[first]:
             return v
-        i += int(bad[0])
+        i += first
         step = _on_line(i, normal, offset, pref, vmax)
         if step is None:
             return _least_violation(normal, offset, pref, vmax)

@@ -6,6 +6,7 @@ scenes built from a fixed seed, so figures are comparable between runs and machi
 """
 from __future__ import annotations
 
+import os
 import statistics
 import sys
 import time
@@ -19,7 +20,7 @@ from agent.avoidance import AvoidanceParams, choose_velocity  # noqa: E402
 
 N_NEIGHBOURS = 100
 N_OBSTACLES = 10
-CALLS = 5000
+CALLS = 10000
 
 
 def scene(rng: np.random.Generator, spacing_m: float, patrol: bool) -> tuple:
@@ -78,7 +79,9 @@ def time_scene(name: str, ids, others_pos, others_vel, obstacles) -> float:
 
 def main() -> None:
     rng = np.random.default_rng(20240514)
-    print(f"choose_velocity, {N_NEIGHBOURS} neighbours + {N_OBSTACLES} obstacles")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"choose_velocity, {N_NEIGHBOURS} neighbours + {N_OBSTACLES} obstacles "
+          f"(1-min load average {load:.2f} on {os.cpu_count()} cores; other load inflates the figures)")
     time_scene("patrolling swarm, 60 m grid (reference)", *scene(rng, 60.0, patrol=True))
     time_scene("patrolling swarm, 100 m grid", *scene(rng, 100.0, patrol=True))
     time_scene("stress: random headings, 40 m grid", *scene(rng, 40.0, patrol=False))
