@@ -47,6 +47,10 @@ __all__ = ["AvoidanceParams", "choose_velocity"]
 
 _EPS = 1e-9
 
+# Per-constraint geometry: relative position, relative velocity, combined radius,
+# 1 / horizon, own share of the avoidance (complex plane vectors, real scalars).
+_Terms = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
 
 @dataclass(frozen=True)
 class AvoidanceParams:
@@ -118,7 +122,9 @@ def _clip_speed(v: complex, vmax: float) -> complex:
 # a step with a hundred neighbours is made of.
 
 
-def _constraints(own_id, here, z, v_own, others_ids, others_pos, others_vel, obstacles, params):
+def _constraints(own_id: int, here: complex, z: float, v_own: complex, others_ids: np.ndarray,
+                 others_pos: np.ndarray, others_vel: np.ndarray, obstacles: np.ndarray,
+                 params: AvoidanceParams) -> tuple[np.ndarray, np.ndarray]:
     """Half-planes ``Re(v * conj(normal)) >= offset`` that can bind, obstacles first.
 
     Obstacles come first because the incremental solver fits later constraints into the
@@ -138,7 +144,8 @@ def _constraints(own_id, here, z, v_own, others_ids, others_pos, others_vel, obs
     return normal[keep], offset[keep]
 
 
-def _obstacle_terms(here, v_own, obstacles, r_own, params):
+def _obstacle_terms(here: complex, v_own: complex, obstacles: np.ndarray, r_own: float,
+                    params: AvoidanceParams) -> _Terms | None:
     """Relative geometry of the static circles reachable within their horizon, or None."""
     obs = np.asarray(obstacles, dtype=float).reshape(-1, 3)
     if obs.shape[0] == 0:
@@ -155,7 +162,9 @@ def _obstacle_terms(here, v_own, obstacles, r_own, params):
     return rel_p, np.full(k, v_own), radius[near], np.full(k, 1.0 / tau), np.ones(k)
 
 
-def _neighbour_terms(own_id, here, z, v_own, others_ids, others_pos, others_vel, r_own, params):
+def _neighbour_terms(own_id: int, here: complex, z: float, v_own: complex, others_ids: np.ndarray,
+                     others_pos: np.ndarray, others_vel: np.ndarray, r_own: float,
+                     params: AvoidanceParams) -> _Terms | None:
     """Relative geometry and own share of the same-layer neighbours that could be met in time.
 
     A neighbour further than the two UAVs can close within the horizon, each at the larger
@@ -194,7 +203,7 @@ def _neighbour_terms(own_id, here, z, v_own, others_ids, others_pos, others_vel,
     return rel_p, rel_v, np.full(k, radius), np.full(k, 1.0 / tau), share
 
 
-def _nudge_coincident(rel_p: np.ndarray, dist: np.ndarray, lower) -> np.ndarray:
+def _nudge_coincident(rel_p: np.ndarray, dist: np.ndarray, lower: np.ndarray | bool) -> np.ndarray:
     """Give coincident centres a direction to part in: east or west, opposite for a pair."""
     same = dist < 1e-6
     if same.any():
@@ -202,7 +211,8 @@ def _nudge_coincident(rel_p: np.ndarray, dist: np.ndarray, lower) -> np.ndarray:
     return rel_p
 
 
-def _orca(rel_p, rel_v, radius, inv_tau, params):
+def _orca(rel_p: np.ndarray, rel_v: np.ndarray, radius: np.ndarray, inv_tau: np.ndarray,
+          params: AvoidanceParams) -> tuple[np.ndarray, np.ndarray]:
     """Outward normal of the truncated VO at the escape point, and ``u . normal``.
 
     ``u`` is the change of relative velocity that leaves the VO. The escape point is the
@@ -321,6 +331,7 @@ def _least_violation(normal: np.ndarray, offset: np.ndarray, pref: complex, vmax
 
 
 def _best_candidate(cand: np.ndarray, normal: np.ndarray, offset: np.ndarray, pref: complex) -> complex:
+    """The candidate with the largest worst-case slack, nearer to ``pref`` on a tie."""
     slack = (cand[:, None] * normal.conj()[None, :]).real - offset[None, :]
     score = slack.min(axis=1) - 1e-6 * np.abs(cand - pref)
     return complex(cand[int(np.argmax(score))])
