@@ -125,6 +125,13 @@ class Client:
         self.conn = mavutil.mavlink_connection(url, source_system=250, source_component=190, **kwargs)
         self.sysid = sysid
         self.texts: list[str] = []
+        self._last_heartbeat = 0.0
+
+    def heartbeat(self) -> None:
+        """A ground station's 1 Hz HEARTBEAT (every 0.1 s wall = 1 s simulated at speed-up 10)."""
+        if time.monotonic() - self._last_heartbeat >= 0.1:
+            self._last_heartbeat = time.monotonic()
+            self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
     def close(self) -> None:
         self.conn.close()
@@ -134,7 +141,8 @@ class Client:
         """The next message of ``types`` from our vehicle satisfying ``cond``, or None at timeout."""
         deadline = time.monotonic() + timeout
         while (left := deadline - time.monotonic()) > 0:
-            msg = self.conn.recv_match(blocking=True, timeout=min(left, 0.5))
+            self.heartbeat()
+            msg = self.conn.recv_match(blocking=True, timeout=min(left, 0.05))
             if msg is None or msg.get_srcSystem() != self.sysid:
                 continue
             if msg.get_type() == "STATUSTEXT":
