@@ -54,17 +54,24 @@ class DaemonOptions:
 class GpsClock:
     """GPS time (UTC seconds) carried forward on the monotonic clock between vehicle reports.
 
-    Small differences between reports are slewed in (never backwards); a jump of more
-    than ``step_s`` (e.g. the vehicle rebooted, or the first report after the system-time
-    fallback) is stepped and logged.
+    A report can only arrive late, never early, so the estimate follows the earliest
+    arrivals: a report that puts the clock ahead is taken (stepped if more than ``step_s``,
+    e.g. the first GPS time after the system-time fallback), one that puts it slightly
+    behind is slewed in slowly, and one more than ``step_s`` behind is a stale, queued
+    report (a paused process, a buffered link) and ignored — unless every report says so
+    for ``backstep_after_s`` (the vehicle's clock really went back), then the clock steps
+    back and logs it. ``now()`` never runs backwards otherwise.
     """
 
-    def __init__(self, log: Any, step_s: float = 1.0) -> None:
+    def __init__(self, log: Any, step_s: float = 1.0, backstep_after_s: float = 5.0) -> None:
         self.log = log
         self.step_s = step_s
+        self.backstep_after_s = backstep_after_s
         self.offset: float | None = None
         self.source = "none"
         self.steps = 0
+        self.stale_reports = 0
+        self._behind_since: float | None = None
         self._last = -float("inf")
 
     @property
@@ -73,17 +80,32 @@ class GpsClock:
 
     def observe(self, gps_s: float, mono_s: float) -> None:
         off = gps_s - mono_s
-        if self.offset is None or abs(off - self.offset) > self.step_s:
-            if self.offset is not None:
-                self.steps += 1
-                self.log.warning("clock_step", source="gps", step_s=round(off - self.offset, 6))
-                self._last = -float("inf")
-            else:
-                self.log.info("clock_set", source="gps", gps_time=round(gps_s, 3))
+        if self.offset is None:
+            self.log.info("clock_set", source="gps", gps_time=round(gps_s, 3))
             self.offset = off
+        elif off > self.offset + self.step_s or (self.source != "gps" and abs(off - self.offset) > self.step_s):
+            self._step(off)
+        elif off >= self.offset:
+            self.offset = off
+            self._behind_since = None
+        elif off >= self.offset - self.step_s:
+            self.offset += 0.05 * (off - self.offset)
+            self._behind_since = None
         else:
-            self.offset += 0.2 * (off - self.offset)
+            self.stale_reports += 1
+            if self._behind_since is None:
+                self._behind_since = mono_s
+            elif mono_s - self._behind_since >= self.backstep_after_s:
+                self._step(off)
         self.source = "gps"
+
+    def _step(self, off: float) -> None:
+        assert self.offset is not None
+        self.steps += 1
+        self.log.warning("clock_step", source="gps", step_s=round(off - self.offset, 6))
+        self.offset = off
+        self._behind_since = None
+        self._last = -float("inf")
 
     def use_system_time(self) -> None:
         self.offset = time.time() - time.monotonic()
@@ -187,6 +209,7 @@ class Daemon:
                 "source": self.clock.source,
                 "gps_time": round(self.clock.now(), 3) if self.clock.ready else None,
                 "steps": self.clock.steps,
+                "stale_reports": self.clock.stale_reports,
             },
             "daemon": {
                 "pid": os.getpid(),

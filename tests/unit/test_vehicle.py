@@ -490,3 +490,32 @@ async def test_safe_stop_holds_in_loiter() -> None:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         await ap.stop()
+
+
+# -- the daemon's GPS clock, fed by the vehicle's time reports -----------------------------
+
+
+def test_gps_clock_follows_earliest_reports_and_ignores_stale_ones() -> None:
+    from agent.daemon import GpsClock
+
+    log = RecordingLog()
+    c = GpsClock(log, step_s=1.0, backstep_after_s=5.0)
+    assert not c.ready
+    c.observe(1000.0, 10.0)  # offset 990
+    assert c.ready and c.offset == 990.0
+    c.observe(1001.0, 11.2)  # arrived 0.2 s late: slewed in, barely
+    assert 989.9 < c.offset <= 990.0
+    t0 = c.now()
+    # a burst of reports queued for 8 s (a paused process reading its socket backlog)
+    for k in range(10):
+        c.observe(1002.0 + 0.1 * k, 20.0 + 0.001 * k)
+    assert 989.9 < c.offset <= 990.0 and c.stale_reports == 10
+    assert c.now() >= t0
+    assert log.events("clock_step") == []
+    # a clock that really went back 100 s is believed after backstep_after_s of agreeing reports
+    for k in range(7):
+        c.observe(900.0 + 30.0 + k, 30.0 + k)
+    assert c.offset == pytest.approx(900.0) and c.steps == 1
+    # a jump forward is stepped at once
+    c.observe(5000.0, 40.0)
+    assert c.offset == 4960.0 and c.steps == 2
