@@ -18,7 +18,9 @@ from agent.config import ProtocolConfig
 from agent.detection import SelfWatch, suspect_stale
 from agent.fusion import HeartbeatTable
 from agent.heartbeat import COST, NONE_ID, VX, VY, VZ, X, Y, Z, Mode, Status
+from agent.avoidance import AvoidanceParams, choose_velocity
 from agent.mission import Mission, TargetTracker
+from sitl.model import Command, CommandKind, Limits, State, desired_velocity
 from agent.recovery import Recovery
 from agent.replacement import Peer, Replacement
 
@@ -26,6 +28,8 @@ US = 1_000_000
 _LOST = int(Status.LOST)
 _CUT_OFF = int(Status.CUT_OFF)
 _GONE = _LOST | _CUT_OFF
+_NO_IDS = np.empty(0, dtype=int)
+_NO_ROWS = np.empty((0, 3))
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,12 +112,17 @@ class Agent:
         self.replacement = Replacement(uav_id, mission, config)
         self.recovery = Recovery(settle_s=config.heartbeat_period_s)
         self.hold_xy: tuple[float, float] | None = None
+        self.layer_z = mission.altitude_m  # the safe altitude from a cut-off until a target is taken again
         self.direct: dict[int, float] = {}
         self.next_hb: float | None = None
         self.seq = 0
         self.counters: Counter[str] = Counter()
         self._events: list[Event] = []
         self._lost_us = int(config.lost_after_s * US)
+        self._avoid = AvoidanceParams(safety_radius_m=config.safety_radius_m, layer_separation_m=config.layer_separation_m, max_speed_mps=config.cruise_speed_mps)
+        self._limits = Limits(max_speed_mps=config.cruise_speed_mps)
+        self._obstacles = np.array(mission.obstacles, dtype=float).reshape(-1, 3)
+        self._now = 0.0
         self._quiet = (-1, None)  # (table version, target) for which _worth_a_look found nothing to do
         self._next_stale_us: tuple[int, int | None] = (-1, None)  # (table version, earliest timeout)
 
@@ -178,12 +187,13 @@ class Agent:
 
     # -- the tick ----------------------------------------------------------------
     def tick(self, now: float) -> Output:
+        self._now = now
         self._detect(now)
         self._watch_self(now)
         sp = None
         if self.sample is not None:
             fly_to, waiting = (None, False) if (self.cut_off or self.rtl) else self._protocol(now)
-            sp = self._setpoint(fly_to, waiting)
+            sp = self._avoiding(self._setpoint(fly_to, waiting))
         out = Output(setpoint=sp)
         if self.next_hb is None or now >= self.next_hb:
             out.datagrams = self._heartbeat(now)
@@ -214,6 +224,7 @@ class Agent:
             self._drop_target()
             self.recovery.finish()
             self.hold_xy = self._xy()
+            self.layer_z = self.cfg.safe_altitude_m
         elif not cut and self.cut_off:
             self.cut_off = False
             self._emit(now, "reconnected")
@@ -221,9 +232,9 @@ class Agent:
 
     def _protocol(self, now: float) -> tuple[int | None, bool]:
         """Auto-replacement and recovery for this tick; returns (contention target to fly to, waiting)."""
+        if not self.watch.settled(now):
+            return None, False  # alone, or just joined: the table does not yet show who holds what
         if self.target is None and not self.recovery.active:
-            if self.watch.last_heard_s is None:
-                return None, False  # alone: wait to hear the swarm before choosing anything
             self._emit(now, "recovery_started", **self.recovery.start(now, "unassigned"))
         if self.recovery.active and not self.recovery.ready(now):
             return None, False
@@ -281,6 +292,7 @@ class Agent:
         self.claim_cost = cost
         self.tracker = TargetTracker(self.mission.targets[target])
         self.arrived = True
+        self.layer_z = self.mission.altitude_m
         self._emit(now, "target_taken", target=target, previous=old, replaced=self.replaced, cost=self.claim_cost)
         if self.recovery.active:
             self.recovery.finish()
@@ -305,7 +317,7 @@ class Agent:
         return (s.x, s.y) if s is not None else self.mission.homes.get(self.id, (0.0, 0.0))
 
     def _setpoint(self, fly_to: int | None, waiting: bool) -> Setpoint:
-        alt = self.mission.altitude_m
+        alt = self.layer_z
         speed = self.cfg.cruise_speed_mps
         if self.rtl:
             hx, hy = self.mission.homes.get(self.id, self._xy())
@@ -326,6 +338,63 @@ class Agent:
         if not self.arrived and math.hypot(self.tracker.target.reference[0] - x, self.tracker.target.reference[1] - y) <= self.cfg.arrival_radius_m:
             self.arrived = True
         return Setpoint("goto", wx, wy, alt, speed=speed)
+
+    def _avoiding(self, sp: Setpoint) -> Setpoint:
+        """§5: replace a straight flight by the nearest velocity clear of UAVs and obstacles, when one is needed."""
+        s = self.sample
+        if not self.cfg.avoidance_enabled or sp.kind != "goto" or s is None or not s.airborne:
+            return sp
+        state = State(s.x, s.y, s.z, s.vx, s.vy, s.vz)
+        want = desired_velocity(state, Command(CommandKind.POSITION, sp.x, sp.y, sp.z, speed=sp.speed), self._limits)
+        desired = np.array(want[:2])
+        ids, pos, vel = self._neighbours(s, desired)
+        obstacles = self._near_obstacles(s)
+        if len(ids) == 0 and len(obstacles) == 0:
+            return sp
+        v = choose_velocity(self.id, np.array([s.x, s.y, s.z]), np.array([s.vx, s.vy, s.vz]), desired, ids, pos, vel, obstacles, self._avoid)
+        if v[0] == desired[0] and v[1] == desired[1]:
+            return sp  # nobody in the way: keep the exact position target
+        return Setpoint("velocity", sp.x, sp.y, sp.z, float(v[0]), float(v[1]), want[2], sp.speed)
+
+    def _neighbours(self, s: VehicleSample, desired: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Same-layer, live, fresh neighbours near us, or none if no conflict lies within the horizon.
+
+        Positions are brought forward to now along their last velocity, so a heartbeat's age
+        does not eat into the safety margin. The conflict test (closest approach under the
+        desired velocity, with one safety radius of slack) only spares the solver work: when
+        any neighbour is in conflict, every near one is handed to it.
+        """
+        view = self.table.view
+        if len(view) == 0:
+            return _NO_IDS, _NO_ROWS, _NO_ROWS
+        p = self._avoid
+        f = view["f"]
+        age_s = (self._now * US - view["gps_us"].astype(np.float64)) / US
+        ok = ((view["status"] & _LOST) == 0) & (age_s <= self.cfg.lost_after_s) & (np.abs(f[:, Z] - s.z) <= p.layer_separation_m)
+        if not ok.any():
+            return _NO_IDS, _NO_ROWS, _NO_ROWS
+        fo = f[ok].astype(np.float64)
+        vel = fo[:, VX : VZ + 1]
+        pos = fo[:, X : Z + 1] + vel * np.clip(age_s[ok], 0.0, None)[:, None]
+        rx, ry = pos[:, 0] - s.x, pos[:, 1] - s.y
+        contact = 2 * (p.safety_radius_m + p.margin_m)
+        near = np.hypot(rx, ry) <= contact + p.time_horizon_s * (self.cfg.cruise_speed_mps + np.hypot(vel[:, 0], vel[:, 1]))
+        if not near.any():
+            return _NO_IDS, _NO_ROWS, _NO_ROWS
+        wx, wy = vel[near, 0] - desired[0], vel[near, 1] - desired[1]
+        px, py = rx[near], ry[near]
+        tt = np.clip(-(px * wx + py * wy) / np.maximum(wx * wx + wy * wy, 1e-9), 0.0, p.time_horizon_s)
+        if not (np.hypot(px + wx * tt, py + wy * tt) < contact + p.safety_radius_m).any():
+            return _NO_IDS, _NO_ROWS, _NO_ROWS
+        return view["uav"][ok][near].astype(int), pos[near], vel[near]
+
+    def _near_obstacles(self, s: VehicleSample) -> np.ndarray:
+        o = self._obstacles
+        if len(o) == 0:
+            return o
+        p = self._avoid
+        gap = np.hypot(o[:, 0] - s.x, o[:, 1] - s.y) - o[:, 2] - p.safety_radius_m - p.margin_m
+        return o[gap <= p.obstacle_time_horizon_s * self.cfg.cruise_speed_mps + 1.0]
 
     def mode(self) -> Mode:
         if self.rtl:

@@ -41,9 +41,16 @@ class SelfWatch:
 
     lost_after_s: float
     last_heard_s: float | None = None  # last datagram from any peer (local GPS clock)
+    first_heard_s: float | None = None
 
     def heard(self, now: float) -> None:
+        if self.first_heard_s is None:
+            self.first_heard_s = now
         self.last_heard_s = now
+
+    def settled(self, now: float) -> bool:
+        """Heard the swarm for Δ: every live UAV has had time to be heard, so an unheld target is truly free."""
+        return self.first_heard_s is not None and now - self.first_heard_s >= self.lost_after_s
 
     def cut_off(self, now: float, echo_lost: bool) -> bool:
         if self.last_heard_s is None:

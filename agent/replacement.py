@@ -185,7 +185,7 @@ class Replacement:
         rank = sum(1 for p in ties if p.uav < me.uav)
         if rank:
             c.wait_until += rank * self.cfg.conflict_time_interval_s
-            d.events.append(("conflict_wait", {"target": c.target, "cost": c.cost, "rank": rank, "until": round(c.wait_until, 6)}))
+            d.events.append(("conflict_wait", {"target": c.target, "cost": c.cost, "rank": rank, "wait_s": rank * self.cfg.conflict_time_interval_s}))
 
     def _withdraw(self, d: Decision, reason: str, rival: int, rival_cost: float) -> None:
         c = self.contention
