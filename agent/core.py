@@ -47,7 +47,7 @@ class VehicleSample:
 
 @dataclass(frozen=True, slots=True)
 class Setpoint:
-    """What the vehicle should fly. kind: goto | velocity | rtl."""
+    """What the vehicle should fly. kind: goto (position) | velocity | land (here, then disarm)."""
 
     kind: str
     x: float = 0.0
@@ -320,8 +320,12 @@ class Agent:
         alt = self.layer_z
         speed = self.cfg.cruise_speed_mps
         if self.rtl:
+            # Fly home on the layer with avoidance, then land: a plain autopilot RTL would not avoid anyone.
             hx, hy = self.mission.homes.get(self.id, self._xy())
-            return Setpoint("rtl", hx, hy, alt, speed=speed)
+            x, y = self._xy()
+            if math.hypot(hx - x, hy - y) > self.cfg.arrival_radius_m:
+                return Setpoint("goto", hx, hy, alt, speed=speed)
+            return Setpoint("land", hx, hy, 0.0, speed=speed)
         if self.cut_off:
             hx, hy = self.hold_xy or self._xy()
             return Setpoint("goto", hx, hy, self.cfg.safe_altitude_m, speed=speed)

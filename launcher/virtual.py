@@ -181,11 +181,9 @@ class VirtualSwarm:
     def _command(self, u: SimUav, sp: Setpoint) -> model.Command:
         """Fly a setpoint as the vehicle driver would: take off vertically, then track; RTL lands at home."""
         s = u.state
-        if sp.kind == "rtl":
-            if math.hypot(sp.x - s.x, sp.y - s.y) > 1.0 and not u.landed:
-                return model.goto(sp.x, sp.y, max(s.z, 1.0), sp.speed)
+        if sp.kind == "land":
             u.landed = True
-            return model.goto(sp.x, sp.y, 0.0, sp.speed)
+            return model.goto(s.x, s.y, 0.0, sp.speed)
         if not u.airborne_once:
             if s.z < 0.95 * sp.z:
                 return model.goto(s.x, s.y, sp.z, sp.speed)
