@@ -27,9 +27,9 @@ HB_PERIOD_S = 0.5
 LOST_AFTER_PERIODS = 4
 DELTA_S = HB_PERIOD_S * LOST_AFTER_PERIODS
 IDS = [514, 515, 516, 517]
-HOMES = [(0.0, 0.0), (10.0, 0.0), (20.0, 0.0), (30.0, 0.0)]
-# T0 is high priority (1) and held by 514; 515 on T1 is the nearest low-priority UAV to it.
-TARGETS = [(0, 1, (40, 0)), (1, 3, (40, 30)), (2, 3, (-40, 30)), (3, 3, (-40, -30))]
+HOMES = [(0.0, 0.0), (6.0, 0.0), (12.0, 0.0), (18.0, 0.0)]
+# T0 is high priority (1) and held by 514; 515 on T1 (20 m away) is the nearest low-priority UAV to it.
+TARGETS = [(0, 1, (25, 0)), (1, 3, (25, 20)), (2, 3, (-25, 20)), (3, 3, (-25, -20))]
 
 MISSION = f"""
 name = "agent-swarm-test"
@@ -41,13 +41,14 @@ lon = 103.7764
 alt = 0.0
 
 [mission]
-altitude_m = 20.0
+altitude_m = 15.0
 
 [protocol]
 heartbeat_period_s = {HB_PERIOD_S}
 lost_after_periods = {LOST_AFTER_PERIODS}
 control_period_s = 0.1
-safe_altitude_m = 30.0
+safe_altitude_m = 25.0
+safety_radius_m = 4.0
 cruise_speed_mps = 10.0
 conflict_time_interval_s = 1.0
 """ + "".join(
@@ -194,7 +195,7 @@ def test_four_agents_detect_loss_replace_and_recover(swarm) -> None:
     for uid in IDS:
         s = st[uid]
         assert s["vehicle"]["armed"] and s["vehicle"]["mode"] == "GUIDED"
-        assert s["vehicle"]["position"][2] > 15.0
+        assert s["vehicle"]["position"][2] > 12.0
         assert s["clock"]["source"] == "gps"
         assert s["transport"]["datagrams_in"] > 0 and s["transport"]["own_ignored"] > 0
         assert s["lost"] == []
@@ -204,17 +205,20 @@ def test_four_agents_detect_loss_replace_and_recover(swarm) -> None:
     t_cut = time.time()
     victim.send_signal(signal.SIGSTOP)
     others = [u for u in IDS if u != 514]
-    poll(lambda: all(514 in (query(status[u]) or {}).get("lost", []) for u in others), 30,
-         "514 lost at every other agent", [agents[u] for u in others])
+
+    def lost_events(u):
+        return [e for e in read_events(logs[u]) if e["event"] == "lost" and e.get("subject") == 514]
+
+    poll(lambda: all(lost_events(u) for u in others), 30, "514 lost at every other agent", [agents[u] for u in others])
     for u in others:
-        lost = [e for e in read_events(logs[u]) if e["event"] == "lost" and e.get("subject") == 514]
-        assert lost, f"agent {u} logged no lost event for 514"
+        assert 514 in query(status[u])["lost"]
+        lost = lost_events(u)
         latency = lost[0]["t"] - t_cut  # GPS time of the event; SITL GPS time is UTC
         # Δ + T, plus slack for process scheduling on a loaded 2-core machine
         assert DELTA_S - HB_PERIOD_S - 0.5 <= latency <= DELTA_S + HB_PERIOD_S + 2.0, (u, latency)
 
     # the nearest low-priority UAV (515, on T1 at 30 m) takes the high-priority T0
-    poll(lambda: (query(status[515]) or {}).get("target") == 0, 60, "515 takes T0", [agents[u] for u in others])
+    poll(lambda: (query(status[515]) or {}).get("target") == 0, 60, "515 (on T1, 20 m away) takes T0", [agents[u] for u in others])
     taken = [e for e in read_events(logs[515]) if e["event"] == "target_taken"]
     assert taken and taken[-1]["target"] == 0 and "cost" in taken[-1]
     for u in (516, 517):
