@@ -1,0 +1,40 @@
+"""Command-line parsing into a server configuration: ports, IDs, homes, scenario files."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from sitl.cli import UsageError, build_parser, config_from_args
+
+
+def config(*argv: str):
+    return config_from_args(build_parser().parse_args(list(argv)))
+
+
+def test_defaults_follow_the_port_scheme():
+    cfg = config("--count", "3")
+    assert [v.sysid for v in cfg.vehicles] == [1, 2, 3]
+    assert [v.home for v in cfg.vehicles] == [(0.0, 0.0), (10.0, 0.0), (20.0, 0.0)]
+    assert [cfg.tcp_port(i) for i in range(3)] == [5760, 5770, 5780]
+    assert cfg.udp_out(2) == ("127.0.0.1", 14570)
+    assert cfg.control == ("127.0.0.1", 5750) and cfg.vehicles[0].boot_delay_s == 3.0
+
+
+def test_ids_homes_params_and_shifted_ports():
+    cfg = config("--ids", "14,15", "--homes", "1,2;3,4", "--base-port", "6000", "--out-host", "127.0.0.2",
+                 "--param", "fs_gcs_enable=5", "--no-udp", "--control", "off")
+    assert [(v.sysid, v.home) for v in cfg.vehicles] == [(14, (1.0, 2.0)), (15, (3.0, 4.0))]
+    assert cfg.tcp_port(1) == 6010 and cfg.udp_out(0) is None and cfg.control is None
+    assert cfg.vehicles[1].params == {"FS_GCS_ENABLE": 5.0}
+
+
+def test_scenario_file_gives_origin_ids_and_homes(tmp_path):
+    path = tmp_path / "scenario.json"
+    path.write_text(json.dumps({"origin": [47.4, 8.5, 400], "vehicles": [{"id": 7, "home": [5, -5]}]}))
+    cfg = config("--scenario", str(path))
+    assert cfg.origin.lat == 47.4 and cfg.vehicles[0].origin.alt == 400
+    assert [(v.sysid, v.home) for v in cfg.vehicles] == [(7, (5.0, -5.0))]
+    path.write_text("{broken")
+    with pytest.raises(UsageError, match="--scenario"):
+        config("--scenario", str(path))
