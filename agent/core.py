@@ -90,13 +90,13 @@ class Agent:
         mission: Mission,
         config: ProtocolConfig,
         tagger: Callable[[bytes], bytes] | None = None,
-        verifier: Callable[[hb.Datagram], str | None] | None = None,
+        verifier: Callable[[hb.Datagram, float], str | None] | None = None,
     ) -> None:
         self.id = uav_id
         self.mission = mission
         self.cfg = config
         self.tagger = tagger
-        self.verifier = verifier  # returns a rejection reason, or None when the datagram is authentic
+        self.verifier = verifier  # verifier(datagram, now): a rejection reason, or None when authentic and fresh
         self.table = HeartbeatTable(uav_id, config.max_swarm_size)
         self.target: int | None = mission.initial_targets.get(uav_id)
         self.tracker = TargetTracker(mission.targets[self.target]) if self.target is not None else None
@@ -136,7 +136,7 @@ class Agent:
             self.counters[f"dropped_{err.reason}"] += 1
             return
         if self.verifier is not None:
-            reason = self.verifier(dg)
+            reason = self.verifier(dg, now)
             if reason is not None:
                 self.counters[f"dropped_{reason}"] += 1
                 return
@@ -438,7 +438,8 @@ class Agent:
             return []  # nothing true to say about ourselves yet
         own = self.own_entry(now)
         others = self.table.view
-        dgs = hb.encode(self.id, self.seq, int(now * US), own, others, self.cfg.datagram_budget_bytes, self.tagger)
+        dgs = hb.encode(self.id, self.seq, int(now * US), own, others, self.cfg.datagram_budget_bytes, self.tagger,
+                        getattr(self.tagger, "key_id", 0))
         self.seq = (self.seq + len(dgs)) & 0xFFFFFFFF
         self.counters["datagrams_out"] += len(dgs)
         return dgs
