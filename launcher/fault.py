@@ -1,0 +1,274 @@
+"""uav-fault: change the radio or a vehicle link of a running swarm.
+
+    uav-fault cut 515                      uav-fault restore 515
+    uav-fault latency 200ms --jitter 50ms --uav 514
+    uav-fault loss 0.3 [--uav 514]         uav-fault partition 514,515,516 517,520,521
+    uav-fault heal                         uav-fault vehicle-link cut|restore 515
+    uav-fault status
+
+Radio faults go to the medium's control interface, vehicle-link faults to the sitl's. Where
+they are: ``--run RUN_DIR`` (the ``control.json`` that ``uav-launch`` writes there), or
+``--control HOST:PORT`` / ``--sitl-control HOST:PORT``, by default the medium's
+127.0.0.1:47900 and the sitl's 127.0.0.1:5750 (which ``uav-launch`` takes when they are free).
+
+The scenario files' events are these same actions; ``event_request`` and ``event_record``
+turn one into its control request and its record in ``events.jsonl``, for the launcher and
+this command alike. Exit codes: 0 done, 1 a control interface cannot be reached or refused,
+2 bad arguments (unknown UAV, bad value).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from launcher.medium import DEFAULT_CONTROL, sysid_map
+from launcher.scenario import CutEvent, HealEvent, InsertEvent, LatencyEvent, LossEvent, PartitionEvent, VehicleLinkEvent
+from sitl.control import request_sync
+
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+SITL_DEFAULT = ("127.0.0.1", 5750)
+
+
+class UsageError(Exception):
+    pass
+
+
+# -- shared with the launcher: one event, one request, one record -----------------------
+def event_request(e: Any, sysids: dict[int, int]) -> tuple[str, dict]:
+    """("medium" | "sitl", the JSON request) that carries out a fault event."""
+    if isinstance(e, CutEvent):
+        return "medium", {"op": e.action, "uav": e.uav}
+    if isinstance(e, LatencyEvent):
+        return "medium", {"op": "latency", "latency_s": e.latency_s, "jitter_s": e.jitter_s, "uav": e.uav}
+    if isinstance(e, LossEvent):
+        return "medium", {"op": "loss", "loss": e.loss, "uav": e.uav}
+    if isinstance(e, PartitionEvent):
+        return "medium", {"op": "partition", "groups": e.groups}
+    if isinstance(e, HealEvent):
+        return "medium", {"op": "heal"}
+    if isinstance(e, VehicleLinkEvent):
+        req: dict[str, Any] = {"op": "fault", "uav": sysids[e.uav]}
+        req.update({"cut": True} if e.state == "cut" else {"restore": True})
+        return "sitl", req
+    raise ValueError(f"{e.action} is not a fault")
+
+
+def event_record(e: Any) -> dict[str, Any]:
+    """The ``events.jsonl`` record of an event, with the fields the virtual swarm writes."""
+    rec: dict[str, Any] = {"t": 0.0, "kind": "fault", "action": e.action}
+    if isinstance(e, (CutEvent, InsertEvent)):
+        rec["uav"] = e.uav
+    elif isinstance(e, LatencyEvent):
+        rec.update(latency_s=e.latency_s, jitter_s=e.jitter_s, uav=e.uav)
+    elif isinstance(e, LossEvent):
+        rec.update(loss=e.loss, uav=e.uav)
+    elif isinstance(e, PartitionEvent):
+        rec["groups"] = e.groups
+    elif isinstance(e, VehicleLinkEvent):
+        rec.update(uav=e.uav, state=e.state)
+    return rec
+
+
+# -- argument types ----------------------------------------------------------------------
+def duration(text: str) -> float:
+    """``200ms``, ``0.2s`` or ``0.2`` (seconds) to seconds."""
+    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*(ms|s)?\s*", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a duration (e.g. 200ms, 0.2s)")
+    v = float(m.group(1)) / (1000.0 if m.group(2) == "ms" else 1.0)
+    if v > 10:
+        raise argparse.ArgumentTypeError(f"{text!r}: at most 10 s")
+    return v
+
+
+def probability(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be within [0, 1]")
+    return v
+
+
+def uav_id(text: str) -> int:
+    if not text.strip().isdigit():
+        raise argparse.ArgumentTypeError(f"{text!r} is not a UAV ID")
+    return int(text)
+
+
+def group(text: str) -> list[int]:
+    try:
+        ids = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of UAV IDs") from None
+    if not ids:
+        raise argparse.ArgumentTypeError("empty group")
+    return ids
+
+
+def hostport(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT")
+    return host, int(port)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    where = _Parser(add_help=False)
+    where.add_argument("--run", type=Path, default=argparse.SUPPRESS, metavar="RUN_DIR", help="a uav-launch run directory (its control.json)")
+    where.add_argument("--control", type=hostport, default=argparse.SUPPRESS, metavar="HOST:PORT", help="the medium's control interface")
+    where.add_argument("--sitl-control", type=hostport, default=argparse.SUPPRESS, metavar="HOST:PORT", help="the sitl's control interface")
+    where.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print the reply as JSON")
+    p = _Parser(prog="uav-fault", description="Inject radio and vehicle-link faults into a running swarm.", parents=[where])
+    sub = p.add_subparsers(dest="action", required=True, parser_class=_Parser)
+    for name in ("cut", "restore"):
+        s = sub.add_parser(name, parents=[where], help=f"{name} one UAV's radio (both directions)")
+        s.add_argument("uav", type=uav_id)
+    s = sub.add_parser("latency", parents=[where], help="one-way delay of every link, or of one UAV's links")
+    s.add_argument("latency_s", type=duration, metavar="LATENCY")
+    s.add_argument("--jitter", dest="jitter_s", type=duration, default=0.0)
+    s.add_argument("--uav", type=uav_id, default=None)
+    s = sub.add_parser("loss", parents=[where], help="drop probability of every link, or of one UAV's links")
+    s.add_argument("loss", type=probability)
+    s.add_argument("--uav", type=uav_id, default=None)
+    s = sub.add_parser("partition", parents=[where], help="split the swarm into groups: 514,515 516,517")
+    s.add_argument("groups", type=group, nargs="+", metavar="GROUP")
+    sub.add_parser("heal", parents=[where], help="end a partition")
+    s = sub.add_parser("vehicle-link", parents=[where], help="cut or restore the link between a UAV's agent and its vehicle")
+    s.add_argument("state", choices=("cut", "restore"))
+    s.add_argument("uav", type=uav_id)
+    sub.add_parser("status", parents=[where], help="what is in force")
+    return p
+
+
+# -- the command ------------------------------------------------------------------------
+def _endpoints(args: argparse.Namespace) -> tuple[tuple[str, int], tuple[str, int], Path | None]:
+    medium, sitl = getattr(args, "control", None), getattr(args, "sitl_control", None)
+    run = getattr(args, "run", None)
+    if run is not None:
+        f = run / "control.json"
+        try:
+            info = json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UsageError(f"--run {run}: cannot read {f}: {exc}") from None
+        medium = medium or tuple(info["medium"]["control"])
+        sitl = sitl or tuple(info["sitl"]["control"])
+    return medium or DEFAULT_CONTROL, sitl or SITL_DEFAULT, run
+
+
+def _call(where: tuple[str, int], what: str, req: dict) -> dict:
+    try:
+        reply = request_sync(where[0], where[1], req, timeout=5.0)
+    except (OSError, ValueError) as exc:
+        raise ConnectionError(f"cannot reach the {what} at {where[0]}:{where[1]}: {exc}") from None
+    if not reply.get("ok"):
+        raise ConnectionError(f"the {what} refused {req['op']}: {reply.get('error')}")
+    return reply
+
+
+def _check_uavs(args: argparse.Namespace, known: list[int]) -> None:
+    named = [u for g in args.groups for u in g] if args.action == "partition" else [getattr(args, "uav", None)]
+    for u in named:
+        if u is not None and u not in known:
+            raise UsageError(f"unknown UAV {u} (this swarm has {', '.join(map(str, known))})")
+    if args.action == "partition" and len(set(named)) != len(named):
+        raise UsageError("partition: a UAV is in more than one group")
+    if args.action == "partition" and len(args.groups) < 2:
+        raise UsageError("partition: give at least two groups")
+
+
+def _event(args: argparse.Namespace):
+    a = args.action
+    if a in ("cut", "restore"):
+        return CutEvent(at_s=0, action=a, uav=args.uav)
+    if a == "latency":
+        return LatencyEvent(at_s=0, action=a, latency_s=args.latency_s, jitter_s=args.jitter_s, uav=args.uav)
+    if a == "loss":
+        return LossEvent(at_s=0, action=a, loss=args.loss, uav=args.uav)
+    if a == "partition":
+        return PartitionEvent(at_s=0, action=a, groups=args.groups)
+    if a == "heal":
+        return HealEvent(at_s=0, action=a)
+    return VehicleLinkEvent(at_s=0, action=a, state=args.state, uav=args.uav)
+
+
+def _status(medium: dict, sitl: dict | None, uavs: list[int]) -> str:
+    r = medium["radio"]
+    lines = [f"radio default: latency {r['default']['latency_s'] * 1000:.0f} ms, jitter {r['default']['jitter_s'] * 1000:.0f} ms, loss {r['default']['loss']}"]
+    for u, c in r["per_uav"].items():
+        lines.append(f"radio UAV {u}: latency {c['latency_s'] * 1000:.0f} ms, jitter {c['jitter_s'] * 1000:.0f} ms, loss {c['loss']}")
+    lines.append(f"radio cut: {', '.join(map(str, r['cut'])) or 'none'}")
+    lines.append(f"partition: {' | '.join(','.join(map(str, g)) for g in r['partition']) if r['partition'] else 'none'}")
+    if sitl is not None:
+        by_sysid = {v["sysid"]: v for v in sitl["vehicles"]}
+        for u, sid in sysid_map(uavs).items():
+            f = by_sysid.get(sid, {}).get("faults")
+            if f and (f.get("cut") or f.get("latency_s") or f.get("loss")):
+                lines.append(f"vehicle link UAV {u}: {'CUT' if f.get('cut') else ''} latency {f.get('latency_s', 0)} s loss {f.get('loss', 0)}".replace("  ", " "))
+    c = medium.get("counters", {})
+    lines.append(f"medium: {c.get('datagrams_in', 0)} in, {c.get('delivered', 0)} delivered, {c.get('blocked', 0)} blocked, {c.get('garbage', 0)} garbage")
+    return "\n".join(lines)
+
+
+def _journal(run: Path | None, e: Any) -> None:
+    """Note a live fault in the run directory, so the launcher puts it in events.jsonl."""
+    if run is None:
+        return
+    rec = event_record(e)
+    rec["unix"] = time.time()
+    try:
+        with (run / "faults.jsonl").open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+    except OSError:
+        pass
+
+
+def run(args: argparse.Namespace) -> str:
+    medium_at, sitl_at, run_dir = _endpoints(args)
+    status = _call(medium_at, "medium", {"op": "status"})
+    uavs = [int(u) for u in status["uavs"]]
+    if args.action == "status":
+        try:
+            sitl = request_sync(sitl_at[0], sitl_at[1], {"op": "status"}, timeout=5.0)
+        except (OSError, ValueError):
+            sitl = None
+        return json.dumps({"medium": status, "sitl": sitl}) if getattr(args, "json", False) else _status(status, sitl, uavs)
+    _check_uavs(args, uavs)
+    e = _event(args)
+    target, req = event_request(e, sysid_map(uavs))
+    reply = _call(medium_at, "medium", req) if target == "medium" else _call(sitl_at, "sitl", req)
+    _journal(run_dir, e)
+    if getattr(args, "json", False):
+        return json.dumps(reply)
+    return _status(reply, None, uavs) if target == "medium" else f"vehicle link of UAV {e.uav}: {e.state}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        print(run(args))
+    except UsageError as exc:
+        print(f"uav-fault: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ConnectionError as exc:
+        print(f"uav-fault: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

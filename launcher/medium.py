@@ -1,0 +1,324 @@
+"""The radio medium: agents' heartbeats relayed over real UDP under the shared radio model.
+
+Each agent sends its heartbeat datagrams to the medium's one UDP socket (agent option
+``--peers MEDIUM_HOST:PORT``, unicast). The medium reads the sender's UAV ID from the
+heartbeat header, asks ``launcher.radio.RadioModel`` who receives it and after what delay
+(latency, jitter, loss, cut UAVs, partitions: the same rules the virtual swarm uses), and
+sends the unchanged bytes to each receiver's address when its delay has passed. Anything
+that is not a heartbeat from a known UAV is dropped and counted.
+
+Control interface: JSON lines over TCP, like the sitl's (``sitl/control.py``)::
+
+    {"op": "status"}
+    {"op": "cut", "uav": 515}            {"op": "restore", "uav": 515}
+    {"op": "latency", "latency_s": 0.2, "jitter_s": 0.05, "uav": 514}   # uav optional
+    {"op": "loss", "loss": 0.3, "uav": 514}                             # uav optional
+    {"op": "partition", "groups": [[514, 515], [516, 517]]}
+    {"op": "heal"}
+    {"op": "ping"}
+
+Every reply has ``ok``; a failed request has ``"ok": false, "error": "..."``.
+
+    python -m launcher.medium --listen 127.0.0.1:47100 --control 127.0.0.1:47900 \\
+        --agent 514=127.0.0.1:47514 --agent 515=127.0.0.1:47515 --latency 0.02 --jitter 0.01
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import signal
+import socket
+import sys
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent import heartbeat as hb
+from launcher.radio import LinkConditions, RadioModel
+
+DEFAULT_CONTROL = ("127.0.0.1", 47900)
+DEFAULT_LISTEN = ("127.0.0.1", 47100)
+MAX_LINE = 64 * 1024
+EXIT_USAGE = 2
+
+
+class ControlError(ValueError):
+    """A control request that cannot be carried out; its text goes back to the client."""
+
+
+def sysid_map(uavs: list[int]) -> dict[int, int]:
+    """MAVLink system ID of each UAV's vehicle in the sitl.
+
+    A system ID is one byte, UAV IDs need not be: UAV IDs are used as they are when all fit
+    in 1..255, else the 1-based position in the scenario's UAV list. The launcher and
+    ``uav-fault`` both use this one rule.
+    """
+    if all(1 <= u <= 255 for u in uavs):
+        return {u: u for u in uavs}
+    return {u: i + 1 for i, u in enumerate(uavs)}
+
+
+class Medium(asyncio.DatagramProtocol):
+    """The relay: one UDP socket in, the same socket out, the radio model in between."""
+
+    def __init__(self, agents: dict[int, tuple[str, int]], radio: RadioModel, seed: int | None = None) -> None:
+        self.agents = dict(agents)
+        self.radio = radio
+        self.rng = np.random.default_rng(seed)
+        self.counters: Counter[str] = Counter()
+        self.rx_by_uav: Counter[int] = Counter()
+        self.transport: asyncio.DatagramTransport | None = None
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.resolved: dict[int, tuple[str, int]] = {}
+
+    # -- datagrams ---------------------------------------------------------------------
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        self.transport = transport
+        self.loop = asyncio.get_running_loop()
+
+    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+        self.counters["datagrams_in"] += 1
+        sender = self._sender(data)
+        if sender is None:
+            self.counters["garbage"] += 1
+            return
+        self.rx_by_uav[sender] += 1
+        receivers = [u for u in self.agents if u != sender]
+        deliveries = self.radio.deliveries(sender, receivers, self.rng)
+        self.counters["blocked"] += len(receivers) - len(deliveries)
+        for r, delay in deliveries:
+            assert self.loop is not None
+            self.loop.call_later(delay, self._deliver, r, data)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable: an agent not (yet) up
+        self.counters["send_errors"] += 1
+
+    def _sender(self, data: bytes) -> int | None:
+        """The UAV ID in a well-formed heartbeat header from a known UAV, else None."""
+        if len(data) < hb.HEADER_LEN:
+            return None
+        magic, version, _flags, _key, _res, sender, _count, _seq, _sent = hb.HEADER.unpack_from(data)
+        if magic != hb.MAGIC or version != hb.VERSION or sender not in self.agents:
+            return None
+        return sender
+
+    def _deliver(self, receiver: int, data: bytes) -> None:
+        addr = self._address(receiver)
+        if self.transport is None or addr is None:
+            self.counters["send_errors"] += 1
+            return
+        try:
+            self.transport.sendto(data, addr)
+            self.counters["delivered"] += 1
+        except OSError:
+            self.counters["send_errors"] += 1
+
+    def _address(self, uav: int) -> tuple[str, int] | None:
+        """The receiver's numeric address; host names (compose services) resolve once up."""
+        if uav in self.resolved:
+            return self.resolved[uav]
+        host, port = self.agents[uav]
+        try:
+            ip = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
+        except OSError:
+            return None
+        self.resolved[uav] = (ip, port)
+        return self.resolved[uav]
+
+    # -- control -----------------------------------------------------------------------
+    def handle(self, req: Any) -> dict[str, Any]:
+        """Carry out one decoded control request (errors become ``ok: false``)."""
+        try:
+            if not isinstance(req, dict):
+                raise ControlError("request must be a JSON object")
+            op = req.get("op")
+            handler = _OPS.get(op) if isinstance(op, str) else None
+            if handler is None:
+                raise ControlError(f"unknown op {op!r} (expected {', '.join(sorted(_OPS))})")
+            handler(self, req)
+            return {"ok": True, **self.status()}
+        except ControlError as exc:
+            return {"ok": False, "error": str(exc)}
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "uavs": list(self.agents),
+            "radio": self.radio.describe(),
+            "counters": dict(self.counters),
+            "rx_by_uav": {str(k): v for k, v in sorted(self.rx_by_uav.items())},
+        }
+
+    def _uav(self, req: dict, required: bool) -> int | None:
+        uav = req.get("uav")
+        if uav is None and not required:
+            return None
+        if not isinstance(uav, int) or isinstance(uav, bool):
+            raise ControlError("uav must be an integer UAV ID")
+        if uav not in self.agents:
+            raise ControlError(f"unknown UAV {uav} (known: {', '.join(map(str, self.agents))})")
+        return uav
+
+
+def _number(req: dict, key: str, lo: float, hi: float, default: float | None = None) -> float:
+    value = req.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ControlError(f"{key} must be a number")
+    if not lo <= value <= hi:
+        raise ControlError(f"{key} must be within [{lo}, {hi}]")
+    return float(value)
+
+
+def _op_cut(m: Medium, req: dict) -> None:
+    m.radio.cut_uav(m._uav(req, True))  # type: ignore[arg-type]
+
+
+def _op_restore(m: Medium, req: dict) -> None:
+    m.radio.restore_uav(m._uav(req, True))  # type: ignore[arg-type]
+
+
+def _op_latency(m: Medium, req: dict) -> None:
+    lat, jit = _number(req, "latency_s", 0, 10), _number(req, "jitter_s", 0, 10, 0.0)
+    m.radio.set_latency(lat, jit, m._uav(req, False))
+
+
+def _op_loss(m: Medium, req: dict) -> None:
+    m.radio.set_loss(_number(req, "loss", 0, 1), m._uav(req, False))
+
+
+def _op_partition(m: Medium, req: dict) -> None:
+    groups = req.get("groups")
+    if not isinstance(groups, list) or len(groups) < 2 or not all(isinstance(g, list) and g for g in groups):
+        raise ControlError("groups must be a list of at least two non-empty lists of UAV IDs")
+    seen: set[int] = set()
+    for g in groups:
+        for u in g:
+            m._uav({"uav": u}, True)
+            if u in seen:
+                raise ControlError(f"UAV {u} is in more than one group")
+            seen.add(u)
+    m.radio.partition(groups)
+
+
+def _op_heal(m: Medium, req: dict) -> None:
+    m.radio.heal()
+
+
+def _op_none(m: Medium, req: dict) -> None:
+    pass
+
+
+_OPS = {
+    "cut": _op_cut, "restore": _op_restore, "latency": _op_latency, "loss": _op_loss,
+    "partition": _op_partition, "heal": _op_heal, "status": _op_none, "ping": _op_none,
+}
+
+
+async def serve_control(medium: Medium, host: str, port: int) -> asyncio.AbstractServer:
+    """JSON-lines control server; raises OSError when the port is taken."""
+
+    async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while line := await reader.readline():
+                try:
+                    reply = medium.handle(json.loads(line))
+                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                    reply = {"ok": False, "error": f"invalid JSON: {exc}"}
+                writer.write(json.dumps(reply).encode() + b"\n")
+                await writer.drain()
+        except (ConnectionError, asyncio.LimitOverrunError, ValueError):
+            pass
+        finally:
+            writer.close()
+
+    return await asyncio.start_server(client, host, port, limit=MAX_LINE, reuse_address=True)
+
+
+# -- command line ----------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _hostport(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT")
+    return host, int(port)
+
+
+def _agent(text: str) -> tuple[int, tuple[str, int]]:
+    uav, sep, addr = text.partition("=")
+    if not sep or not uav.strip().isdigit():
+        raise argparse.ArgumentTypeError(f"{text!r} is not UAV=HOST:PORT")
+    return int(uav), _hostport(addr)
+
+
+def _nonneg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a non-negative number")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m launcher.medium", description="Radio medium: relay heartbeats between agents with link faults.")
+    p.add_argument("--listen", type=_hostport, default=DEFAULT_LISTEN, help="UDP address the agents send to (default %(default)s)")
+    p.add_argument("--control", type=_hostport, default=DEFAULT_CONTROL, help="JSON-lines TCP control address (default %(default)s)")
+    p.add_argument("--agent", type=_agent, action="append", default=[], required=True, metavar="UAV=HOST:PORT",
+                   help="an agent's heartbeat address (repeatable, one per UAV)")
+    p.add_argument("--latency", type=_nonneg, default=0.0, metavar="S", help="one-way delay of every link")
+    p.add_argument("--jitter", type=_nonneg, default=0.0, metavar="S", help="uniform extra delay in [0, S]")
+    p.add_argument("--loss", type=_nonneg, default=0.0, metavar="P", help="drop probability per link (0..1)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the loss and jitter draws")
+    p.add_argument("--stats-file", type=Path, default=None, help="write the final status here as JSON on exit")
+    return p
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    p = build_parser()
+    args = p.parse_args(argv)
+    if args.loss > 1:
+        p.error("--loss must be within [0, 1]")
+    ids = [u for u, _ in args.agent]
+    if len(set(ids)) != len(ids):
+        p.error("--agent: a UAV is given twice")
+    return args
+
+
+async def run(args: argparse.Namespace) -> int:
+    loop = asyncio.get_running_loop()
+    radio = RadioModel(default=LinkConditions(args.latency, args.jitter, args.loss))
+    medium = Medium(dict(args.agent), radio, args.seed)
+    try:
+        transport, _ = await loop.create_datagram_endpoint(lambda: medium, local_addr=args.listen)
+        server = await serve_control(medium, *args.control)
+    except OSError as exc:
+        print(f"medium: cannot open {exc}", file=sys.stderr)
+        return 1
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    print(f"medium: heartbeats on udp {args.listen[0]}:{args.listen[1]}, control tcp {args.control[0]}:{args.control[1]}, "
+          f"{len(medium.agents)} agents", file=sys.stderr, flush=True)
+    await stop.wait()
+    server.close()
+    transport.close()
+    if args.stats_file is not None:
+        args.stats_file.write_text(json.dumps(medium.status(), indent=2) + "\n")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return asyncio.run(run(parse(argv)))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

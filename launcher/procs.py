@@ -1,0 +1,133 @@
+"""Process supervision for the real-mode launcher: start children, notice crashes, stop them all.
+
+Every child runs in its own session (its own process group), so a Ctrl-C on the terminal
+reaches only the launcher, which then stops the children in a known order: SIGTERM to each
+group, a bounded wait, then SIGKILL to whatever is left. ``stop_all`` runs from ``finally``
+blocks and from ``atexit``, so no path out of the launcher leaves a child behind.
+"""
+from __future__ import annotations
+
+import atexit
+import os
+import random
+import signal
+import socket
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: IO | None
+    expected_exit: bool = False
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+
+class ChildCrashed(RuntimeError):
+    """A child that should still be running has exited; the run cannot go on."""
+
+
+class Supervisor:
+    """Owns the launcher's children; stopping is idempotent and always bounded in time."""
+
+    def __init__(self, term_timeout_s: float = 5.0) -> None:
+        self.children: list[Child] = []
+        self.term_timeout_s = term_timeout_s
+        atexit.register(self.stop_all)
+
+    def spawn(self, name: str, argv: list[str], log_path: Path | None = None, env: dict | None = None) -> Child:
+        """Start ``argv`` in a new session with stdout/stderr to ``log_path`` (or /dev/null)."""
+        log = open(log_path, "ab", buffering=0) if log_path is not None else None
+        out = log if log is not None else subprocess.DEVNULL
+        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=out, start_new_session=True, env=env)
+        child = Child(name, proc, log)
+        self.children.append(child)
+        return child
+
+    def crashed(self) -> list[Child]:
+        """Children that have exited although nobody asked them to."""
+        return [c for c in self.children if not c.expected_exit and c.proc.poll() is not None]
+
+    def check(self) -> None:
+        dead = self.crashed()
+        if dead:
+            c = dead[0]
+            raise ChildCrashed(f"{c.name} (pid {c.pid}) exited with code {c.proc.returncode}")
+
+    def stop(self, children: list[Child]) -> None:
+        """SIGTERM each process group, wait up to the timeout, then SIGKILL the rest."""
+        for c in children:
+            c.expected_exit = True
+            _signal_group(c.proc, signal.SIGTERM)
+        deadline = time.monotonic() + self.term_timeout_s
+        for c in children:
+            try:
+                c.proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for c in children:
+            # the group too: a child's own children must not outlive it
+            _signal_group(c.proc, signal.SIGKILL)
+            if c.proc.poll() is None:
+                c.proc.wait(5.0)
+            if c.log is not None:
+                c.log.close()
+                c.log = None
+
+    def stop_all(self) -> None:
+        """Stop every child, newest first (agents before the medium and the sitl)."""
+        self.stop(list(reversed(self.children)))
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def port_free(port: int, kind: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port(kind: int = socket.SOCK_DGRAM, taken: set[int] | None = None) -> int:
+    """A loopback port free for both TCP and UDP, not in ``taken`` (which it joins)."""
+    taken = taken if taken is not None else set()
+    for _ in range(500):
+        p = random.randrange(20000, 60000)
+        if p not in taken and port_free(p, socket.SOCK_STREAM) and port_free(p, socket.SOCK_DGRAM):
+            taken.add(p)
+            return p
+    raise RuntimeError("no free loopback port")
+
+
+def free_port_block(n: int, step: int, taken: set[int]) -> int:
+    """A base port b with b, b+step, ... b+(n-1)*step free (the sitl's TCP scheme)."""
+    for _ in range(500):
+        base = random.randrange(20000, 60000 - n * step)
+        ports = [base + i * step for i in range(n)]
+        if not taken.intersection(ports) and all(port_free(p, socket.SOCK_STREAM) for p in ports):
+            taken.update(ports)
+            return base
+    raise RuntimeError("no free block of loopback ports")
+
+
+def prefer_port(port: int, taken: set[int]) -> int:
+    """``port`` if it is free (so the documented defaults work), else any free port."""
+    if port not in taken and port_free(port, socket.SOCK_STREAM) and port_free(port, socket.SOCK_DGRAM):
+        taken.add(port)
+        return port
+    return free_port(taken=taken)

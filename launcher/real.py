@@ -1,0 +1,440 @@
+"""Real mode: one ``uav-sitl``, the radio medium and one ``uav-agent`` process per UAV.
+
+The launcher moves processes, datagrams and faults; every protocol decision is the agents'.
+It starts the children on free loopback ports, keeps the scenario clock, applies the
+scenario's timed events through the same control interfaces ``uav-fault`` uses, polls
+telemetry at 1 Hz and finally builds the run directory exactly as the virtual mode does
+(``launcher.summary.summarize`` and ``launcher.rundir.write_run``).
+
+Clocks: the sitl's GPS time is the UTC wall clock at speed-up 1, and the agents stamp their
+protocol events with it, so scenario time is ``time.time() - t0`` with ``t0`` the wall
+clock when the agents are started; event times in the agents' logs are converted with the
+same ``t0``. The sitl's offset from the wall clock is measured at every poll and recorded.
+
+Telemetry comes from polling while the run goes on, not from the ``.tlog`` files: one
+``status`` request to the sitl gives every vehicle's position on one instant, and the
+agents' status sockets give their mode and target at the same moment (the tlogs are kept
+in the run directory for anyone who wants the full stream).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from launcher.fault import event_record, event_request
+from launcher.live import LiveView
+from launcher.medium import DEFAULT_CONTROL as MEDIUM_CONTROL
+from launcher.medium import DEFAULT_LISTEN as MEDIUM_LISTEN
+from launcher.medium import sysid_map
+from launcher.procs import ChildCrashed, Child, Supervisor, free_port, free_port_block, prefer_port
+from launcher.scenario import EndEvent, InsertEvent, Scenario, load_scenario
+from sitl.control import request_sync
+
+HOST = "127.0.0.1"
+BOOT_DELAY_S = 1.0
+SITL_CONTROL = 5750
+TELEMETRY_PERIOD_S = 1.0
+# Vehicle parameters of the simulated fleet. ArduCopter's 0.5 m/s final descent would take
+# 20 s for the last 10 m; a faster one keeps runs short and closer to the virtual model's landing.
+SITL_PARAMS = {"LAND_SPEED": 150}
+LAND_WAIT_S = 60.0  # after the scenario's duration, how long to wait for every vehicle to land
+START_TIMEOUT_S = 30.0
+STATUS_TIMEOUT_S = 0.4
+
+
+class LaunchError(RuntimeError):
+    """The swarm could not be started or kept running; the message says which part and why."""
+
+
+@dataclass
+class Ports:
+    sitl_base: int
+    sitl_control: int
+    medium_listen: int
+    medium_control: int
+    heartbeat: dict[int, int]
+    status: dict[int, int]
+
+    @classmethod
+    def allocate(cls, uavs: list[int]) -> "Ports":
+        taken: set[int] = set()
+        base = free_port_block(len(uavs), 10, taken)
+        return cls(
+            sitl_base=base,
+            sitl_control=prefer_port(SITL_CONTROL, taken),
+            medium_listen=prefer_port(MEDIUM_LISTEN[1], taken),
+            medium_control=prefer_port(MEDIUM_CONTROL[1], taken),
+            heartbeat={u: free_port(taken=taken) for u in uavs},
+            status={u: free_port(taken=taken) for u in uavs},
+        )
+
+
+@dataclass
+class Record:
+    events: list[dict[str, Any]] = field(default_factory=list)  # fault records, scenario seconds
+    telemetry: list[tuple] = field(default_factory=list)
+    clock_offsets: list[float] = field(default_factory=list)  # sitl GPS minus wall clock, s
+
+
+class RealRun:
+    """One real-mode run: its children, ports, clock and records."""
+
+    def __init__(self, scn: Scenario, out: Path, seed: int, view: LiveView | None = None) -> None:
+        self.scn = scn
+        self.mf = scn.mission_file
+        self.out = out
+        self.seed = seed
+        self.uavs = [u.id for u in self.mf.uavs]
+        self.sysids = sysid_map(self.uavs)
+        self.ports = Ports.allocate(self.uavs)
+        self.sup = Supervisor()
+        self.agents: dict[int, Child] = {}
+        self.t0: float | None = None
+        self.rec = Record()
+        self.view = view
+        self.last_status: dict[int, dict | None] = {}
+        self.radio: dict | None = None
+        self.ended = False
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind((HOST, 0))
+
+    # -- start-up ----------------------------------------------------------------------
+    def start(self) -> None:
+        """sitl (booted), medium (answering), then every agent not inserted later; starts the clock."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "tlogs").mkdir(exist_ok=True)
+        (self.out / "faults.jsonl").unlink(missing_ok=True)
+        self._write_control()
+        self._start_sitl()
+        self._start_medium()
+        self.t0 = time.time()
+        for u in self.uavs:
+            if u not in self.scn.inserted:
+                self.start_agent(u)
+
+    def _write_control(self) -> None:
+        """control.json: where uav-fault finds this run's control interfaces."""
+        p = self.ports
+        info = {
+            "medium": {"control": [HOST, p.medium_control], "listen": [HOST, p.medium_listen]},
+            "sitl": {"control": [HOST, p.sitl_control], "base_port": p.sitl_base},
+            "uavs": self.uavs,
+            "sysids": {str(u): s for u, s in self.sysids.items()},
+            "agents": {str(u): {"heartbeat": [HOST, p.heartbeat[u]], "status": [HOST, p.status[u]]} for u in self.uavs},
+            "launcher_pid": os.getpid(),
+        }
+        (self.out / "control.json").write_text(json.dumps(info, indent=2) + "\n")
+
+    def _start_sitl(self) -> None:
+        o = self.mf.origin
+        homes = ";".join(f"{u.home[0]},{u.home[1]}" for u in self.mf.uavs)
+        argv = [_bin("uav-sitl"), "--ids", ",".join(str(self.sysids[u]) for u in self.uavs), f"--homes={homes}",
+                f"--origin={o.lat},{o.lon},{o.alt}", "--base-port", str(self.ports.sitl_base),
+                "--control", f"{HOST}:{self.ports.sitl_control}", "--tlog-dir", str(self.out / "tlogs"),
+                "--boot-delay", str(BOOT_DELAY_S), "--no-udp", "--seed", str(self.seed)]
+        argv += [f"--param={name}={value}" for name, value in SITL_PARAMS.items()]
+        child = self.sup.spawn("uav-sitl", argv, self.out / "sitl.log")
+        self._wait("uav-sitl ready", lambda: self._sitl_ready(), [child])
+
+    def _sitl_ready(self) -> bool:
+        st = self.sitl_status()
+        return st is not None and all(v.get("ready") for v in st["vehicles"])
+
+    def _start_medium(self) -> None:
+        r = self.scn.radio
+        argv = [sys.executable, "-m", "launcher.medium", "--listen", f"{HOST}:{self.ports.medium_listen}",
+                "--control", f"{HOST}:{self.ports.medium_control}", "--latency", str(r.latency_s),
+                "--jitter", str(r.jitter_s), "--loss", str(r.loss), "--seed", str(self.seed),
+                "--stats-file", str(self.out / "medium.json")]
+        for u in self.uavs:
+            argv += ["--agent", f"{u}={HOST}:{self.ports.heartbeat[u]}"]
+        child = self.sup.spawn("medium", argv, self.out / "medium.log")
+        self._wait("medium answering", lambda: self.medium({"op": "ping"}) is not None, [child])
+
+    def start_agent(self, uav: int) -> None:
+        i = self.uavs.index(uav)
+        argv = [_bin("uav-agent"), "--id", str(uav), "--mavlink", f"tcp:{HOST}:{self.ports.sitl_base + 10 * i}",
+                "--mission", str(self.out / "scenario.toml"), "--peers", f"{HOST}:{self.ports.medium_listen}",
+                "--bind", f"{HOST}:{self.ports.heartbeat[uav]}", "--status", f"{HOST}:{self.ports.status[uav]}",
+                "--log-format", "json", "--log-file", str(self.out / f"agent-{uav}.log")]
+        self.agents[uav] = self.sup.spawn(f"uav-agent {uav}", argv, self.out / f"agent-{uav}.stderr")
+
+    def _wait(self, what: str, pred, children: list[Child]) -> None:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not pred():
+            for c in children:
+                if c.proc.poll() is not None:
+                    raise LaunchError(f"{c.name} exited with code {c.proc.returncode} before {what} (see {self.out})")
+            if time.monotonic() > deadline:
+                raise LaunchError(f"{what}: not reached within {START_TIMEOUT_S:.0f} s (see {self.out})")
+            time.sleep(0.1)
+
+    # -- control interfaces -------------------------------------------------------------
+    def sitl_status(self) -> dict | None:
+        return _request(self.ports.sitl_control, {"op": "status"})
+
+    def medium(self, req: dict) -> dict | None:
+        return _request(self.ports.medium_control, req)
+
+    def agent_statuses(self) -> dict[int, dict | None]:
+        """One status request to every running agent, replies collected together."""
+        running = [u for u in self.agents]
+        for u in running:
+            self._sock.sendto(b'{"op":"status"}', (HOST, self.ports.status[u]))
+        out: dict[int, dict | None] = {u: None for u in running}
+        deadline = time.monotonic() + STATUS_TIMEOUT_S
+        while any(v is None for v in out.values()) and (left := deadline - time.monotonic()) > 0:
+            self._sock.settimeout(left)
+            try:
+                data, _ = self._sock.recvfrom(65536)
+            except (socket.timeout, OSError):
+                break
+            try:
+                reply = json.loads(data)
+            except json.JSONDecodeError:
+                continue
+            if reply.get("ok") and reply.get("uav") in out:
+                out[reply["uav"]] = reply
+        return out
+
+    def command_rtl(self, uav: int) -> bool:
+        """Ask an agent to return to launch (its status socket's ``rtl`` op); a few tries over UDP."""
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.settimeout(0.5)
+            for _ in range(5):
+                try:
+                    s.sendto(b'{"op":"rtl"}', (HOST, self.ports.status[uav]))
+                    if json.loads(s.recvfrom(65536)[0]).get("ok"):
+                        return True
+                except (OSError, json.JSONDecodeError):
+                    pass
+        return False
+
+    # -- the scenario --------------------------------------------------------------------
+    def now(self) -> float:
+        assert self.t0 is not None
+        return time.time() - self.t0
+
+    def apply(self, e) -> None:
+        """Carry out one scenario event and record it as the virtual swarm does."""
+        t = self.now()
+        if isinstance(e, EndEvent):
+            self.ended = True
+            failed = [u for u in self.agents if not self.command_rtl(u)]
+            if failed:
+                self._log(f"end: no reply to rtl from {failed}")
+        elif isinstance(e, InsertEvent):
+            if e.uav not in self.agents:
+                self.start_agent(e.uav)
+        else:
+            target, req = event_request(e, self.sysids)
+            reply = self.medium(req) if target == "medium" else _request(self.ports.sitl_control, req)
+            if reply is None or not reply.get("ok"):
+                raise LaunchError(f"event {e.action} at {e.at_s} s failed: {reply and reply.get('error')}")
+        rec = event_record(e)
+        rec["t"] = round(t, 6)
+        self.rec.events.append(rec)
+        self._log(f"t={t:.1f}s {e.action} " + " ".join(f"{k}={v}" for k, v in rec.items() if k not in ("t", "kind", "action")))
+
+    def sample(self) -> None:
+        """One telemetry row per running UAV at the sitl's instant, and the live view."""
+        st = self.sitl_status()
+        agents = self.agent_statuses()
+        radio = self.medium({"op": "status"})
+        self.radio = radio.get("radio") if radio else self.radio
+        for u, s in agents.items():
+            if s is not None:
+                self.last_status[u] = s
+        if st is not None:
+            gps = st["time_unix_us"] / 1e6
+            self.rec.clock_offsets.append(gps - time.time())
+            t = round(gps - (self.t0 or 0.0), 3)
+            by_sysid = {v["sysid"]: v for v in st["vehicles"]}
+            for u in self.uavs:
+                v = by_sysid.get(self.sysids[u])
+                if u in self.agents and v is not None:
+                    self.rec.telemetry.append(_row(t, u, v, self.last_status.get(u)))
+        if self.view is not None:
+            shown = {u: agents.get(u) for u in self.agents}
+            self.view.update(self.now(), self.uavs, shown, self.radio)
+
+    def run(self) -> None:
+        """The scenario clock: events at their times, telemetry every second, crash checks."""
+        events = list(self.scn.events)
+        duration = self.mf.duration_s
+        next_tel = 0.0
+        while (t := self.now()) < duration:
+            self.sup.check()
+            while events and events[0].at_s <= t:
+                self.apply(events.pop(0))
+            if t >= next_tel:
+                self.sample()
+                next_tel += TELEMETRY_PERIOD_S
+            nxt = min([next_tel, duration] + ([events[0].at_s] if events else []))
+            time.sleep(max(0.0, min(0.1, nxt - self.now())))
+        for e in events:  # events at exactly the duration
+            self.apply(e)
+        if self.ended:
+            self._wait_landed(next_tel)
+
+    def _wait_landed(self, next_tel: float) -> None:
+        """After ``end``: keep recording until every flying vehicle is down, within LAND_WAIT_S."""
+        deadline = time.monotonic() + LAND_WAIT_S
+        while time.monotonic() < deadline:
+            self.sup.check()
+            st = self.sitl_status()
+            if st is not None and self._all_down(st):
+                self.sample()
+                self._log(f"all vehicles landed at t={self.now():.1f}s")
+                return
+            if self.now() >= next_tel:
+                self.sample()
+                next_tel += TELEMETRY_PERIOD_S
+            time.sleep(0.2)
+        self._log(f"not every vehicle landed within {LAND_WAIT_S:.0f} s after the scenario")
+
+    def _all_down(self, st: dict) -> bool:
+        by_sysid = {v["sysid"]: v for v in st["vehicles"]}
+        return all(by_sysid[self.sysids[u]]["landed"] and not by_sysid[self.sysids[u]]["armed"] for u in self.agents)
+
+    def stop(self) -> None:
+        self.sup.stop_all()
+        self._sock.close()
+
+    # -- results ----------------------------------------------------------------------
+    def agent_events(self) -> list[dict]:
+        """The agents' protocol events from their structured logs, in scenario seconds."""
+        out = []
+        for u in self.agents:
+            path = self.out / f"agent-{u}.log"
+            if path.exists():
+                out += parse_agent_log(path, self.t0 or 0.0)
+        return out
+
+    def _log(self, text: str) -> None:
+        if self.view is not None:
+            self.view.log(text)
+
+
+def _row(t: float, uav: int, v: dict, st: dict | None) -> tuple:
+    loc, vel = v["local"], v["velocity"]
+    mode = st["mode"] if st else "GROUND"
+    target = st.get("target") if st else None
+    return (t, uav, loc["x"], loc["y"], loc["z"], vel["vx"], vel["vy"], vel["vz"], mode, -1 if target is None else int(target))
+
+
+LOG_ONLY_KEYS = ("event", "level", "ts", "src")
+
+
+def parse_agent_log(path: Path, t0: float) -> list[dict]:
+    """Protocol events (``src == "protocol"``) of one agent log, ``t`` made scenario seconds."""
+    out = []
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if not isinstance(rec, dict) or rec.get("src") != "protocol" or "t" not in rec:
+            continue
+        ev = {k: v for k, v in rec.items() if k not in LOG_ONLY_KEYS}
+        ev["t"] = round(float(rec["t"]) - t0, 6)
+        out.append(ev)
+    return out
+
+
+def live_faults(out: Path, t0: float) -> list[dict]:
+    """Faults injected by ``uav-fault --run`` during the run (its faults.jsonl), in scenario seconds."""
+    path = out / "faults.jsonl"
+    if not path.exists():
+        return []
+    recs = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+            rec["t"] = round(rec.pop("unix") - t0, 6)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+        rec["source"] = "uav-fault"
+        recs.append(rec)
+    return recs
+
+
+def _request(port: int, msg: dict) -> dict | None:
+    try:
+        return request_sync(HOST, port, msg, timeout=2.0)
+    except (OSError, ValueError):
+        return None
+
+
+def _bin(name: str) -> str:
+    """A console script next to this interpreter (the venv), else on PATH."""
+    here = Path(sys.executable).parent / name
+    return str(here) if here.exists() else (shutil.which(name) or name)
+
+
+class _Terminated(Exception):
+    pass
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise _Terminated()
+
+
+def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = True) -> dict:
+    """Run the scenario with real processes; write the run directory and return its summary."""
+    from launcher.rundir import write_run
+    from launcher.summary import summarize
+
+    scn = load_scenario(scenario_path)
+    seed = scn.mission_file.seed if seed is None else seed
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(scenario_path, out / "scenario.toml")
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    wall0 = time.perf_counter()
+    view = LiveView(scn.name, scn.mission_file.duration_s)
+    run = RealRun(scn, out, seed, view)
+    interrupted = None
+    try:
+        with view:
+            try:
+                run.start()
+                run.run()
+            except (KeyboardInterrupt, _Terminated):
+                interrupted = "interrupted"
+            finally:
+                run.stop()
+    except (LaunchError, ChildCrashed) as err:
+        _finish(run, scn, seed, wall0, write_run, summarize, plots=False)
+        print(f"uav-launch: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    summary = _finish(run, scn, seed, wall0, write_run, summarize, plots=plots and interrupted is None)
+    if interrupted:
+        print(f"uav-launch: {interrupted}; partial run written to {out}", file=sys.stderr)
+        raise SystemExit(130)
+    return summary
+
+
+def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, write_run, summarize, plots: bool) -> dict:
+    events = run.rec.events + run.agent_events() + live_faults(run.out, run.t0 or 0.0)
+    events.sort(key=lambda e: e["t"])
+    summary = summarize(scn, "real", seed, events, run.rec.telemetry, time.perf_counter() - wall0)
+    write_run(run.out, summary, events, run.rec.telemetry)
+    offs = run.rec.clock_offsets
+    info = {"t0_unix": run.t0, "wall_time_s": summary.get("wall_time_s"), "telemetry_rows": len(run.rec.telemetry),
+            "sitl_clock_minus_wall_s": {"min": round(min(offs), 4), "max": round(max(offs), 4)} if offs else None}
+    (run.out / "run.json").write_text(json.dumps(info, indent=2) + "\n")
+    if plots:
+        from launcher.plots import render_all
+
+        render_all(run.out, scn)
+    return summary
