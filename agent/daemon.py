@@ -195,6 +195,7 @@ class Daemon:
 
     def status(self) -> dict[str, Any]:
         core = self.core.status()
+        self.transport.refresh_kernel_drops()
         return {
             **core,
             "transport": {

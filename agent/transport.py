@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import ipaddress
+import os
 import socket
 import struct
 from dataclasses import dataclass, field
@@ -34,6 +35,16 @@ Address = tuple[str, int]
 
 DEFAULT_PEERS = "127.255.255.255:47000"
 MAX_UDP_PAYLOAD = 65507
+# A swarm of 100 relaying full tables delivers ~800 datagrams per 0.5 s period; the kernel
+# default (~208 KiB) overflows on bursts, so ask for more (capped by net.core.rmem_max).
+RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
+
+
+def _grow_receive_buffer(sock: socket.socket) -> None:
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+    except OSError:
+        pass
 
 
 class EndpointError(ValueError):
@@ -128,6 +139,7 @@ class TransportCounters:
     dropped_malformed: int = 0  # raised by the consumer (the core rejected it with an exception)
     send_errors: int = 0
     receive_errors: int = 0
+    kernel_drops: int = 0  # receive-queue overflows of our sockets (/proc/net/udp), -1 if unknown
     senders: set = field(default_factory=set)
 
     def as_dict(self) -> dict:
@@ -143,6 +155,7 @@ class TransportCounters:
             "dropped": self.dropped_oversize + self.dropped_unknown_sender + self.dropped_malformed,
             "send_errors": self.send_errors,
             "receive_errors": self.receive_errors,
+            "kernel_drops": self.kernel_drops,
             "sender_addresses": len(self.senders),
         }
 
@@ -201,6 +214,7 @@ class UdpTransport:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             sock.bind((self.bind_host, self.bind_port))
+            _grow_receive_buffer(sock)
             sock.setblocking(False)
             self._rx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=sock)
             self._tx = self._rx
@@ -217,6 +231,7 @@ class UdpTransport:
                 iface = self.bind_host if self.bind_host != "0.0.0.0" else "0.0.0.0"
                 mreq = struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton(iface))
                 rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            _grow_receive_buffer(rx)
             rx.setblocking(False)
 
             tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -252,6 +267,29 @@ class UdpTransport:
         if self._rx is None:
             return None
         return tuple(self._rx.get_extra_info("sockname")[:2])  # type: ignore[return-value]
+
+    def refresh_kernel_drops(self) -> int:
+        """Datagrams the kernel dropped because our receive queue was full (Linux /proc/net/udp)."""
+        inodes = set()
+        for t in (self._rx, self._tx):
+            sock = t.get_extra_info("socket") if t is not None else None
+            if sock is not None:
+                try:
+                    inodes.add(str(os.fstat(sock.fileno()).st_ino))
+                except OSError:
+                    pass
+        total = 0
+        try:
+            with open("/proc/net/udp", encoding="ascii") as f:
+                next(f)
+                for line in f:
+                    cols = line.split()
+                    if len(cols) >= 13 and cols[9] in inodes:
+                        total += int(cols[12])
+        except (OSError, ValueError, StopIteration):
+            total = -1
+        self.counters.kernel_drops = total
+        return total
 
     def close(self) -> None:
         self.sending = False

@@ -1,0 +1,208 @@
+"""CPU and memory of one uav-agent process with N simulated peers, uvloop vs asyncio.
+
+    .venv/bin/python benchmarks/bench_agent.py                 # N = 10 and 100, both loops
+    .venv/bin/python benchmarks/bench_agent.py --n 100 --measure-s 30
+
+For each (N, event loop) one real uav-agent process flies one vehicle of a real uav-sitl
+process (MAVLink over TCP: telemetry in, setpoints out) while a sender process broadcasts
+heartbeats of N peers every T = 0.5 s on loopback, built with the core's own encoder
+(agent.heartbeat.encode). With ``--relay full`` (default) every peer sends its whole fused
+table, as the protocol does (N entries each, split over datagrams by the budget); with
+``--relay own`` only its own entry (a lower bound).
+
+CPU% is the agent's utime+stime delta (/proc/PID/stat) over the wall-clock window after a
+warm-up; RSS is VmRSS at the end of the window and VmHWM (peak). Loopback only, bounded in
+time, stops by itself.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+PERIOD_S = 0.5
+
+MISSION = """
+duration_s = 86400
+[mission]
+altitude_m = 20.0
+[protocol]
+heartbeat_period_s = {period}
+max_swarm_size = 256
+[[targets]]
+id = 0
+priority = 1
+points = [[10, 0]]
+[[uavs]]
+id = 1
+home = [0, 0]
+target = 0
+"""
+
+
+def sender(n: int, port: int, period: float, relay: str, seconds: float) -> None:
+    """Broadcast heartbeats of n peers (IDs 1000..) every period, for at most ``seconds``."""
+    from agent import heartbeat as hb
+
+    entries = hb.empty_entries(n)
+    entries["uav"] = [1000 + i for i in range(n)]
+    entries["valency"] = n
+    entries["total"] = n + 1
+    entries["mode"] = int(hb.Mode.ON_TARGET)
+    entries["replacement"] = hb.NONE_ID
+    entries["target"] = hb.NONE_ID
+    entries["want"] = hb.NONE_ID
+    for i in range(n):  # a grid well away from the agent's own target
+        entries["f"][i] = (400 + 40 * (i % 10), 400 + 40 * (i // 10), 20.0, 0, 0, 0, 0)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    s.bind(("127.0.0.1", 0))
+    dest = ("127.255.255.255", port)
+    seqs = [0] * n
+    end = time.monotonic() + seconds
+    next_t = time.monotonic()
+    # peers are not synchronised: peer i sends at phase i/n of the period
+    while time.monotonic() < end:
+        for i in range(n):
+            time.sleep(max(0.0, next_t + period * i / n - time.monotonic()))
+            now_us = int(time.time() * 1e6)
+            entries["gps_us"] = now_us
+            others = entries[:0] if relay == "own" else (entries[:i] if i == n - 1 else
+                                                        hb.np.concatenate((entries[:i], entries[i + 1:])))
+            for dg in hb.encode(1000 + i, seqs[i], now_us, entries[i:i + 1], others):
+                s.sendto(dg, dest)
+                seqs[i] += 1
+        next_t += period
+
+
+def _free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _free_udp() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _mem_mb(pid: int) -> tuple[float, float]:
+    kv = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        k, _, v = line.partition(":")
+        kv[k] = v.strip()
+    return int(kv["VmRSS"].split()[0]) / 1024, int(kv["VmHWM"].split()[0]) / 1024
+
+
+def _status(port: int) -> dict | None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(1.0)
+        try:
+            s.sendto(b'{"op":"status"}', ("127.0.0.1", port))
+            return json.loads(s.recvfrom(65536)[0])
+        except OSError:
+            return None
+
+
+def run_one(n: int, loop: str, vehicle_port: int, tmp: Path, args) -> dict:
+    mission = tmp / "mission.toml"
+    mission.write_text(MISSION.format(period=PERIOD_S))
+    hb_port, status_port = _free_udp(), _free_udp()
+    agent = subprocess.Popen(
+        [str(BIN / "uav-agent"), "--id", "1", "--mavlink", f"tcp:127.0.0.1:{vehicle_port}", "--mission", str(mission),
+         "--peers", f"127.255.255.255:{hb_port}", "--bind", "127.0.0.1", "--status", f"127.0.0.1:{status_port}",
+         "--loop", loop, "--clock-wait", "0", "--log-level", "warning", "--log-file", str(tmp / f"agent-{n}-{loop}.log")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    send = subprocess.Popen(
+        [sys.executable, __file__, "--sender", str(n), str(hb_port), args.relay,
+         str(args.warmup_s + args.measure_s + 10)],
+        stdout=subprocess.DEVNULL,
+    )
+    try:
+        time.sleep(args.warmup_s)
+        st0 = _status(status_port) or {}
+        c0, w0 = _cpu_s(agent.pid), time.monotonic()
+        time.sleep(args.measure_s)
+        c1, w1 = _cpu_s(agent.pid), time.monotonic()
+        rss, hwm = _mem_mb(agent.pid)
+        st1 = _status(status_port) or {}
+    finally:
+        send.terminate()
+        agent.send_signal(signal.SIGTERM)
+        agent.wait(10)
+        send.wait(10)
+    tin0 = (st0.get("transport") or {}).get("datagrams_in", 0)
+    tin1 = (st1.get("transport") or {}).get("datagrams_in", 0)
+    return {
+        "n": n, "loop": loop, "cpu_pct": 100.0 * (c1 - c0) / (w1 - w0), "rss_mb": rss, "peak_rss_mb": hwm,
+        "datagrams_per_s": (tin1 - tin0) / (w1 - w0), "peers": len(st1.get("peers", [])),
+        "phase": (st1.get("vehicle") or {}).get("phase"),
+        "kernel_drops": (st1.get("transport") or {}).get("kernel_drops", 0) - (st0.get("transport") or {}).get("kernel_drops", 0),
+    }
+
+
+def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--sender":
+        sender(int(sys.argv[2]), int(sys.argv[3]), PERIOD_S, sys.argv[4], float(sys.argv[5]))
+        return 0
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--n", default="10,100", help="peer counts (default 10,100)")
+    p.add_argument("--loops", default="uvloop,asyncio")
+    p.add_argument("--warmup-s", type=float, default=10.0)
+    p.add_argument("--measure-s", type=float, default=20.0)
+    p.add_argument("--relay", choices=("full", "own"), default="full")
+    args = p.parse_args()
+    ns = [int(v) for v in args.n.split(",")]
+    loops = args.loops.split(",")
+    runs = [(n, lp) for n in ns for lp in loops]
+    for _ in range(200):
+        base = random.randrange(20000, 60000 - 10 * len(runs))
+        if all(_free(base + 10 * i) for i in range(len(runs))):
+            break
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        sitl = subprocess.Popen(
+            [str(BIN / "uav-sitl"), "--count", str(len(runs)), "--homes", ";".join("0,0" for _ in runs),
+             "--boot-delay", "1", "--base-port", str(base), "--no-udp", "--control", "off"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )
+        try:
+            deadline = time.monotonic() + 30
+            while _free(base + 10 * (len(runs) - 1)):
+                if time.monotonic() > deadline or sitl.poll() is not None:
+                    print("uav-sitl did not start", file=sys.stderr)
+                    return 1
+                time.sleep(0.1)
+            results = [run_one(n, lp, base + 10 * i, tmp, args) for i, (n, lp) in enumerate(runs)]
+        finally:
+            sitl.terminate()
+            sitl.wait(10)
+    print(f"uav-agent, T = {PERIOD_S} s, relay = {args.relay}, warm-up {args.warmup_s:g} s, window {args.measure_s:g} s")
+    print(f"{'N':>4} {'loop':<8} {'CPU % core':>10} {'RSS MB':>7} {'peak MB':>8} {'dgram/s':>8} {'peers':>6} {'drops':>6} {'vehicle':<8}")
+    for r in results:
+        print(f"{r['n']:>4} {r['loop']:<8} {r['cpu_pct']:>10.2f} {r['rss_mb']:>7.1f} {r['peak_rss_mb']:>8.1f} "
+              f"{r['datagrams_per_s']:>8.0f} {r['peers']:>6} {r['kernel_drops']:>6} {r['phase'] or '-':<8}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
