@@ -461,6 +461,7 @@ class VehicleDriver:
         ready_timeout_s: float | None = None,
         takeoff_timeout_s: float = 120.0,
         max_backoff_s: float = 5.0,
+        signing_key: bytes | None = None,
     ) -> None:
         self.conn = conn
         self.origin = origin
@@ -481,6 +482,10 @@ class VehicleDriver:
 
         self.mav = mavlink.MAVLink(self, srcSystem=source_system or 1, srcComponent=source_component)
         self.mav.robust_parsing = True
+        if signing_key is not None:  # MAVLink 2 signing: sign every frame, refuse unsigned or badly signed ones
+            from agent.security import enable_mavlink_signing
+
+            enable_mavlink_signing(self.mav, signing_key)
         self._fixed_target = target_system
         self.target_system: int | None = target_system
         self.target_component: int = 1
