@@ -255,7 +255,7 @@ class RealRun:
                 self.last_status[u] = s
         if st is not None:
             gps = st["time_unix_us"] / 1e6
-            self.rec.clock_offsets.append(gps - time.time())
+            self.rec.clock_offsets.append(round(gps - time.time(), 4))
             t = round(gps - (self.t0 or 0.0), 3)
             by_sysid = {v["sysid"]: v for v in st["vehicles"]}
             for u in self.uavs:
@@ -431,7 +431,7 @@ def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, write_run, sum
     write_run(run.out, summary, events, run.rec.telemetry)
     offs = run.rec.clock_offsets
     info = {"t0_unix": run.t0, "wall_time_s": summary.get("wall_time_s"), "telemetry_rows": len(run.rec.telemetry),
-            "sitl_clock_minus_wall_s": {"min": round(min(offs), 4), "max": round(max(offs), 4)} if offs else None}
+            "sitl_clock_minus_wall_s": {"min": min(offs), "max": max(offs), "samples": offs} if offs else None}
     (run.out / "run.json").write_text(json.dumps(info, indent=2) + "\n")
     if plots:
         from launcher.plots import render_all
