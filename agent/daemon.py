@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agent import security
 from agent.core import Agent, Setpoint, VehicleSample
 from agent.logging import get_logger, log_event
 from agent.mission import Mission
@@ -49,6 +50,8 @@ class DaemonOptions:
     accept_from: list[str] = field(default_factory=list)
     key_file: Path | None = None
     loop_name: str = "asyncio"
+    swarm_keys: security.SwarmKeys | None = None  # loaded from key_file when not given
+    vehicle_key: bytes | None = None  # MAVLink 2 signing key of the vehicle link
 
 
 class GpsClock:
@@ -143,7 +146,12 @@ class Daemon:
         self.opts = opts
         self.cfg = opts.protocol
         self.log = get_logger(uav=opts.uav_id)
-        self.core = Agent(opts.uav_id, opts.mission, opts.protocol)
+        keys = opts.swarm_keys
+        if keys is None and opts.key_file is not None:
+            keys = security.load_key_file(opts.key_file)
+        self.verifier = security.Verifier.for_config(keys, opts.protocol) if keys is not None else None
+        tagger = security.Tagger(keys) if keys is not None else None
+        self.core = Agent(opts.uav_id, opts.mission, opts.protocol, tagger=tagger, verifier=self.verifier)
         self.clock = GpsClock(self.log)
         self.transport = UdpTransport(
             opts.peers,
@@ -162,6 +170,7 @@ class Daemon:
             on_link=self._on_vehicle_link,
             on_time=self.clock.observe,
             log=self.log.bind(src="vehicle"),
+            signing_key=opts.vehicle_key,
         )
         self.stopping = asyncio.Event()
         self.started_mono = time.monotonic()
@@ -206,6 +215,10 @@ class Daemon:
                 "dropped_before_clock": self.dropped_before_clock,
             },
             "vehicle": self.vehicle.status(),
+            "security": {
+                "heartbeats": None if self.verifier is None else self.verifier.status(),
+                "vehicle_signing": security.mavlink_signing_status(self.vehicle.mav),
+            },
             "clock": {
                 "source": self.clock.source,
                 "gps_time": round(self.clock.now(), 3) if self.clock.ready else None,
@@ -344,9 +357,13 @@ class Daemon:
             lost_after_s=self.cfg.lost_after_s,
             pid=os.getpid(),
         )
-        if self.opts.key_file is not None:
-            self.log.warning("key_file_unused", src="daemon", path=str(self.opts.key_file),
-                             detail="heartbeat authentication is not enabled in this version")
+        if self.verifier is None:
+            self.log.warning("heartbeats_unauthenticated", src="daemon", detail="no --key-file: anyone on the network can send heartbeats")
+        else:
+            self.log.info("heartbeats_authenticated", src="daemon", key_ids=self.verifier.keys.ids,
+                          signing_key_id=self.verifier.keys.signing_id)
+        if self.opts.vehicle_key is not None:
+            self.log.info("vehicle_link_signed", src="daemon")
         vehicle_task = asyncio.create_task(self.vehicle.run(), name="vehicle")
         tick_task = asyncio.create_task(self._tick_loop(), name="tick")
         stop_task = asyncio.create_task(self.stopping.wait())
