@@ -49,7 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='JSON-lines status socket (UDP) on loopback, e.g. 127.0.0.1:47514, or "off" (default)')
     p.add_argument("--safe-state", choices=("hold", "rtl"), default="hold",
                    help="what the vehicle does when the agent stops: hold (LOITER) or rtl (default hold)")
-    p.add_argument("--key-file", metavar="FILE", help="heartbeat authentication key (reserved)")
+    p.add_argument("--key-file", metavar="FILE",
+                   help="swarm key file: heartbeats are signed and only authentic ones accepted (docs/security.md)")
+    p.add_argument("--vehicle-key-file", metavar="FILE",
+                   help="MAVLink 2 signing key file for the vehicle link (docs/security.md)")
     p.add_argument("--clock-wait", type=float, default=30.0, metavar="S",
                    help="seconds to wait for GPS time from the vehicle before using system time (default 30)")
     p.add_argument("--loop", choices=("auto", "uvloop", "asyncio"), default="auto",
@@ -98,14 +101,20 @@ def parse_options(argv: list[str] | None):
             ipaddress.IPv4Network(net, strict=False)
         except ValueError as exc:
             raise UsageError(f"--accept-from: {exc}") from None
-    key_file = None
-    if args.key_file:
-        key_file = Path(args.key_file)
-        try:
-            if not key_file.read_bytes():
-                raise UsageError(f"--key-file {key_file}: file is empty")
-        except OSError as exc:
-            raise UsageError(f"--key-file {key_file}: cannot read: {exc.strerror or exc}") from None
+    from agent.security import KeyFileError, load_key_file, load_single_key
+
+    key_file = Path(args.key_file) if args.key_file else None
+    swarm_keys = vehicle_key = None
+    try:
+        if key_file is not None:
+            swarm_keys = load_key_file(key_file)
+    except KeyFileError as exc:
+        raise UsageError(f"--key-file {exc}") from None
+    try:
+        if args.vehicle_key_file:
+            vehicle_key = load_single_key(args.vehicle_key_file)
+    except KeyFileError as exc:
+        raise UsageError(f"--vehicle-key-file {exc}") from None
     try:
         mission, protocol, mf = load_mission(args.mission, uav_id)
     except MissionFileError as exc:
@@ -124,6 +133,8 @@ def parse_options(argv: list[str] | None):
         clock_wait_s=args.clock_wait,
         accept_from=list(args.accept_from),
         key_file=key_file,
+        swarm_keys=swarm_keys,
+        vehicle_key=vehicle_key,
     )
     return args, opts
 
