@@ -90,7 +90,7 @@ def read_key_file(path: str | os.PathLike[str]) -> bytes:
     try:
         fd = os.open(p, os.O_RDONLY)
     except FileNotFoundError:
-        raise KeyFileError(f"{p}: no such file") from None
+        raise KeyFileError(f"{p}: cannot read: no such file") from None
     except IsADirectoryError:
         raise KeyFileError(f"{p}: is a directory, not a key file") from None
     except OSError as exc:
