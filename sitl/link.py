@@ -105,6 +105,9 @@ class VehicleLink:
         self.udp_heard_at: float | None = None
         self.parsers: dict[object, mavlink.MAVLink] = {}
         self.garbled_bytes = 0
+        self.signing_key: bytes | None = None  # MAVLink 2 signing: commands must carry a good signature
+        self.signature_rejected = 0
+        self._streams: dict = {}  # signing timestamps per (link, system, component), shared by every client
         self.rx_messages = 0
         self.tx_messages = 0
         self.dropped = 0
@@ -187,17 +190,22 @@ class VehicleLink:
         """Bytes from one client (a TCP connection or a UDP address): decode, fault, deliver."""
         parser = self.parsers.get(key)
         if parser is None:
-            parser = self.parsers[key] = _parser()
+            parser = self.parsers[key] = _parser(self.signing_key, self._streams)
         try:
             messages = parser.parse_buffer(data) or []
         except Exception as exc:  # noqa: BLE001 - a codec failure must never stop the vehicle
             log.warning("vehicle %d: undecodable input (%s), parser reset", self.vehicle.sysid, exc)
             self.garbled_bytes += len(data)
-            self.parsers[key] = _parser()
+            self.parsers[key] = _parser(self.signing_key, self._streams)
             return
         for msg in messages:
             if msg.get_type() == "BAD_DATA":
-                self.garbled_bytes += len(msg.data)
+                if self.signing_key is not None and getattr(msg, "reason", "") == "Invalid signature":
+                    self.signature_rejected += 1
+                else:
+                    self.garbled_bytes += len(msg.data)
+            elif self.signing_key is not None and not msg.get_signed():
+                self.signature_rejected += 1  # e.g. an unknown message ID, which pymavlink passes unchecked
             elif self.faults.any:
                 if not self._passes():
                     self.dropped += 1
@@ -240,6 +248,8 @@ class VehicleLink:
             **self.vehicle.status(),
             "faults": self.faults.to_dict(),
             "garbled_bytes": self.garbled_bytes,
+            "signing": self.signing_key is not None,
+            "signature_rejected": self.signature_rejected,
             "rx_messages": self.rx_messages,
             "tx_messages": self.tx_messages,
             "dropped": self.dropped,
@@ -251,9 +261,15 @@ class VehicleLink:
         }
 
 
-def _parser() -> mavlink.MAVLink:
+def _parser(signing_key: bytes | None = None, streams: dict | None = None) -> mavlink.MAVLink:
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True  # bad bytes come back as BAD_DATA, which we count
+    if signing_key is not None:
+        from agent.security import enable_mavlink_signing
+
+        enable_mavlink_signing(parser, signing_key, sign_outgoing=False)
+        if streams is not None:  # a replay over a new connection meets the same timestamps
+            parser.signing.stream_timestamps = streams
     return parser
 
 
