@@ -36,6 +36,7 @@ class ServerConfig:
     control: tuple[str, int] | None = ("127.0.0.1", 5750)
     tlog_dir: Path | None = None
     seed: int | None = None
+    signing_key: bytes | None = None  # MAVLink 2 signing: sign telemetry, accept only signed commands
 
     def tcp_port(self, index: int) -> int:
         return self.base_port + 10 * index
@@ -74,6 +75,11 @@ class Swarm:
             if self.config.tlog_dir is not None:
                 tlog = TlogWriter(self.config.tlog_dir / f"vehicle-{vcfg.sysid}.tlog")
             link = VehicleLink(vehicle, loop, random.Random(rng.random()), self.gps_us, lambda: self.sim_time, tlog)
+            if self.config.signing_key is not None:
+                from agent.security import enable_mavlink_signing
+
+                enable_mavlink_signing(vehicle.mav, self.config.signing_key)
+                link.signing_key = self.config.signing_key
             self.links.append(link)
             await self._open_endpoints(loop, index, link)
 
