@@ -47,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="parameter default for every vehicle, repeatable (e.g. FS_GCS_ENABLE=1)")
     p.add_argument("--seed", type=int, help="seed of the loss-fault randomness")
+    p.add_argument("--signing-key", type=Path, metavar="FILE",
+                   help="MAVLink 2 signing key file: sign telemetry, refuse unsigned or badly signed commands")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -112,7 +114,18 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         vehicles=vehicles, origin=origin, bind=args.bind, base_port=args.base_port,
         out_host=None if args.no_udp else args.out_host, out_base_port=args.out_base_port,
         rate_hz=args.rate, speedup=args.speedup, control=_parse_control(args.control),
-        tlog_dir=args.tlog_dir, seed=args.seed)
+        tlog_dir=args.tlog_dir, seed=args.seed, signing_key=_signing_key(args.signing_key))
+
+
+def _signing_key(path: Path | None) -> bytes | None:
+    if path is None:
+        return None
+    from agent.security import KeyFileError, load_single_key
+
+    try:
+        return load_single_key(path)
+    except KeyFileError as exc:
+        raise UsageError(f"--signing-key {exc}") from None
 
 
 def _check_numbers(args: argparse.Namespace, count: int) -> None:
