@@ -544,3 +544,75 @@ def test_vehicle_driver_intake_never_raises(chunks, keyed):
         d._on_bytes(hbeat + c)
     if keyed:  # an unsigned autopilot is never taken for the vehicle
         assert d.target_system is None
+
+
+# -- the simulated autopilot with a signing key -------------------------------------------
+
+
+def sitl_link(key):
+    import asyncio
+    import random
+
+    from sitl.link import VehicleLink
+    from sitl.vehicle import Vehicle, VehicleConfig
+
+    loop = asyncio.new_event_loop()
+    vehicle = Vehicle(VehicleConfig(5, (0.0, 0.0), boot_delay_s=0.1), lambda t=None: int(T0 * 1e6))
+    link = VehicleLink(vehicle, loop, random.Random(0), lambda: int(T0 * 1e6), lambda: 1.0)
+    if key is not None:
+        sec.enable_mavlink_signing(vehicle.mav, key)
+        link.signing_key = key
+    return link, loop
+
+
+def sitl_cmd(mav):
+    return mav.command_long_encode(5, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                                   0, 0, 0, 0, 0, 0).pack(mav)
+
+
+def test_sitl_with_a_key_refuses_unsigned_forged_and_replayed_commands_and_signs_replies():
+    link, loop = sitl_link(KEY_A)
+    try:
+        gcs = mavlink.MAVLink(None, srcSystem=200, srcComponent=191)
+        sec.enable_mavlink_signing(gcs, KEY_A)
+        outsider = mavlink.MAVLink(None, srcSystem=200, srcComponent=191)
+        sec.enable_mavlink_signing(outsider, KEY_X)
+        plain = mavlink.MAVLink(None, srcSystem=200, srcComponent=191)
+        good = sitl_cmd(gcs)
+        link.receive("a", good)
+        assert link.rx_messages == 1
+        link.receive("a", good)  # replay on the same connection
+        link.receive("b", good)  # and over a fresh one
+        link.receive("b", sitl_cmd(plain))
+        link.receive("b", sitl_cmd(outsider))
+        assert link.rx_messages == 1 and link.signature_rejected == 4
+        link.receive("b", sitl_cmd(gcs))
+        assert link.rx_messages == 2 and link.status()["signing"] is True
+        got = []
+        link._deliver = lambda packets: got.extend(packets)
+        link.vehicle.outbox.append(link.vehicle.mav.heartbeat_encode(2, 3, 0, 0, 0))
+        link.flush()
+        rx = mavlink.MAVLink(None)
+        sec.enable_mavlink_signing(rx, KEY_A, sign_outgoing=False)
+        assert got and all(m.get_signed() for m in rx.parse_buffer(b"".join(got)))
+    finally:
+        loop.close()
+
+
+def test_sitl_without_a_key_accepts_unsigned_commands():
+    link, loop = sitl_link(None)
+    try:
+        link.receive("a", sitl_cmd(mavlink.MAVLink(None, srcSystem=200, srcComponent=191)))
+        assert link.rx_messages == 1 and link.signature_rejected == 0
+    finally:
+        loop.close()
+
+
+def test_sitl_and_agent_cli_refuse_bad_signing_key_files(tmp_path):
+    from sitl.cli import main as sitl_main
+
+    bad = write(tmp_path, KEY_A, mode=0o644)
+    assert sitl_main(["--signing-key", str(bad), "--control", "off"]) == 2
+    short = write(tmp_path, KEY_A[:16].hex().encode(), name="short.key")
+    assert sitl_main(["--signing-key", str(short), "--control", "off"]) == 2
+    assert sitl_main(["--signing-key", str(tmp_path / "missing.key"), "--control", "off"]) == 2
