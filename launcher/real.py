@@ -47,11 +47,16 @@ TELEMETRY_PERIOD_S = 1.0
 SITL_PARAMS = {"LAND_SPEED": 150}
 LAND_WAIT_S = 60.0  # after the scenario's duration, how long to wait for every vehicle to land
 START_TIMEOUT_S = 30.0
+START_ATTEMPTS = 3
 STATUS_TIMEOUT_S = 0.4
 
 
 class LaunchError(RuntimeError):
     """The swarm could not be started or kept running; the message says which part and why."""
+
+
+class _ExitedEarly(LaunchError):
+    pass
 
 
 @dataclass
@@ -63,6 +68,8 @@ class Ports:
     heartbeat: dict[int, int]
     status: dict[int, int]
 
+    taken: set[int] = field(default_factory=set)
+
     @classmethod
     def allocate(cls, uavs: list[int]) -> "Ports":
         taken: set[int] = set()
@@ -70,11 +77,21 @@ class Ports:
         return cls(
             sitl_base=base,
             sitl_control=prefer_port(SITL_CONTROL, taken),
-            medium_listen=prefer_port(MEDIUM_LISTEN[1], taken),
+            medium_listen=free_port(taken=taken),
             medium_control=prefer_port(MEDIUM_CONTROL[1], taken),
             heartbeat={u: free_port(taken=taken) for u in uavs},
             status={u: free_port(taken=taken) for u in uavs},
+            taken=taken,
         )
+
+    def move_sitl(self, n: int) -> None:
+        """New sitl ports after a start that lost a race for them to another process."""
+        self.sitl_base = free_port_block(n, 10, self.taken)
+        self.sitl_control = free_port(taken=self.taken)
+
+    def move_medium(self) -> None:
+        self.medium_listen = free_port(taken=self.taken)
+        self.medium_control = free_port(taken=self.taken)
 
 
 @dataclass
@@ -112,13 +129,24 @@ class RealRun:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "tlogs").mkdir(exist_ok=True)
         (self.out / "faults.jsonl").unlink(missing_ok=True)
+        self._retry(self._start_sitl, lambda: self.ports.move_sitl(len(self.uavs)))
+        self._retry(self._start_medium, self.ports.move_medium)
         self._write_control()
-        self._start_sitl()
-        self._start_medium()
         self.t0 = time.time()
         for u in self.uavs:
             if u not in self.scn.inserted:
                 self.start_agent(u)
+
+    def _retry(self, start, move) -> None:
+        """Start a child; if it dies at start-up (a port taken meanwhile), move its ports and retry."""
+        for attempt in range(START_ATTEMPTS):
+            try:
+                return start()
+            except _ExitedEarly:
+                if attempt == START_ATTEMPTS - 1:
+                    raise
+                self.sup.children[-1].expected_exit = True
+                move()
 
     def _write_control(self) -> None:
         """control.json: where uav-fault finds this run's control interfaces."""
@@ -172,7 +200,7 @@ class RealRun:
         while not pred():
             for c in children:
                 if c.proc.poll() is not None:
-                    raise LaunchError(f"{c.name} exited with code {c.proc.returncode} before {what} (see {self.out})")
+                    raise _ExitedEarly(f"{c.name} exited with code {c.proc.returncode} before {what} (see {self.out})")
             if time.monotonic() > deadline:
                 raise LaunchError(f"{what}: not reached within {START_TIMEOUT_S:.0f} s (see {self.out})")
             time.sleep(0.1)

@@ -1,0 +1,169 @@
+"""uav-launch leaves nothing behind: no child process and no bound port, however the run ends.
+
+Three endings of a short real-mode run (two UAVs): the scenario's normal end, Ctrl-C
+(SIGINT) to uav-launch in the middle of the run, and a child that crashes (SIGKILL to one
+agent). After each, no process whose command line names the run directory may remain, and
+every port in the run's control.json can be bound again.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.integration
+BIN = Path(sys.executable).parent
+
+SCENARIO = """
+name = "cleanup"
+duration_s = {duration}
+seed = 1
+
+[mission]
+altitude_m = 10.0
+
+[protocol]
+heartbeat_period_s = 0.5
+control_period_s = 0.1
+safe_altitude_m = 25.0
+cruise_speed_mps = 5.0
+
+[[targets]]
+id = 0
+priority = 1
+points = [[0, 20]]
+
+[[targets]]
+id = 1
+priority = 3
+points = [[20, 20]]
+
+[[uavs]]
+id = 1
+home = [0, 0]
+target = 0
+
+[[uavs]]
+id = 2
+home = [20, 0]
+target = 1
+"""
+
+
+def children_of(run: Path) -> list[str]:
+    """Command lines of live processes that name the run directory (our children do)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().split(")")[-1].split()[0]
+        except OSError:
+            continue
+        if str(run) in cmd and state != "Z":
+            out.append(f"{d.name}: {cmd}")
+    return out
+
+
+def ports_of(run: Path) -> list[tuple[int, int]]:
+    """(port, socket type) of everything the run listened on."""
+    info = json.loads((run / "control.json").read_text())
+    tcp = [info["sitl"]["control"][1], info["medium"]["control"][1]]
+    tcp += [info["sitl"]["base_port"] + 10 * i for i in range(len(info["uavs"]))]
+    udp = [info["medium"]["listen"][1]]
+    udp += [p for a in info["agents"].values() for p in (a["heartbeat"][1], a["status"][1])]
+    return [(p, socket.SOCK_STREAM) for p in tcp] + [(p, socket.SOCK_DGRAM) for p in udp]
+
+
+def assert_clean(run: Path) -> None:
+    deadline = time.monotonic() + 10
+    while (left := children_of(run)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not left, left
+    for port, kind in ports_of(run):
+        with socket.socket(socket.AF_INET, kind) as s:
+            if kind == socket.SOCK_STREAM:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT is not a bound port
+            s.bind(("127.0.0.1", port))
+
+
+def agent_status(run: Path, uav: int) -> dict | None:
+    info = json.loads((run / "control.json").read_text())
+    port = info["agents"][str(uav)]["status"][1]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(0.5)
+        try:
+            s.sendto(b'{"op":"status"}', ("127.0.0.1", port))
+            return json.loads(s.recvfrom(65536)[0])
+        except OSError:
+            return None
+
+
+def start(tmp_path: Path, duration: float) -> tuple[subprocess.Popen, Path]:
+    scn = tmp_path / "cleanup.toml"
+    scn.write_text(SCENARIO.format(duration=duration))
+    run = tmp_path / "run"
+    proc = subprocess.Popen([str(BIN / "uav-launch"), str(scn), "--out", str(run), "--no-plots"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, run
+
+
+def wait_flying(proc: subprocess.Popen, run: Path, timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        if (run / "control.json").exists():
+            st = [agent_status(run, u) for u in (1, 2)]
+            if all(s and s.get("mode") in ("TRANSIT", "ON_TARGET") for s in st):
+                return
+        time.sleep(0.3)
+    raise AssertionError("agents not flying")
+
+
+def test_normal_end_leaves_nothing(tmp_path: Path) -> None:
+    proc, run = start(tmp_path, 12)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["mode"] == "real" and summary["violations"] == []
+    assert (run / "agent-1.log").stat().st_size > 0 and (run / "tlogs" / "vehicle-1.tlog").stat().st_size > 0
+    assert_clean(run)
+
+
+def test_sigint_mid_run_leaves_nothing(tmp_path: Path) -> None:
+    proc, run = start(tmp_path, 300)
+    try:
+        wait_flying(proc, run)
+        assert children_of(run), "children should be running"
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    assert (run / "summary.json").exists()  # the partial run is written
+    assert_clean(run)
+
+
+def test_crashed_child_stops_the_run(tmp_path: Path) -> None:
+    proc, run = start(tmp_path, 300)
+    try:
+        wait_flying(proc, run)
+        pid = agent_status(run, 2)["daemon"]["pid"]
+        os.kill(pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1
+    assert "uav-agent 2" in err and "exited" in err
+    assert_clean(run)
