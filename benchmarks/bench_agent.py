@@ -142,6 +142,8 @@ def run_one(n: int, loop: str, vehicle_port: int, tmp: Path, args) -> dict:
         st0 = _status(status_port) or {}
         c0, w0 = _cpu_s(agent.pid), time.monotonic()
         time.sleep(args.measure_s)
+        if agent.poll() is not None:
+            raise RuntimeError(f"uav-agent exited with {agent.returncode}; see {tmp}/agent-{n}-{loop}.log")
         c1, w1 = _cpu_s(agent.pid), time.monotonic()
         rss, hwm = _mem_mb(agent.pid)
         st1 = _status(status_port) or {}
