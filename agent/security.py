@@ -12,7 +12,7 @@ roll over to a new key while the old one is still accepted.
   goes into the header.
 * :class:`Verifier` is the Agent's ``verifier``: ``verifier(datagram, now)`` returns None
   for an authentic, fresh datagram, else the reason it is refused ('unsigned',
-  'unknown_key', 'bad_tag', 'replay', 'future', 'peers_full'). The tag is checked first;
+  'unknown_key', 'bad_tag', 'own', 'replay', 'future', 'peers_full'). The tag is checked first;
   only a datagram with a good tag may create or move a sender's replay window.
 * :func:`enable_mavlink_signing` turns on MAVLink 2 signing on a pymavlink ``MAVLink``
   object, with a signature check that verifies before it touches the stream timestamps.
@@ -256,6 +256,7 @@ class Verifier:
         max_age_s: float = 4.0,
         reorder_s: float = 1.0,
         per_sender: int = 64,
+        own_id: int | None = None,
     ) -> None:
         if max_senders < 1 or per_sender < 2 or future_s < 0 or max_age_s <= 0 or reorder_s < 0:
             raise ValueError("bad replay window parameters")
@@ -265,11 +266,12 @@ class Verifier:
         self.max_age_us = int(max_age_s * US)
         self.reorder_us = int(reorder_s * US)
         self.per_sender = per_sender
+        self.own_id = own_id  # a datagram "from us" is a replay of ours or a member's mistake: no window for it
         self._windows: OrderedDict[int, _Window] = OrderedDict()
         self.evicted = 0
 
     @classmethod
-    def for_config(cls, keys: SwarmKeys, cfg: Any) -> "Verifier":
+    def for_config(cls, keys: SwarmKeys, cfg: Any, own_id: int | None = None) -> "Verifier":
         """Window sized from a ProtocolConfig: one per swarm member, ages from T, Δ and the skew bound."""
         per_burst = -(-cfg.max_swarm_size // max(1, hb.max_entries(cfg.datagram_budget_bytes) - 1))
         return cls(
@@ -279,6 +281,7 @@ class Verifier:
             max_age_s=cfg.lost_after_s + cfg.max_future_skew_s,
             reorder_s=cfg.heartbeat_period_s,
             per_sender=max(64, 4 * per_burst),
+            own_id=own_id,
         )
 
     def __call__(self, dg: hb.Datagram, now: float) -> str | None:
@@ -290,6 +293,8 @@ class Verifier:
             return "unknown_key"
         if not hmac.compare_digest(hmac.digest(key, dg.signed, "sha256")[: hb.TAG_LEN], dg.tag):
             return "bad_tag"
+        if h.sender == self.own_id:
+            return "own"
         return self._fresh(h.sender, h.sent_us, h.seq, int(now * US))
 
     def _fresh(self, sender: int, t: int, seq: int, now_us: int) -> str | None:

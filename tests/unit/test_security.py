@@ -96,6 +96,12 @@ def test_replay_is_refused_and_a_split_table_is_not():
         assert v(d, T0 + 0.1) == "replay"
 
 
+def test_own_datagrams_get_no_window():
+    keys = sec.SwarmKeys.single(KEY_A)
+    v = verifier(keys, own_id=7)
+    assert v(hb.decode(signed(keys, sender=7)[0]), T0) == "own" and v.senders == 0
+
+
 def test_sender_restart_resets_seq_and_is_accepted():
     keys = sec.SwarmKeys.single(KEY_A)
     v = verifier(keys)
@@ -231,7 +237,7 @@ class KeyedSwarm:
         mission = Mission.from_file(scn.mission_file)
         self.cfg = scn.mission_file.protocol
         self.agents = {
-            u: Agent(u, mission, self.cfg, tagger=sec.Tagger(keys), verifier=sec.Verifier.for_config(keys, self.cfg))
+            u: Agent(u, mission, self.cfg, tagger=sec.Tagger(keys), verifier=sec.Verifier.for_config(keys, self.cfg, u))
             for u, _, _ in UAVS
         }
         for u, home, _ in UAVS:
