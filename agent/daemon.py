@@ -149,7 +149,7 @@ class Daemon:
         keys = opts.swarm_keys
         if keys is None and opts.key_file is not None:
             keys = security.load_key_file(opts.key_file)
-        self.verifier = security.Verifier.for_config(keys, opts.protocol) if keys is not None else None
+        self.verifier = security.Verifier.for_config(keys, opts.protocol, opts.uav_id) if keys is not None else None
         tagger = security.Tagger(keys) if keys is not None else None
         self.core = Agent(opts.uav_id, opts.mission, opts.protocol, tagger=tagger, verifier=self.verifier)
         self.clock = GpsClock(self.log)
