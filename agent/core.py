@@ -121,6 +121,7 @@ class Agent:
         self._lost_us = int(config.lost_after_s * US)
         self._avoid = AvoidanceParams(safety_radius_m=config.safety_radius_m, layer_separation_m=config.layer_separation_m, max_speed_mps=config.cruise_speed_mps)
         self._limits = Limits(max_speed_mps=config.cruise_speed_mps)
+        self._limits_any = Limits()  # how fast any airframe of the swarm may fly, for reach bounds
         self._obstacles = np.array(mission.obstacles, dtype=float).reshape(-1, 3)
         self._now = 0.0
         self._quiet = (-1, None)  # (table version, target) for which _worth_a_look found nothing to do
@@ -145,28 +146,24 @@ class Agent:
     def receive_decoded(self, now: float, datagrams: Iterable[hb.Datagram]) -> None:
         """Fuse already decoded and verified datagrams (a batch fuses like one at a time)."""
         parts = []
+        direct = self.direct
         for dg in datagrams:
-            if dg.header.sender == self.id:
+            sender = dg.header.sender
+            if sender == self.id:
                 self.counters["dropped_own"] += 1
                 continue
-            self.direct[dg.header.sender] = now
-            parts.append(dg.entries)
+            direct[sender] = now
+            parts.append(dg)
         if not parts:
             return
         self.counters["datagrams_fused"] += len(parts)
-        entries = parts[0] if len(parts) == 1 else np.frombuffer(b"".join(p.tobytes() for p in parts), hb.ENTRY_DTYPE)
+        entries = parts[0].entries if len(parts) == 1 else np.frombuffer(b"".join([dg.body for dg in parts]), hb.ENTRY_DTYPE)
         self.watch.heard(now)
-        changed, was_lost = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US))
-        if len(changed):
-            self._report_lost_changes(now, changed, was_lost)
-
-    def _report_lost_changes(self, now: float, slots: np.ndarray, was_lost: np.ndarray) -> None:
-        rows = self.table.rows
-        now_lost = (rows["status"][slots] & _LOST) != 0
-        for slot, before, after in zip(slots.tolist(), was_lost.tolist(), now_lost.tolist()):
-            if before != after:
-                uav = int(rows["uav"][slot])
-                self._emit(now, "lost" if after else "cleared", subject=uav, via="heartbeat")
+        flipped, lost_now = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US), unique=len(parts) == 1)
+        if len(flipped):
+            uavs = self.table.rows["uav"][flipped]
+            for uav, lost in zip(uavs.tolist(), lost_now.tolist()):
+                self._emit(now, "lost" if lost else "cleared", subject=uav, via="heartbeat")
 
     def update_vehicle(self, now: float, sample: VehicleSample) -> None:
         self.sample, self.sample_t = sample, now
@@ -368,29 +365,33 @@ class Agent:
         desired velocity, with one safety radius of slack) only spares the solver work: when
         any neighbour is in conflict, every near one is handed to it.
         """
-        view = self.table.view
-        if len(view) == 0:
+        t = self.table
+        n = t.n
+        if n == 0:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
         p = self._avoid
-        f = view["f"]
-        age_s = (self._now * US - view["gps_us"].astype(np.float64)) / US
-        ok = ((view["status"] & _LOST) == 0) & (age_s <= self.cfg.lost_after_s) & (np.abs(f[:, Z] - s.z) <= p.layer_separation_m)
-        if not ok.any():
-            return _NO_IDS, _NO_ROWS, _NO_ROWS
-        fo = f[ok].astype(np.float64)
-        vel = fo[:, VX : VZ + 1]
-        pos = fo[:, X : Z + 1] + vel * np.clip(age_s[ok], 0.0, None)[:, None]
-        rx, ry = pos[:, 0] - s.x, pos[:, 1] - s.y
+        f = t.f[:n]
         contact = 2 * (p.safety_radius_m + p.margin_m)
-        near = np.hypot(rx, ry) <= contact + p.time_horizon_s * (self.cfg.cruise_speed_mps + np.hypot(vel[:, 0], vel[:, 1]))
-        if not near.any():
+        reach = contact + p.time_horizon_s * (self.cfg.cruise_speed_mps + self._limits_any.max_speed_mps)
+        dx, dy = f[:, X] - s.x, f[:, Y] - s.y
+        near = (dx * dx + dy * dy <= reach * reach) & (np.abs(f[:, Z] - s.z) <= p.layer_separation_m)
+        idx = np.nonzero(near)[0]
+        if len(idx) == 0:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
-        wx, wy = vel[near, 0] - desired[0], vel[near, 1] - desired[1]
-        px, py = rx[near], ry[near]
-        tt = np.clip(-(px * wx + py * wy) / np.maximum(wx * wx + wy * wy, 1e-9), 0.0, p.time_horizon_s)
+        age = (self._now * US - t.rows["gps_us"][idx].astype(np.float64)) / US
+        idx = idx[((t.rows["status"][idx] & _LOST) == 0) & (age <= self.cfg.lost_after_s)]
+        if len(idx) == 0:
+            return _NO_IDS, _NO_ROWS, _NO_ROWS
+        age = np.maximum((self._now * US - t.rows["gps_us"][idx].astype(np.float64)) / US, 0.0)
+        fo = f[idx].astype(np.float64)
+        vel = fo[:, VX : VZ + 1]
+        pos = fo[:, X : Z + 1] + vel * age[:, None]
+        px, py = pos[:, 0] - s.x, pos[:, 1] - s.y
+        wx, wy = vel[:, 0] - desired[0], vel[:, 1] - desired[1]
+        tt = np.minimum(np.maximum(-(px * wx + py * wy) / np.maximum(wx * wx + wy * wy, 1e-9), 0.0), p.time_horizon_s)
         if not (np.hypot(px + wx * tt, py + wy * tt) < contact + p.safety_radius_m).any():
             return _NO_IDS, _NO_ROWS, _NO_ROWS
-        return view["uav"][ok][near].astype(int), pos[near], vel[near]
+        return t.rows["uav"][idx].astype(int), pos, vel
 
     def _near_obstacles(self, s: VehicleSample) -> np.ndarray:
         o = self._obstacles

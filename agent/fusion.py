@@ -12,101 +12,115 @@ import numpy as np
 from agent.heartbeat import ENTRY_DTYPE, NONE_ID, Status
 
 _LOST = np.uint8(int(Status.LOST))
+_VOID = np.dtype(("V", ENTRY_DTYPE.itemsize))
+_NO_SLOTS = np.empty(0, np.int32)
+_NO_FLAGS = np.empty(0, bool)
 
 
 class HeartbeatTable:
-    """Fixed-capacity table of the newest entry per UAV, indexed through a 16-bit ID lookup."""
+    """Fixed-capacity table of the newest entry per UAV, indexed through a 16-bit ID lookup.
+
+    Row ``capacity`` is a spare that receives the relayed copies of our own entry: the same
+    newest-wins rule then tracks how the swarm last echoed us, with no special case on the
+    hot path, and the spare row is never part of ``view``.
+    """
 
     def __init__(self, own_id: int, capacity: int) -> None:
         self.own_id = own_id
         self.capacity = capacity
-        self.rows = np.zeros(capacity, dtype=ENTRY_DTYPE)
+        self.rows = np.zeros(capacity + 1, dtype=ENTRY_DTYPE)
+        self._gps = self.rows["gps_us"]  # persistent field views: indexing them is plain numpy
+        self._status = self.rows["status"]
+        self.f = self.rows["f"]  # x, y, z, vx, vy, vz, cost per row (float32 view)
+        self._raw = self.rows.view(_VOID)  # whole-entry copies through a void view skip per-field work
         self._slot = np.full(0x10000, -1, dtype=np.int32)
+        self._echo = capacity
+        self._slot[own_id] = self._echo
+        self.rows[self._echo]["uav"] = own_id
         self.n = 0
         self.version = 0  # bumped on every change, so readers can cache what they derive
         self.rejected_full = 0  # entries about new UAVs dropped because the table is full
-        # newest echo of our own entry relayed back to us, and whether it carried LOST
-        self.echo_gps_us = 0
-        self.echo_lost = False
 
     @property
     def view(self) -> np.ndarray:
         return self.rows[: self.n]
+
+    @property
+    def echo_gps_us(self) -> int:
+        """GPS time of the newest copy of our own entry that came back to us."""
+        return int(self._gps[self._echo])
+
+    @property
+    def echo_lost(self) -> bool:
+        """That newest echo carries LOST: the swarm does not hear us."""
+        return bool(self._status[self._echo] & _LOST)
 
     def slot_of(self, uav: int) -> int:
         return int(self._slot[uav])
 
     def get(self, uav: int) -> np.void | None:
         s = self._slot[uav]
-        return self.rows[s] if s >= 0 else None
+        return self.rows[s] if 0 <= s < self._echo else None
 
-    def _allocate(self, ids: np.ndarray) -> np.ndarray:
+    def _allocate(self, ids: np.ndarray, slots: np.ndarray) -> np.ndarray:
         """Slots for IDs, making room for unseen ones while capacity lasts (-1 when full)."""
-        slots = self._slot[ids]
-        missing = slots < 0
-        if missing.any():
-            for uav in np.unique(ids[missing]):
-                if self.n >= self.capacity:
-                    self.rejected_full += int((ids == uav).sum())
-                    continue
-                self._slot[uav] = self.n
-                self.rows[self.n]["uav"] = uav
-                self.rows[self.n]["target"] = NONE_ID
-                self.rows[self.n]["want"] = NONE_ID
-                self.rows[self.n]["replacement"] = NONE_ID
-                self.n += 1
-            slots = self._slot[ids]
-        return slots
+        for uav in np.unique(ids[slots < 0]):
+            if self.n >= self.capacity:
+                self.rejected_full += int((ids == uav).sum())
+                continue
+            self._slot[uav] = self.n
+            row = self.rows[self.n]
+            row["uav"] = uav
+            row["target"] = row["want"] = row["replacement"] = NONE_ID
+            self.n += 1
+        return self._slot[ids]
 
-    def merge(self, entries: np.ndarray, max_gps_us: int) -> tuple[np.ndarray, np.ndarray]:
-        """Fuse entries in; return (slots that changed, their LOST bit before the merge).
+    def merge(self, entries: np.ndarray, max_gps_us: int, unique: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse entries in; return (slots whose LOST bit flipped, their LOST bit now).
 
-        Entries stamped later than ``max_gps_us`` (clock skew or forgery) are ignored.
+        ``unique`` promises one entry per UAV (a single decoded datagram), which skips the
+        batch reduction. Entries stamped later than ``max_gps_us`` (clock skew or forgery)
+        are ignored.
         """
+        if not unique and len(entries) > 1:
+            ids = entries["uav"]
+            if len(set(ids.tolist())) != len(ids):
+                entries = _newest_per_uav(entries)
         ids = entries["uav"]
+        slots = self._slot[ids]
+        if slots.min() < 0:  # rare: unseen UAVs; never let a future-stamped entry claim a slot
+            entries = entries.view(_VOID)[entries["gps_us"] <= max_gps_us].view(ENTRY_DTYPE)
+            ids = entries["uav"]
+            slots = self._allocate(ids, self._slot[ids])
+            ok = slots >= 0
+            entries, slots = entries.view(_VOID)[ok].view(ENTRY_DTYPE), slots[ok]
         gps = entries["gps_us"]
-        own = ids == self.own_id
-        if own.any():
-            self._note_echo(entries[own])
-        keep = ~own & (gps <= max_gps_us)
-        if not keep.all():
-            entries, ids, gps = entries[keep], ids[keep], gps[keep]
-        if len(entries) == 0:
-            return np.empty(0, np.int32), np.empty(0, bool)
-        if len(entries) > 1 and len(np.unique(ids)) != len(ids):
-            entries = _newest_per_uav(entries)
-            ids, gps = entries["uav"], entries["gps_us"]
-        slots = self._allocate(ids)
-        ok = slots >= 0
-        if not ok.all():
-            entries, slots, gps = entries[ok], slots[ok], gps[ok]
-        cur = self.rows["gps_us"][slots]
-        newer = gps > cur
-        same = (gps == cur) & ((entries["status"] & _LOST) != 0)
-        same &= (self.rows["status"][slots] & _LOST) == 0
-        changed = np.concatenate([slots[newer], slots[same]])
-        was_lost = (self.rows["status"][changed] & _LOST) != 0
+        cur = self._gps[slots]
+        newer = (gps > cur) & (gps <= max_gps_us)
+        status_in = entries["status"] & _LOST
+        was = self._status[slots] & _LOST
+        diff = status_in != was
+        if diff.any():
+            # a newer entry brings its own LOST bit; an equal-time one can only add LOST
+            same = (gps == cur) & (status_in > was)
+            flip = (newer | same) & diff
+            flip[slots == self._echo] = False
+        else:
+            same = None
+            flip = None
         if newer.any():
-            self.rows[slots[newer]] = entries[newer]
-        if same.any():
-            self.rows["status"][slots[same]] |= _LOST
-        if len(changed):
-            self.version += 1
-        return changed, was_lost
-
-    def _note_echo(self, mine: np.ndarray) -> None:
-        """Remember how the swarm last relayed us: a LOST echo means our heartbeats do not get through."""
-        g = mine["gps_us"]
-        i = int(np.argmax(g))
-        newest = int(g[i])
-        lost = bool(((mine["status"][g == newest]) & _LOST).any())
-        if newest > self.echo_gps_us:
-            self.echo_gps_us, self.echo_lost = newest, lost
-        elif newest == self.echo_gps_us and lost:
-            self.echo_lost = True
+            self._raw[slots[newer]] = entries.view(_VOID)[newer]
+        elif same is None or not same.any():
+            return _NO_SLOTS, _NO_FLAGS
+        if same is not None:
+            self._status[slots[same]] |= _LOST
+        self.version += 1
+        if flip is None:
+            return _NO_SLOTS, _NO_FLAGS
+        return slots[flip], status_in[flip] != 0
 
     def mark_lost(self, slots: np.ndarray) -> None:
-        self.rows["status"][slots] |= _LOST
+        self._status[slots] |= _LOST
         self.version += 1
 
     def oldest_alive_gps_us(self) -> int | None:
@@ -120,10 +134,15 @@ class HeartbeatTable:
 
 
 def _newest_per_uav(entries: np.ndarray) -> np.ndarray:
-    """One entry per UAV: the newest GPS time, LOST-marked among equals (batch form of Algorithm 1)."""
-    lost = (entries["status"] & _LOST) != 0
-    order = np.lexsort((lost, entries["gps_us"], entries["uav"]))
-    ids = entries["uav"][order]
-    last = np.ones(len(ids), bool)
-    last[:-1] = ids[1:] != ids[:-1]
-    return entries[order[last]]
+    """One entry per UAV: the newest GPS time, LOST-marked among equals (batch form of Algorithm 1).
+
+    Entries with the same UAV, time and LOST bit are relayed copies of one original, so any
+    of them will do. Linear time: a scatter-max of (time, LOST) per UAV, no sort.
+    """
+    ids = entries["uav"].astype(np.intp)
+    key = entries["gps_us"] * np.uint64(2) + (entries["status"] & _LOST).astype(np.uint64)
+    best = np.zeros(0x10000, dtype=np.uint64)
+    np.maximum.at(best, ids, key)
+    win = np.nonzero(key == best[ids])[0]
+    _, first = np.unique(ids[win], return_index=True)
+    return entries.view(_VOID)[win[first]].view(ENTRY_DTYPE)

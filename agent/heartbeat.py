@@ -16,8 +16,8 @@ Layout (docs/protocol.md has the byte table)::
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass
 from enum import IntEnum, IntFlag
+from typing import NamedTuple
 
 import numpy as np
 
@@ -77,8 +77,7 @@ class HeartbeatDecodeError(ValueError):
         self.reason = reason
 
 
-@dataclass(frozen=True, slots=True)
-class Header:
+class Header(NamedTuple):
     version: int
     flags: int
     key_id: int
@@ -88,14 +87,14 @@ class Header:
     sent_us: int
 
 
-@dataclass(frozen=True, slots=True)
-class Datagram:
+class Datagram(NamedTuple):
     """A decoded, validated datagram. ``entries`` is read-only and may be shared."""
 
     header: Header
     entries: np.ndarray
-    signed: bytes  # the bytes the tag covers (header + entries)
+    signed: memoryview  # the bytes the tag covers (header + entries)
     tag: bytes
+    body: memoryview  # the entries' bytes, for joining batches without copies
 
 
 def max_entries(budget_bytes: int, with_tag: bool = True) -> int:
@@ -156,9 +155,12 @@ def decode(data: bytes, budget_bytes: int = 1400) -> Datagram:
     entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=count, offset=HEADER_LEN)
     if not np.isfinite(entries["f"]).all():
         raise HeartbeatDecodeError("malformed", "non-finite number")
-    if entries["uav"][0] != sender or sender == NONE_ID:
+    ids = entries["uav"]
+    if ids[0] != sender or sender == NONE_ID:
         raise HeartbeatDecodeError("malformed", "first entry is not the sender's")
-    if (entries["uav"] == NONE_ID).any():
-        raise HeartbeatDecodeError("malformed", "reserved UAV ID")
+    id_list = ids.tolist()
+    if NONE_ID in id_list or len(set(id_list)) != count:
+        raise HeartbeatDecodeError("malformed", "reserved or repeated UAV ID")
     header = Header(version, flags, key_id, sender, count, seq, sent_us)
-    return Datagram(header, entries, data[:end], data[end:])
+    view = memoryview(data)
+    return Datagram(header, entries, view[:end], bytes(view[end:]), view[HEADER_LEN:end])

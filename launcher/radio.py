@@ -65,15 +65,36 @@ class RadioModel:
 
     def deliveries(self, sender: int, receivers: list[int], rng: np.random.Generator) -> list[tuple[int, float]]:
         """(receiver, delay_s) for each UAV that gets this datagram."""
-        out = []
-        for r in receivers:
-            if r == sender or not self.connected(sender, r):
-                continue
-            c = self.link(sender, r)
-            if c.loss and rng.random() < c.loss:
-                continue
-            out.append((r, c.latency_s + (rng.random() * c.jitter_s if c.jitter_s else 0.0)))
-        return out
+        got, delays = self.deliveries_array(sender, np.asarray(receivers, dtype=np.int64), rng)
+        return list(zip(got.tolist(), delays.tolist()))
+
+    def deliveries_array(self, sender: int, receivers: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorized form: the receivers that get the datagram and their delays.
+
+        Draws one loss and one jitter number per candidate link, in receiver order, so a
+        run is reproducible from its seed whatever the faults.
+        """
+        ok = receivers != sender
+        if self.cut:
+            if sender in self.cut:
+                return receivers[:0], np.empty(0)
+            ok &= ~np.isin(receivers, list(self.cut))
+        if self.groups is not None:
+            ok &= np.array([self.connected(sender, int(r)) for r in receivers], dtype=bool)
+        cand = receivers[ok]
+        if self.per_uav:
+            conds = [self.link(sender, int(r)) for r in cand.tolist()]
+            lat = np.array([c.latency_s for c in conds])
+            jit = np.array([c.jitter_s for c in conds])
+            loss = np.array([c.loss for c in conds])
+        else:
+            c = self.default
+            lat, jit, loss = c.latency_s, c.jitter_s, c.loss
+        u_loss = rng.random(len(cand))
+        u_jit = rng.random(len(cand))
+        keep = u_loss >= loss
+        delays = (lat + u_jit * jit) * np.ones(len(cand))
+        return cand[keep], delays[keep]
 
     def describe(self) -> dict:
         return {

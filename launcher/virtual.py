@@ -6,8 +6,8 @@ drives; this module only moves their datagrams, flies their setpoints and applie
 """
 from __future__ import annotations
 
-import heapq
 import math
+from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -73,8 +73,9 @@ class VirtualSwarm:
         for u in mf.uavs:
             if u.id not in scenario.inserted:
                 self._spawn(u.id)
-        self.queue: list[tuple[float, int, int, hb.Datagram]] = []  # (deliver_at, seq, receiver, datagram)
-        self._qseq = 0
+        # datagrams in flight, bucketed by the control tick at which they are delivered
+        self.in_flight: dict[int, list[tuple[np.ndarray, hb.Datagram]]] = defaultdict(list)
+        self._k = 0
         self.t = 0.0
         self.record = RunRecord()
         self.telemetry_period_s = telemetry_period_s
@@ -131,6 +132,7 @@ class VirtualSwarm:
         n_ticks = int(round(duration / tick))
         for k in range(n_ticks + 1):
             self.t = k * tick
+            self._k = k
             while self._events and self._events[0].at_s <= self.t + 1e-9:
                 self._apply(self._events.pop(0))
             self._deliver()
@@ -146,16 +148,17 @@ class VirtualSwarm:
         return self.record
 
     def _deliver(self) -> None:
-        q = self.queue
-        while q and q[0][0] <= self.t + 1e-9:
-            _, _, r, dg = heapq.heappop(q)
-            u = self.uavs.get(r)
-            if u is not None:
-                u.inbox.append(dg)
+        for receivers, dg in self.in_flight.pop(self._k, ()):
+            for r in receivers.tolist():
+                u = self.uavs.get(r)
+                if u is not None:
+                    u.inbox.append(dg)
 
     def _tick_agents(self) -> None:
         now = self._gps()
         ids = sorted(self.uavs)
+        id_array = np.array(ids, dtype=np.int64)
+        tick = self.cfg.control_period_s
         for uav in ids:
             u = self.uavs[uav]
             a = u.agent
@@ -174,9 +177,11 @@ class VirtualSwarm:
                 u.command = self._command(u, out.setpoint)
             for data in out.datagrams:
                 dg = hb.decode(data, self.cfg.datagram_budget_bytes)  # once per datagram, shared by all receivers
-                for r, delay in self.radio.deliveries(uav, ids, self.rng):
-                    self._qseq += 1
-                    heapq.heappush(self.queue, (self.t + delay, self._qseq, r, dg))
+                got, delays = self.radio.deliveries_array(uav, id_array, self.rng)
+                # delivered at the first tick at or after arrival (never the sending tick itself)
+                due = np.maximum(self._k + 1, np.ceil((self.t + delays) / tick - 1e-9).astype(np.int64))
+                for k in np.unique(due).tolist():
+                    self.in_flight[k].append((got[due == k], dg))
 
     def _command(self, u: SimUav, sp: Setpoint) -> model.Command:
         """Fly a setpoint as the vehicle driver would: take off vertically, then track; RTL lands at home."""

@@ -1,0 +1,90 @@
+"""Protocol core benchmarks: datagram decode+validate+fuse, and virtual-time swarm speed.
+
+    .venv/bin/python benchmarks/bench_core.py            # all
+    .venv/bin/python benchmarks/bench_core.py fuse       # one datagram, µs
+    .venv/bin/python benchmarks/bench_core.py swarm      # paper-case1 and 100 UAVs x 600 s, wall s
+
+Figures and the machine they were taken on are in docs/protocol.md.
+"""
+from __future__ import annotations
+
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from agent import heartbeat as hb  # noqa: E402
+from agent.core import Agent, VehicleSample  # noqa: E402
+from agent.mission import Mission  # noqa: E402
+from launcher.scenario import load_scenario, scenario_from_dict  # noqa: E402
+from launcher.virtual import VirtualSwarm  # noqa: E402
+
+
+def full_datagram(n_entries: int, sender: int = 1, gps_us: int = 10**15) -> bytes:
+    e = hb.empty_entries(n_entries)
+    e["uav"] = np.arange(sender, sender + n_entries)
+    e["gps_us"] = gps_us + np.arange(n_entries)
+    e["target"] = e["want"] = e["replacement"] = hb.NONE_ID
+    e["f"] = 1.0
+    [data] = hb.encode(sender, 0, gps_us, e[:1], e[1:], tagger=lambda b: b"\0" * hb.TAG_LEN)
+    return data
+
+
+def bench_fuse(repeat: int = 20000) -> float:
+    """µs per datagram for decode + validate + fuse into a table that already knows the UAVs."""
+    scn = load_scenario(ROOT / "configs" / "paper-case1.toml")
+    agent = Agent(9999, Mission.from_file(scn.mission_file), scn.mission_file.protocol)
+    n = hb.max_entries(1400)
+    datas = [full_datagram(n, gps_us=10**15 + k * 1000) for k in range(repeat)]
+    now = 10**15 / 1e6 + 1000
+    agent.receive(now, datas[0])
+    samples = []
+    for chunk in range(0, repeat, 1000):
+        t0 = time.perf_counter()
+        for d in datas[chunk : chunk + 1000]:
+            agent.receive(now, d)
+        samples.append((time.perf_counter() - t0) / 1000 * 1e6)
+    assert agent.counters["datagrams_fused"] == repeat + 1, agent.counters
+    return statistics.median(samples)
+
+
+def big_swarm(n: int = 100, duration_s: float = 600.0) -> dict:
+    side = int(np.ceil(np.sqrt(n)))
+    pts = [(60.0 * (i % side), 60.0 * (i // side)) for i in range(n)]
+    return {
+        "name": f"grid-{n}",
+        "duration_s": duration_s,
+        "protocol": {"max_swarm_size": max(256, n), "avoidance_enabled": True},
+        "targets": [{"id": i, "priority": 1 if i % 5 == 0 else 3, "points": [list(p)]} for i, p in enumerate(pts)],
+        "uavs": [{"id": i + 1, "home": list(p), "target": i} for i, p in enumerate(pts)],
+        "events": [{"at_s": 200.0, "action": "cut", "uav": 1}, {"at_s": 400.0, "action": "restore", "uav": 1}],
+    }
+
+
+def bench_swarm() -> dict[str, float]:
+    out = {}
+    t0 = time.perf_counter()
+    VirtualSwarm(load_scenario(ROOT / "configs" / "paper-case1.toml")).run()
+    out["paper-case1 (10 UAVs, 600 s) wall s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    VirtualSwarm(scenario_from_dict(big_swarm())).run()
+    out["100 UAVs, 600 s wall s"] = time.perf_counter() - t0
+    return out
+
+
+def main(argv: list[str]) -> None:
+    what = argv[1:] or ["fuse", "swarm"]
+    if "fuse" in what:
+        print(f"decode+validate+fuse, {hb.max_entries(1400)}-entry datagram: {bench_fuse():.2f} µs (median of 20 x 1000)")
+    if "swarm" in what:
+        for k, v in bench_swarm().items():
+            print(f"{k}: {v:.2f}")
+
+
+if __name__ == "__main__":
+    main(sys.argv)
