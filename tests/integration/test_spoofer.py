@@ -1,0 +1,326 @@
+"""A spoofer on the radio network against a keyed swarm of real processes.
+
+Three uav-agent processes with the swarm key fly three vehicles of one uav-sitl, whose
+MAVLink links are signed. Once they hold their targets, a spoofer on loopback listens to
+the heartbeats and, for several seconds, injects what would declare UAV 514 lost and
+give the high-priority target to a UAV of its own: forged, unsigned, cross-key, replayed,
+bit-flipped and re-stamped datagrams, a flood of forged IDs, and unsigned or wrongly
+signed MAVLink commands (disarm, LAND) to 514's vehicle. The outcome must be the one of an
+undisturbed run: every UAV on its target, nobody lost, no contention, no stranger in
+any table, the vehicles flying in GUIDED; and the refusals are counted by reason.
+"""
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from agent import heartbeat as hb
+from agent import security as sec
+
+pytestmark = pytest.mark.integration
+
+BIN = Path(sys.executable).parent
+HB_PERIOD_S = 0.5
+IDS = [514, 515, 516]
+HOMES = [(0.0, 0.0), (8.0, 0.0), (16.0, 0.0)]
+TARGETS = [(0, 1, (0, 12)), (1, 3, (8, 12)), (2, 3, (16, 12))]  # T0 is the high-priority target
+ATTACK_S = 6.0
+FAKE = 900
+
+MISSION = f"""
+name = "spoofer-test"
+duration_s = 3600
+
+[origin]
+lat = 1.2966
+lon = 103.7764
+alt = 0.0
+
+[mission]
+altitude_m = 10.0
+
+[protocol]
+heartbeat_period_s = {HB_PERIOD_S}
+lost_after_periods = 4
+control_period_s = 0.1
+safe_altitude_m = 20.0
+safety_radius_m = 2.0
+cruise_speed_mps = 8.0
+conflict_time_interval_s = 1.0
+""" + "".join(
+    f"\n[[targets]]\nid = {tid}\npriority = {prio}\npoints = [[{x}, {y}]]\n" for tid, prio, (x, y) in TARGETS
+) + "".join(
+    f"\n[[uavs]]\nid = {uid}\nhome = [{hx}, {hy}]\ntarget = {i}\n" for i, (uid, (hx, hy)) in enumerate(zip(IDS, HOMES))
+)
+
+
+def _free(port: int, kind: int) -> bool:
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port_block(n: int, step: int = 10) -> int:
+    for _ in range(200):
+        base = random.randrange(20000, 60000 - n * step)
+        if all(_free(base + i * step, socket.SOCK_STREAM) for i in range(n)):
+            return base
+    raise RuntimeError("no free port block")
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def query(port: int, timeout: float = 1.0) -> dict | None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(timeout)
+        try:
+            s.sendto(b'{"op": "status"}', ("127.0.0.1", port))
+            return json.loads(s.recvfrom(65536)[0])
+        except (OSError, ValueError):
+            return None
+
+
+def poll(pred, timeout: float, what: str, procs=()):
+    deadline = time.monotonic() + timeout
+    while True:
+        for p in procs:
+            if p.poll() is not None:
+                raise AssertionError(f"{what}: {p.args[:3]} exited with {p.returncode}")
+        value = pred()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not reached in {timeout} s")
+        time.sleep(0.2)
+
+
+def protocol_events(path: Path) -> list[dict]:
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if rec.get("src") == "protocol":
+            out.append(rec)
+    return out
+
+
+def write_key(path: Path, key: bytes, key_id: int = 0) -> Path:
+    path.write_text(f"{key_id} {key.hex()}\n")
+    os.chmod(path, 0o600)
+    return path
+
+
+class Spoofer(threading.Thread):
+    """Listens to the heartbeats and injects hostile ones, as an outsider without the key."""
+
+    def __init__(self, port: int, key_id: int) -> None:
+        super().__init__(daemon=True)
+        self.port = port
+        self.key_id = key_id
+        self.stop = threading.Event()
+        self.sent = 0
+        self.heard: list[bytes] = []
+        self.rng = random.Random(1)
+        self.outsider = sec.Tagger(sec.SwarmKeys.single(os.urandom(32), key_id))
+        self.rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        self.rx.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+        self.rx.bind(("127.255.255.255", port))
+        self.rx.settimeout(0.02)
+        self.tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.tx.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+        self.tx.bind(("127.0.0.1", 0))
+        self.me = self.tx.getsockname()
+
+    def send(self, data: bytes) -> None:
+        self.tx.sendto(data, ("127.255.255.255", self.port))
+        self.sent += 1
+
+    def forged(self, sender: int, now_us: int, relayed: list[tuple[int, int, int]], tagger, key_id: int) -> bytes:
+        """relayed: (uav, status, target); gps stamps just ahead of now, so they would win in fusion."""
+        e = hb.empty_entries(1 + len(relayed))
+        e["uav"] = [sender] + [u for u, _, _ in relayed]
+        e["status"] = [0] + [s for _, s, _ in relayed]
+        e["target"] = [0 if sender == FAKE else hb.NONE_ID] + [t for _, _, t in relayed]
+        e["want"] = e["replacement"] = hb.NONE_ID
+        e["mode"] = int(hb.Mode.ON_TARGET)
+        e["gps_us"] = now_us + 500_000
+        e["f"][:, 2] = 10.0
+        return hb.encode(sender, self.rng.randrange(2**32), now_us, e[:1], e[1:], tagger=tagger, key_id=key_id)[0]
+
+    def attack_once(self) -> None:
+        now_us = int(time.time() * 1e6)
+        lost = [(514, int(hb.Status.LOST), hb.NONE_ID)]
+        claim = [(FAKE, 0, 0)]
+        random_tag = lambda body: os.urandom(hb.TAG_LEN)  # noqa: E731
+        for sender, relayed in ((515, lost), (FAKE, lost + claim), (516, claim)):
+            self.send(self.forged(sender, now_us, relayed, None, 0))  # unsigned
+            self.send(self.forged(sender, now_us, relayed, random_tag, self.key_id))  # made-up tag
+            self.send(self.forged(sender, now_us, relayed, self.outsider, self.key_id))  # another key, right ID
+            self.send(self.forged(sender, now_us, relayed, self.outsider, (self.key_id + 1) % 256))
+        if self.heard:
+            real = self.rng.choice(self.heard[-20:])
+            self.send(real)  # replay
+            b = bytearray(real)
+            b[hb.HEADER_LEN + 7] |= int(hb.Status.LOST)  # the own entry's status, tag kept
+            self.send(bytes(b))
+            b = bytearray(real)
+            struct.pack_into("<Q", b, hb.HEADER_LEN - 8, now_us + 100_000)  # re-stamped sent_us, tag kept
+            self.send(bytes(b))
+        for k in range(40):  # a flood of forged IDs
+            self.send(self.forged(1000 + self.rng.randrange(60000), now_us, claim, random_tag, self.key_id))
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            try:
+                while True:
+                    data, addr = self.rx.recvfrom(2048)
+                    if addr != self.me and len(self.heard) < 5000:
+                        self.heard.append(data)
+            except (TimeoutError, socket.timeout, BlockingIOError):
+                pass
+            self.attack_once()
+
+    def close(self) -> None:
+        self.rx.close()
+        self.tx.close()
+
+
+def mavlink_attack(port: int, key: bytes) -> None:
+    """Unsigned and wrongly signed disarm and LAND commands to a vehicle, on a second TCP client."""
+    for signing_key in (None, key):
+        mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        if signing_key is not None:
+            sec.enable_mavlink_signing(mav, signing_key)
+        frames = [
+            mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0).pack(mav),
+            mav.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 9, 0, 0, 0, 0, 0).pack(mav),
+            mav.set_mode_encode(1, 1, 9).pack(mav),
+        ]
+        with socket.create_connection(("127.0.0.1", port), timeout=2) as s:
+            for f in frames * 3:
+                s.sendall(f)
+            time.sleep(0.2)
+
+
+@pytest.fixture
+def keyed_swarm(tmp_path: Path):
+    if shutil.which("uav-sitl", path=str(BIN)) is None:
+        pytest.skip("uav-sitl is not installed")
+    mission = tmp_path / "mission.toml"
+    mission.write_text(MISSION)
+    swarm_key = write_key(tmp_path / "swarm.key", os.urandom(32), key_id=3)
+    vehicle_key = write_key(tmp_path / "vehicle.key", os.urandom(32))
+    base = free_port_block(len(IDS))
+    hb_port = free_udp_port()
+    sitl = subprocess.Popen(
+        [str(BIN / "uav-sitl"), "--count", str(len(IDS)), "--ids", "1,2,3",
+         "--homes", ";".join(f"{x},{y}" for x, y in HOMES), "--origin", "1.2966,103.7764,0",
+         "--boot-delay", "1", "--base-port", str(base), "--no-udp", "--control", "off",
+         "--param", "FS_GCS_ENABLE=0", "--signing-key", str(vehicle_key)],
+        stdout=subprocess.DEVNULL, stderr=open(tmp_path / "sitl.log", "w"),
+    )
+    agents: dict[int, subprocess.Popen] = {}
+    status: dict[int, int] = {}
+    logs: dict[int, Path] = {}
+    try:
+        poll(lambda: not _free(base + 10 * (len(IDS) - 1), socket.SOCK_STREAM), 30, "sitl listening", [sitl])
+        for i, uid in enumerate(IDS):
+            status[uid] = free_udp_port()
+            logs[uid] = tmp_path / f"agent-{uid}.log"
+            agents[uid] = subprocess.Popen(
+                [str(BIN / "uav-agent"), "--id", str(uid), "--mavlink", f"tcp:127.0.0.1:{base + 10 * i}",
+                 "--mission", str(mission), "--peers", f"127.255.255.255:{hb_port}", "--bind", "127.0.0.1",
+                 "--status", f"127.0.0.1:{status[uid]}", "--log-format", "json", "--log-file", str(logs[uid]),
+                 "--key-file", str(swarm_key), "--vehicle-key-file", str(vehicle_key)],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )
+        yield {"agents": agents, "status": status, "logs": logs, "sitl": sitl, "hb_port": hb_port,
+               "base": base, "vehicle_key": vehicle_key}
+    finally:
+        for p in agents.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in agents.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        sitl.terminate()
+        try:
+            sitl.wait(10)
+        except subprocess.TimeoutExpired:
+            sitl.kill()
+
+
+def steady(status: dict[int, int]):
+    st = {uid: query(port) for uid, port in status.items()}
+    if any(s is None for s in st.values()):
+        return None
+    ok = all(
+        s["mode"] == "ON_TARGET" and s["target"] == i and s["vehicle"]["phase"] == "flying"
+        and s["peers"] == sorted(set(IDS) - {uid}) and not s["lost"]
+        for i, (uid, s) in enumerate((u, st[u]) for u in IDS)
+    )
+    return st if ok else None
+
+
+def test_spoofer_changes_nothing(keyed_swarm) -> None:
+    agents, status, logs = keyed_swarm["agents"], keyed_swarm["status"], keyed_swarm["logs"]
+    procs = list(agents.values())
+    poll(lambda: steady(status), 120, "keyed swarm on its targets over signed vehicle links", procs)
+    time.sleep(2 * HB_PERIOD_S)  # the spoofer gets real heartbeats to replay
+    n_events = {uid: len(protocol_events(logs[uid])) for uid in IDS}
+
+    spoofer = Spoofer(keyed_swarm["hb_port"], key_id=3)
+    spoofer.start()
+    try:
+        mavlink_attack(keyed_swarm["base"], sec.load_single_key(keyed_swarm["vehicle_key"])[::-1])
+        time.sleep(ATTACK_S)
+    finally:
+        spoofer.stop.set()
+        spoofer.join(5)
+        spoofer.close()
+    assert spoofer.sent > 1000 and spoofer.heard
+
+    time.sleep(HB_PERIOD_S)
+    st = steady(status)
+    assert st is not None, {u: query(p) for u, p in status.items()}
+    for uid in IDS:
+        s = st[uid]
+        c = s["counters"]
+        for reason in ("unsigned", "bad_tag", "unknown_key", "replay"):
+            assert c.get(f"dropped_{reason}", 0) > 0, (uid, reason, c)
+        assert s["security"]["heartbeats"]["senders"] == len(IDS) - 1
+        assert s["vehicle"]["armed"] and s["vehicle"]["mode"] == "GUIDED" and s["vehicle"]["position"][2] > 7.0
+        assert s["security"]["vehicle_signing"]["good"] > 0
+        new = protocol_events(logs[uid])[n_events[uid]:]
+        bad = [e for e in new if e.get("event", e.get("kind")) in
+               {"lost", "suspected", "target_taken", "contention_entered", "self_cut_off", "recovery_started"}]
+        assert not bad, (uid, bad)
+    log_text = "".join(logs[u].read_text() for u in IDS)
+    assert keyed_swarm["vehicle_key"].read_text().split()[1] not in log_text
