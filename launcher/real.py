@@ -132,10 +132,19 @@ class RealRun:
         self._retry(self._start_sitl, lambda: self.ports.move_sitl(len(self.uavs)))
         self._retry(self._start_medium, self.ports.move_medium)
         self._write_control()
-        self.t0 = time.time()
         for u in self.uavs:
             if u not in self.scn.inserted:
                 self.start_agent(u)
+        self._wait("every agent's vehicle armed", self._all_armed, list(self.agents.values()))
+        self.t0 = time.time()
+
+    def _all_armed(self) -> bool:
+        """Scenario time 0 is when the swarm takes off, as in the virtual swarm (not process start-up)."""
+        st = self.sitl_status()
+        if st is None:
+            return False
+        by_sysid = {v["sysid"]: v for v in st["vehicles"]}
+        return all(by_sysid[self.sysids[u]]["armed"] for u in self.agents)
 
     def _retry(self, start, move) -> None:
         """Start a child; if it dies at start-up (a port taken meanwhile), move its ports and retry."""

@@ -1,0 +1,148 @@
+"""uav-fault against a running real-mode swarm: a live cut changes the outcome, restore undoes it.
+
+The swarm is configs/quick.toml without its scripted faults (four UAVs, 2 holds the
+high-priority T0). ``uav-fault --run RUN cut 2`` must make the others lose 2 and one of them
+take T0; ``restore 2`` brings 2 back into the swarm. Bad arguments exit 2 with a message.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.integration
+BIN = Path(sys.executable).parent
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def scenario_without_events(tmp_path: Path) -> Path:
+    """quick.toml with no events and a long duration: the test decides when things happen."""
+    text = (ROOT / "configs" / "quick.toml").read_text()
+    head, _, _ = text.partition("[[events]]")
+    head = head.replace("duration_s = 60", "duration_s = 400")
+    tomllib.loads(head)
+    path = tmp_path / "live.toml"
+    path.write_text(head)
+    return path
+
+
+def fault(*args: str, timeout: float = 30) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / "uav-fault"), *args], capture_output=True, text=True, timeout=timeout)
+
+
+def status(run: Path, uav: int) -> dict | None:
+    info = json.loads((run / "control.json").read_text())
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(0.5)
+        try:
+            s.sendto(b'{"op":"status"}', ("127.0.0.1", info["agents"][str(uav)]["status"][1]))
+            return json.loads(s.recvfrom(65536)[0])
+        except OSError:
+            return None
+
+
+def poll(pred, timeout: float, what: str, proc: subprocess.Popen):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"uav-launch exited: {proc.communicate()}"
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.3)
+    raise AssertionError(f"{what}: not within {timeout} s")
+
+
+@pytest.fixture(scope="module")
+def swarm(tmp_path_factory):
+    """One swarm for the module; the tests run in file order and the last one stops it."""
+    tmp_path = tmp_path_factory.mktemp("fault")
+    run = tmp_path / "run"
+    proc = subprocess.Popen([str(BIN / "uav-launch"), str(scenario_without_events(tmp_path)), "--out", str(run), "--no-plots"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        poll(lambda: (run / "control.json").exists() and all(status(run, u) for u in (1, 2, 3, 4)), 60, "agents up", proc)
+        yield proc, run
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def test_bad_arguments_exit_2(swarm) -> None:
+    proc, run = swarm
+    for args, msg in [
+        (["cut", "9"], "unknown UAV 9"),
+        (["loss", "1.5"], "within [0, 1]"),
+        (["latency", "fast"], "not a duration"),
+        (["partition", "1,2"], "at least two groups"),
+        (["partition", "1,2", "2,3"], "more than one group"),
+        (["vehicle-link", "bend", "2"], "invalid choice"),
+        (["explode"], "invalid choice"),
+        ([], "required"),
+    ]:
+        r = fault("--run", str(run), *args)
+        assert r.returncode == 2, (args, r.stdout, r.stderr)
+        assert msg in r.stderr, (args, r.stderr)
+    r = fault("--run", str(run / "nowhere"), "heal")
+    assert r.returncode == 2 and "control.json" in r.stderr
+
+
+def test_vehicle_link_fault_reaches_the_sitl(swarm) -> None:
+    proc, run = swarm
+    r = fault("--run", str(run), "vehicle-link", "cut", "4", "--json")
+    assert r.returncode == 0, r.stderr
+    sysid = json.loads((run / "control.json").read_text())["sysids"]["4"]
+    assert json.loads(r.stdout)["faults"][str(sysid)]["cut"] is True
+    assert "vehicle link UAV 4: CUT" in fault("--run", str(run), "status").stdout
+    poll(lambda: (status(run, 4) or {}).get("vehicle_link") is False, 30, "agent 4 sees its vehicle link down", proc)
+    assert fault("--run", str(run), "vehicle-link", "restore", "4").returncode == 0
+    poll(lambda: (status(run, 4) or {}).get("vehicle_link") is True, 30, "agent 4's vehicle link back", proc)
+
+
+def test_live_cut_and_restore_change_the_outcome(swarm) -> None:
+    proc, run = swarm
+    on_target = lambda: all((s := status(run, u)) and s["mode"] == "ON_TARGET" for u in (1, 2, 3, 4))  # noqa: E731
+    poll(on_target, 90, "all on target", proc)
+    assert status(run, 2)["target"] == 0
+
+    r = fault("--run", str(run), "cut", "2")
+    assert r.returncode == 0, r.stderr
+    assert "radio cut: 2" in r.stdout
+    lost_by_all = lambda: all(2 in ((s := status(run, u)) or {}).get("lost", []) for u in (1, 3, 4))  # noqa: E731
+    poll(lost_by_all, 15, "2 lost by the others", proc)
+    taker = poll(lambda: next((u for u in (1, 3, 4) if (status(run, u) or {}).get("target") == 0), None), 60, "T0 taken over", proc)
+    assert status(run, 2)["mode"] == "SAFE_HOLD" or status(run, 2)["cut_off"]
+
+    st = fault("--run", str(run), "status")
+    assert st.returncode == 0 and "radio cut: 2" in st.stdout
+
+    r = fault("--run", str(run), "restore", "2")
+    assert r.returncode == 0, r.stderr
+    poll(lambda: all(2 not in ((s := status(run, u)) or {"lost": [2]})["lost"] for u in (1, 3, 4)), 15, "2 back", proc)
+    poll(lambda: (s := status(run, 2)) and s["mode"] not in ("SAFE_HOLD",) and not s["cut_off"], 20, "2 reconnected", proc)
+    assert status(run, taker)["target"] == 0  # the replacement keeps T0
+
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=30)
+    events = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+    live = [e for e in events if e.get("kind") == "fault"]
+    assert [e["action"] for e in live] == ["cut", "restore"] and all(e["uav"] == 2 for e in live)
+    assert any(e["kind"] == "target_taken" and e["uav"] == taker and e["target"] == 0 for e in events)
+
+
+def test_unreachable_swarm_exits_1(tmp_path: Path) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    r = fault("--control", f"127.0.0.1:{port}", "heal")
+    assert r.returncode == 1 and "cannot reach the medium" in r.stderr
