@@ -130,18 +130,30 @@ class Agent:
     # -- inputs ----------------------------------------------------------------
     def receive(self, now: float, data: bytes) -> None:
         """A datagram from the network. Anything malformed or unauthentic is dropped and counted."""
+        dg = self._admit(now, data)
+        if dg is not None:
+            self.receive_decoded(now, [dg])
+
+    def receive_batch(self, now: float, datagrams: Iterable[bytes]) -> None:
+        """Several datagrams read in one pass: each is checked alone, then all fuse at once."""
+        good = [dg for dg in (self._admit(now, d) for d in datagrams) if dg is not None]
+        if good:
+            self.receive_decoded(now, good)
+
+    def _admit(self, now: float, data: bytes) -> hb.Datagram | None:
+        """Decode and authenticate one datagram, or count why not."""
         self.counters["datagrams_in"] += 1
         try:
             dg = hb.decode(data, self.cfg.datagram_budget_bytes)
         except hb.HeartbeatDecodeError as err:
             self.counters[f"dropped_{err.reason}"] += 1
-            return
+            return None
         if self.verifier is not None:
             reason = self.verifier(dg, now)
             if reason is not None:
                 self.counters[f"dropped_{reason}"] += 1
-                return
-        self.receive_decoded(now, [dg])
+                return None
+        return dg
 
     def receive_decoded(self, now: float, datagrams: Iterable[hb.Datagram]) -> None:
         """Fuse already decoded and verified datagrams (a batch fuses like one at a time)."""

@@ -1,0 +1,113 @@
+"""The Agent state machine fed by hand: detection timing, clearing, cut-off, link staleness."""
+import pytest
+
+from agent import heartbeat as hb
+from agent.core import Agent, VehicleSample
+from agent.mission import Mission
+from tests.unit.swarms import build
+
+T0 = 1_700_000_000.0
+
+
+def pair(**protocol):
+    scn = build(uavs=[(1, (0.0, 0.0), 0), (2, (100.0, 0.0), 1), (3, (0.0, 100.0), 2)], targets=[(0, 1, (0.0, 0.0)), (1, 3, (100.0, 0.0)), (2, 3, (0.0, 100.0))], **protocol)
+    m = Mission.from_file(scn.mission_file)
+    cfg = scn.mission_file.protocol
+    agents = {u: Agent(u, m, cfg) for u in (1, 2, 3)}
+    for u, a in agents.items():
+        x, y = m.homes[u]
+        a.update_vehicle(T0, VehicleSample(x, y, 60.0))
+    return agents, cfg
+
+
+def exchange(agents, now, alive=(1, 2, 3)):
+    outs = {u: agents[u].tick(now) for u in alive}
+    for u, out in outs.items():
+        for d in out.datagrams:
+            for v in alive:
+                if v != u:
+                    agents[v].receive(now, d)
+    return outs
+
+
+def kinds(out, kind):
+    return [e for e in out.events if e.kind == kind]
+
+
+def test_a_silent_uav_is_suspected_after_delta_not_before():
+    agents, cfg = pair()
+    T, delta = cfg.heartbeat_period_s, cfg.lost_after_s
+    t = T0
+    for _ in range(3):
+        exchange(agents, t)
+        t += T
+    last_heard = t - T
+    events = []
+    while t < last_heard + delta + 2 * T:
+        for u in (2, 3):
+            agents[u].update_vehicle(t, VehicleSample(0, 0, 60))
+        outs = exchange(agents, t, alive=(2, 3))
+        events += [(t, e) for e in outs[2].events if e.kind == "suspected"]
+        t += cfg.control_period_s
+    assert events, "UAV 1 never suspected"
+    first = events[0][0]
+    assert last_heard + delta < first <= last_heard + delta + T
+    assert 1 in agents[2].lost() and 1 in agents[3].lost()
+
+
+def test_fresh_information_clears_a_suspicion():
+    agents, cfg = pair()
+    t = T0
+    exchange(agents, t)
+    t += cfg.lost_after_s + 1.0
+    exchange(agents, t, alive=(2, 3))
+    assert 1 in agents[2].lost()
+    agents[1].update_vehicle(t, VehicleSample(0, 0, 60))
+    out = agents[1].tick(t)
+    for d in out.datagrams:
+        agents[2].receive(t, d)
+    assert 1 not in agents[2].lost()
+    assert kinds(agents[2].tick(t), "cleared")
+
+
+def test_a_uav_that_hears_nobody_for_delta_cuts_itself_off_and_climbs():
+    agents, cfg = pair()
+    t = T0
+    exchange(agents, t)
+    a = agents[1]
+    t += cfg.lost_after_s + cfg.control_period_s
+    out = a.tick(t)
+    assert kinds(out, "self_cut_off") and a.cut_off and a.target is None
+    assert out.setpoint.z == cfg.safe_altitude_m
+    assert a.own_entry(t)["status"][0] & hb.Status.CUT_OFF
+
+
+def test_a_down_vehicle_link_freezes_the_own_entry_time():
+    agents, cfg = pair()
+    a = agents[1]
+    a.tick(T0)
+    a.set_vehicle_link(T0 + 0.5, False)
+    e = a.own_entry(T0 + 3.0)
+    assert e["gps_us"][0] == int(T0 * 1e6)
+    assert e["status"][0] & hb.Status.LINK_STALE
+
+
+def test_batch_receive_fuses_like_one_at_a_time():
+    agents, cfg = pair()
+    datas = [d for u in (2, 3) for d in agents[u].tick(T0).datagrams] + [b"garbage"]
+    one, many = agents[1], pair()[0][1]
+    for d in datas:
+        one.receive(T0, d)
+    many.receive_batch(T0, datas)
+    assert one.table.view.tobytes() == many.table.view.tobytes()
+    assert one.counters == many.counters
+
+
+@pytest.mark.parametrize("bad", [b"", b"UH", bytes(2000)])
+def test_garbage_is_counted_and_changes_nothing(bad):
+    agents, _ = pair()
+    a = agents[1]
+    before = a.table.view.tobytes()
+    a.receive(T0, bad)
+    assert a.table.view.tobytes() == before
+    assert sum(v for k, v in a.counters.items() if k.startswith("dropped_")) == 1
