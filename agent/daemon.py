@@ -182,14 +182,23 @@ class Daemon:
         self.last_setpoint: Setpoint | None = None
         self._status_transport: asyncio.DatagramTransport | None = None
         self.status_address: Address | None = None
+        self._pending: list[bytes] = []
 
     # -- inputs to the core ------------------------------------------------------------
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
+        """Queue the datagram; everything read in one loop pass fuses as one batch."""
         if not self.clock.ready:
             self.dropped_before_clock += 1
             return
-        self.core.receive(self.clock.now(), data)
+        self._pending.append(data)
+        if len(self._pending) == 1:
+            asyncio.get_running_loop().call_soon(self._flush_datagrams)
+
+    def _flush_datagrams(self) -> None:
+        batch, self._pending = self._pending, []
+        if batch:
+            self.core.receive_batch(self.clock.now(), batch)
 
     def _on_sample(self, s: DriverSample) -> None:
         if not self.clock.ready:
@@ -295,6 +304,7 @@ class Daemon:
         period = self.cfg.control_period_s
         next_t = loop.time()
         while not self.stopping.is_set():
+            self._flush_datagrams()
             now = self.clock.now()
             out = self.core.tick(now)
             self.ticks += 1
