@@ -622,3 +622,23 @@ def test_sitl_and_agent_cli_refuse_bad_signing_key_files(tmp_path):
     short = write(tmp_path, KEY_A[:16].hex().encode(), name="short.key")
     assert sitl_main(["--signing-key", str(short), "--control", "off"]) == 2
     assert sitl_main(["--signing-key", str(tmp_path / "missing.key"), "--control", "off"]) == 2
+
+
+@pytest.mark.parametrize(
+    "option,data,mode,message",
+    [
+        ("--key-file", None, 0o600, "--key-file {p}: cannot read: no such file"),
+        ("--key-file", KEY_A, 0o644, "--key-file {p}: accessible to group or others (mode 0644)"),
+        ("--key-file", KEY_A[:16].hex().encode(), 0o600, "wrong key length: 16 bytes, expected 32"),
+        ("--vehicle-key-file", f"1 {KEY_A.hex()}\n2 {KEY_B.hex()}\n".encode(), 0o600, "holds 2 keys"),
+        ("--vehicle-key-file", KEY_A, 0o604, "--vehicle-key-file {p}: accessible to group or others"),
+    ],
+)
+def test_agent_cli_key_file_errors_exit_2(tmp_path, capsys, option, data, mode, message):
+    from agent.cli import main as agent_main
+
+    p = tmp_path / "k" if data is None else write(tmp_path, data, mode)
+    rc = agent_main(["--id", "1", "--mavlink", "tcp:127.0.0.1:5760", "--mission", str(tmp_path / "m.toml"), option, str(p)])
+    err = capsys.readouterr().err
+    assert rc == 2 and message.format(p=p) in err and len(err.strip().splitlines()) == 1
+    assert KEY_A.hex() not in err
