@@ -390,11 +390,11 @@ class Agent:
         idx = np.nonzero(near)[0]
         if len(idx) == 0:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
-        age = (self._now * US - t.rows["gps_us"][idx].astype(np.float64)) / US
-        idx = idx[((t.rows["status"][idx] & _LOST) == 0) & (age <= self.cfg.lost_after_s)]
+        age = (self._now * US - t.gps[idx].astype(np.float64)) / US
+        keep = ((t.status[idx] & _LOST) == 0) & (age <= self.cfg.lost_after_s)
+        idx, age = idx[keep], np.maximum(age[keep], 0.0)
         if len(idx) == 0:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
-        age = np.maximum((self._now * US - t.rows["gps_us"][idx].astype(np.float64)) / US, 0.0)
         fo = f[idx].astype(np.float64)
         vel = fo[:, VX : VZ + 1]
         pos = fo[:, X : Z + 1] + vel * age[:, None]
@@ -403,7 +403,7 @@ class Agent:
         tt = np.minimum(np.maximum(-(px * wx + py * wy) / np.maximum(wx * wx + wy * wy, 1e-9), 0.0), p.time_horizon_s)
         if not (np.hypot(px + wx * tt, py + wy * tt) < contact + p.safety_radius_m).any():
             return _NO_IDS, _NO_ROWS, _NO_ROWS
-        return t.rows["uav"][idx].astype(int), pos, vel
+        return t.uav[idx].astype(int), pos, vel
 
     def _near_obstacles(self, s: VehicleSample) -> np.ndarray:
         o = self._obstacles

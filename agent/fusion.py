@@ -32,6 +32,10 @@ class HeartbeatTable:
         self._gps = self.rows["gps_us"]  # persistent field views: indexing them is plain numpy
         self._status = self.rows["status"]
         self.f = self.rows["f"]  # x, y, z, vx, vy, vz, cost per row (float32 view)
+        self.uav = self.rows["uav"]
+        self.gps = self._gps
+        self.status = self._status
+        self._scratch = np.zeros(0x10000, dtype=np.uint64)  # per-ID maxima of a batch, kept zeroed between uses
         self._raw = self.rows.view(_VOID)  # whole-entry copies through a void view skip per-field work
         self._slot = np.full(0x10000, -1, dtype=np.int32)
         self._echo = capacity
@@ -85,7 +89,7 @@ class HeartbeatTable:
         if not unique and len(entries) > 1:
             ids = entries["uav"]
             if len(set(ids.tolist())) != len(ids):
-                entries = _newest_per_uav(entries)
+                entries = _newest_per_uav(entries, self._scratch)
         ids = entries["uav"]
         slots = self._slot[ids]
         if slots.min() < 0:  # rare: unseen UAVs; never let a future-stamped entry claim a slot
@@ -133,7 +137,7 @@ class HeartbeatTable:
         return (self.view["status"] & _LOST) != 0
 
 
-def _newest_per_uav(entries: np.ndarray) -> np.ndarray:
+def _newest_per_uav(entries: np.ndarray, best: np.ndarray) -> np.ndarray:
     """One entry per UAV: the newest GPS time, LOST-marked among equals (batch form of Algorithm 1).
 
     Entries with the same UAV, time and LOST bit are relayed copies of one original, so any
@@ -141,8 +145,8 @@ def _newest_per_uav(entries: np.ndarray) -> np.ndarray:
     """
     ids = entries["uav"].astype(np.intp)
     key = entries["gps_us"] * np.uint64(2) + (entries["status"] & _LOST).astype(np.uint64)
-    best = np.zeros(0x10000, dtype=np.uint64)
     np.maximum.at(best, ids, key)
     win = np.nonzero(key == best[ids])[0]
+    best[ids] = 0
     _, first = np.unique(ids[win], return_index=True)
     return entries.view(_VOID)[win[first]].view(ENTRY_DTYPE)

@@ -180,6 +180,9 @@ class VirtualSwarm:
                 got, delays = self.radio.deliveries_array(uav, id_array, self.rng)
                 # delivered at the first tick at or after arrival (never the sending tick itself)
                 due = np.maximum(self._k + 1, np.ceil((self.t + delays) / tick - 1e-9).astype(np.int64))
+                if len(due) and due.min() == due.max():
+                    self.in_flight[int(due[0])].append((got, dg))
+                    continue
                 for k in np.unique(due).tolist():
                     self.in_flight[k].append((got[due == k], dg))
 
