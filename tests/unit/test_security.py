@@ -642,3 +642,15 @@ def test_agent_cli_key_file_errors_exit_2(tmp_path, capsys, option, data, mode, 
     err = capsys.readouterr().err
     assert rc == 2 and message.format(p=p) in err and len(err.strip().splitlines()) == 1
     assert KEY_A.hex() not in err
+
+
+def test_batch_intake_verifies_each_datagram():
+    s = KeyedSwarm(sec.SwarmKeys.single(KEY_A, key_id=1))
+    s.run(3.0)
+    s.run(0.4, deliver_to_1=False)
+    a = s.agents[1]
+    forged = signed(sec.SwarmKeys.single(KEY_X, key_id=1), sender=2, sent_s=s.now, status=int(hb.Status.LOST))[0]
+    fused = a.counters["datagrams_fused"]
+    a.receive_batch(s.now, [forged, s.history[-1], signed(None, sender=900, sent_s=s.now)[0], s.pending[-1]])
+    assert a.counters["datagrams_fused"] == fused + 1
+    assert a.table.get(900) is None and not a.lost()
