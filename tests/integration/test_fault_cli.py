@@ -135,8 +135,9 @@ def test_live_cut_and_restore_change_the_outcome(swarm) -> None:
     proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=30)
     events = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
-    live = [e for e in events if e.get("kind") == "fault"]
-    assert [e["action"] for e in live] == ["cut", "restore"] and all(e["uav"] == 2 for e in live)
+    live = [(e["action"], e.get("uav"), e.get("state")) for e in events if e.get("kind") == "fault"]
+    assert live == [("vehicle-link", 4, "cut"), ("vehicle-link", 4, "restore"), ("cut", 2, None), ("restore", 2, None)]
+    assert all(e["source"] == "uav-fault" for e in events if e.get("kind") == "fault")
     assert any(e["kind"] == "target_taken" and e["uav"] == taker and e["target"] == 0 for e in events)
 
 
