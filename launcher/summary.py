@@ -84,6 +84,21 @@ def min_separation(telemetry: list[tuple], layer_separation_m: float) -> tuple[f
     return (None if best == math.inf else round(best, 3)), ([where] if where else [])
 
 
+def obstacle_clearance(scn: Scenario, telemetry: list[tuple]) -> float | None:
+    """Smallest distance from an airborne UAV's centre to an obstacle's edge (negative: inside)."""
+    obs = scn.mission_file.obstacles
+    if not obs or not telemetry:
+        return None
+    a = np.array([(r[2], r[3], r[4]) for r in telemetry])
+    a = a[a[:, 2] >= AIRBORNE_M]
+    if len(a) == 0:
+        return None
+    c = np.array([o.center for o in obs])
+    r = np.array([o.radius_m for o in obs])
+    gap = np.hypot(a[:, None, 0] - c[None, :, 0], a[:, None, 1] - c[None, :, 1]) - r[None, :]
+    return round(float(gap.min()), 3)
+
+
 def final_assignment(scn: Scenario, telemetry: list[tuple]) -> dict[str, int | None]:
     last = _targets_at(telemetry, math.inf)
     out: dict[str, int | None] = {str(t.id): None for t in scn.mission_file.targets}
@@ -94,7 +109,7 @@ def final_assignment(scn: Scenario, telemetry: list[tuple]) -> dict[str, int | N
     return out
 
 
-def check_invariants(scn: Scenario, events: list[dict], telemetry: list[tuple], loss_list: list[dict], min_sep: float | None) -> list[str]:
+def check_invariants(scn: Scenario, events: list[dict], telemetry: list[tuple], loss_list: list[dict], min_sep: float | None, clearance: float | None = None) -> list[str]:
     cfg = scn.mission_file.protocol
     v = []
     last = _targets_at(telemetry, math.inf)
@@ -120,13 +135,33 @@ def check_invariants(scn: Scenario, events: list[dict], telemetry: list[tuple], 
                 v.append(f"UAV {obs} detected the loss of {L['uav']} after {t - L['cut_at_s']:.2f} s (> Δ+T = {bound:.2f} s)")
     if cfg.avoidance_enabled and min_sep is not None and min_sep < 2 * cfg.safety_radius_m - 1e-6:
         v.append(f"minimum same-layer separation {min_sep:.2f} m < {2 * cfg.safety_radius_m:.0f} m")
+    if cfg.avoidance_enabled and clearance is not None and clearance < cfg.safety_radius_m - 1e-6:
+        v.append(f"a UAV came within {clearance:.2f} m of an obstacle's edge (< safety radius {cfg.safety_radius_m:.0f} m)")
+    v += _homecoming(scn, telemetry)
     return v
+
+
+def _homecoming(scn: Scenario, telemetry: list[tuple]) -> list[str]:
+    """After an ``end`` event every UAV must be landed at its home by the end of the run."""
+    if not any(getattr(e, "action", None) == "end" for e in scn.events):
+        return []
+    last: dict[int, tuple] = {}
+    for row in telemetry:
+        last[row[1]] = row
+    homes = {u.id: u.home for u in scn.mission_file.uavs}
+    out = []
+    for uav, row in sorted(last.items()):
+        hx, hy = homes[uav]
+        if math.hypot(row[2] - hx, row[3] - hy) > 5.0 or row[4] > 1.0:
+            out.append(f"UAV {uav} not landed at home at the end (at {row[2]:.1f}, {row[3]:.1f}, {row[4]:.1f})")
+    return out
 
 
 def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry: list[tuple], wall_s: float | None = None) -> dict[str, Any]:
     mf = scn.mission_file
     loss_list = losses(scn, events, telemetry)
     min_sep, where = min_separation(telemetry, mf.protocol.layer_separation_m)
+    clearance = obstacle_clearance(scn, telemetry)
     summary = {
         "scenario": mf.name,
         "mode": mode,
@@ -138,7 +173,9 @@ def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry
         "losses": loss_list,
         "min_separation_m": min_sep,
         "min_separation_at": where,
-        "violations": check_invariants(scn, events, telemetry, loss_list, min_sep),
+        "min_obstacle_clearance_m": clearance,
+        "returned_home": not _homecoming(scn, telemetry) if any(getattr(e, "action", None) == "end" for e in scn.events) else None,
+        "violations": check_invariants(scn, events, telemetry, loss_list, min_sep, clearance),
     }
     if wall_s is not None:
         summary["wall_time_s"] = round(wall_s, 3)
