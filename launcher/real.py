@@ -343,8 +343,14 @@ class RealRun:
         return all(by_sysid[self.sysids[u]]["landed"] and not by_sysid[self.sysids[u]]["armed"] for u in self.agents)
 
     def stop(self) -> None:
-        self.sup.stop_all()
-        self._sock.close()
+        """Stop every child; a second Ctrl-C must not cut the (bounded) clean-up short."""
+        old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            self.sup.stop_all()
+            self._sock.close()
+        finally:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
 
     # -- results ----------------------------------------------------------------------
     def agent_events(self) -> list[dict]:

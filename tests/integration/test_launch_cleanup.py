@@ -132,6 +132,7 @@ def test_normal_end_leaves_nothing(tmp_path: Path) -> None:
     proc, run = start(tmp_path, 12)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
+    assert "uav-launch: t=" in err  # without a terminal the live view logs lines
     summary = json.loads((run / "summary.json").read_text())
     assert summary["mode"] == "real" and summary["violations"] == []
     assert (run / "agent-1.log").stat().st_size > 0 and (run / "tlogs" / "vehicle-1.tlog").stat().st_size > 0
@@ -167,3 +168,18 @@ def test_crashed_child_stops_the_run(tmp_path: Path) -> None:
     assert proc.returncode == 1
     assert "uav-agent 2" in err and "exited" in err
     assert_clean(run)
+
+
+def test_live_view_on_a_terminal() -> None:
+    import io
+
+    from launcher.live import LiveView
+
+    buf = io.StringIO()
+    with LiveView("demo", 60, stream=buf, force_terminal=True) as view:
+        st = {"mode": "ON_TARGET", "target": 0, "want": 1, "cost": 1.5, "lost": [2], "vehicle_link": False, "cut_off": False}
+        view.update(10, [1, 2, 3], {1: st, 2: None}, {"cut": [2], "partition": None})
+        view.log("t=10.0s cut uav=2")
+    text = buf.getvalue()
+    for word in ("ON_TARGET", "T0", "T1", "1.5", "radio CUT", "vehicle DOWN", "(no reply)", "(not running)", "10/60 s", "cut uav=2"):
+        assert word in text, word
