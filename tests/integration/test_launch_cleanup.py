@@ -183,3 +183,24 @@ def test_live_view_on_a_terminal() -> None:
     text = buf.getvalue()
     for word in ("ON_TARGET", "T0", "T1", "1.5", "radio CUT", "vehicle DOWN", "(no reply)", "(not running)", "10/60 s", "cut uav=2"):
         assert word in text, word
+
+
+def test_insert_starts_the_agent_at_its_time(tmp_path: Path) -> None:
+    """A UAV with an ``insert`` event gets its agent process only then, and takes the free target."""
+    text = SCENARIO.format(duration=30).replace("[[uavs]]\nid = 2\nhome = [20, 0]\ntarget = 1\n", "")
+    text += '\n[[uavs]]\nid = 2\nhome = [20, 0]\n\n[[events]]\nat_s = 5\naction = "insert"\nuav = 2\n'
+    scn = tmp_path / "insert.toml"
+    scn.write_text(text)
+    run = tmp_path / "run"
+    r = subprocess.run([str(BIN / "uav-launch"), str(scn), "--out", str(run), "--no-plots"], capture_output=True, text=True, timeout=150)
+    assert r.returncode == 0, r.stderr
+    from launcher.rundir import read_run
+
+    summary, events, telemetry = read_run(run)
+    ins = [e for e in events if e["kind"] == "fault" and e["action"] == "insert"]
+    assert len(ins) == 1 and ins[0]["uav"] == 2 and abs(ins[0]["t"] - 5) < 0.5
+    first = min(row[0] for row in telemetry if row[1] == 2)
+    assert first >= 4.9  # stamped with the sitl clock, a few ms behind the wall clock
+    assert min(e["t"] for e in events if e.get("uav") == 2 and e["kind"] != "fault") > 5
+    assert summary["final_assignment"] == {"0": 1, "1": 2}
+    assert_clean(run)
