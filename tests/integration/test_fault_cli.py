@@ -1,8 +1,9 @@
 """uav-fault against a running real-mode swarm: a live cut changes the outcome, restore undoes it.
 
-The swarm is configs/quick.toml without its scripted faults (four UAVs, 2 holds the
-high-priority T0). ``uav-fault --run RUN cut 2`` must make the others lose 2 and one of them
-take T0; ``restore 2`` brings 2 back into the swarm. Bad arguments exit 2 with a message.
+The swarm is configs/quick.toml without its scripted faults. Cutting the UAV on the
+highest-priority target (``uav-fault --run RUN cut ID``) must make the others lose it and
+one of them take its target; ``restore ID`` brings it back into the swarm. Bad arguments
+exit 2 with a message; the vehicle-link fault reaches the sitl and the agent sees it.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import subprocess
 import sys
 import time
 import tomllib
+import re
 from pathlib import Path
 
 import pytest
@@ -26,8 +28,8 @@ def scenario_without_events(tmp_path: Path) -> Path:
     """quick.toml with no events and a long duration: the test decides when things happen."""
     text = (ROOT / "configs" / "quick.toml").read_text()
     head, _, _ = text.partition("[[events]]")
-    head = head.replace("duration_s = 60", "duration_s = 400")
-    tomllib.loads(head)
+    head = re.sub(r"^duration_s\s*=.*$", "duration_s = 400", head, flags=re.M)
+    assert tomllib.loads(head)["duration_s"] == 400
     path = tmp_path / "live.toml"
     path.write_text(head)
     return path
@@ -109,36 +111,47 @@ def test_vehicle_link_fault_reaches_the_sitl(swarm) -> None:
     poll(lambda: (status(run, 4) or {}).get("vehicle_link") is True, 30, "agent 4's vehicle link back", proc)
 
 
+def roles() -> tuple[int, int, list[int]]:
+    """From quick.toml: the UAV on the highest-priority target, that target, and the others."""
+    from launcher.scenario import load_scenario
+
+    mf = load_scenario(ROOT / "configs" / "quick.toml").mission_file
+    prio = {t.id: t.priority for t in mf.targets}
+    victim = min((u for u in mf.uavs if u.target is not None), key=lambda u: prio[u.target])
+    return victim.id, victim.target, [u.id for u in mf.uavs if u.id != victim.id]
+
+
 def test_live_cut_and_restore_change_the_outcome(swarm) -> None:
     proc, run = swarm
-    on_target = lambda: all((s := status(run, u)) and s["mode"] == "ON_TARGET" for u in (1, 2, 3, 4))  # noqa: E731
+    victim, target, others = roles()
+    on_target = lambda: all((s := status(run, u)) and s["mode"] == "ON_TARGET" for u in [victim, *others])  # noqa: E731
     poll(on_target, 90, "all on target", proc)
-    assert status(run, 2)["target"] == 0
+    assert status(run, victim)["target"] == target
 
-    r = fault("--run", str(run), "cut", "2")
+    r = fault("--run", str(run), "cut", str(victim))
     assert r.returncode == 0, r.stderr
-    assert "radio cut: 2" in r.stdout
-    lost_by_all = lambda: all(2 in ((s := status(run, u)) or {}).get("lost", []) for u in (1, 3, 4))  # noqa: E731
-    poll(lost_by_all, 15, "2 lost by the others", proc)
-    taker = poll(lambda: next((u for u in (1, 3, 4) if (status(run, u) or {}).get("target") == 0), None), 60, "T0 taken over", proc)
-    assert status(run, 2)["mode"] == "SAFE_HOLD" or status(run, 2)["cut_off"]
+    assert f"radio cut: {victim}" in r.stdout
+    lost_by_all = lambda: all(victim in ((s := status(run, u)) or {}).get("lost", []) for u in others)  # noqa: E731
+    poll(lost_by_all, 15, f"{victim} lost by the others", proc)
+    taker = poll(lambda: next((u for u in others if (status(run, u) or {}).get("target") == target), None), 60, f"T{target} taken over", proc)
+    assert status(run, victim)["mode"] == "SAFE_HOLD" or status(run, victim)["cut_off"]
 
     st = fault("--run", str(run), "status")
-    assert st.returncode == 0 and "radio cut: 2" in st.stdout
+    assert st.returncode == 0 and f"radio cut: {victim}" in st.stdout
 
-    r = fault("--run", str(run), "restore", "2")
+    r = fault("--run", str(run), "restore", str(victim))
     assert r.returncode == 0, r.stderr
-    poll(lambda: all(2 not in ((s := status(run, u)) or {"lost": [2]})["lost"] for u in (1, 3, 4)), 15, "2 back", proc)
-    poll(lambda: (s := status(run, 2)) and s["mode"] not in ("SAFE_HOLD",) and not s["cut_off"], 20, "2 reconnected", proc)
-    assert status(run, taker)["target"] == 0  # the replacement keeps T0
+    poll(lambda: all(victim not in ((s := status(run, u)) or {"lost": [victim]})["lost"] for u in others), 15, f"{victim} back", proc)
+    poll(lambda: (s := status(run, victim)) and s["mode"] != "SAFE_HOLD" and not s["cut_off"], 20, f"{victim} reconnected", proc)
+    assert status(run, taker)["target"] == target  # the replacement keeps the target
 
     proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=30)
     events = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
     live = [(e["action"], e.get("uav"), e.get("state")) for e in events if e.get("kind") == "fault"]
-    assert live == [("vehicle-link", 4, "cut"), ("vehicle-link", 4, "restore"), ("cut", 2, None), ("restore", 2, None)]
+    assert live == [("vehicle-link", 4, "cut"), ("vehicle-link", 4, "restore"), ("cut", victim, None), ("restore", victim, None)]
     assert all(e["source"] == "uav-fault" for e in events if e.get("kind") == "fault")
-    assert any(e["kind"] == "target_taken" and e["uav"] == taker and e["target"] == 0 for e in events)
+    assert any(e["kind"] == "target_taken" and e["uav"] == taker and e["target"] == target for e in events)
 
 
 def test_unreachable_swarm_exits_1(tmp_path: Path) -> None:
