@@ -108,11 +108,11 @@ def _finite_or_zero(x: float, y: float) -> complex:
 
 def _clip_speed(v: complex, vmax: float) -> complex:
     """Scale ``v`` down to ``vmax``; vectors already inside are returned bit-for-bit."""
-    s = abs(v)
+    s = math.hypot(v.real, v.imag)  # not abs(): callers measure with math.hypot, which can differ by an ulp
     if s <= vmax:
         return v
     out = v * (vmax / s)
-    return out if abs(out) <= vmax else out * (1.0 - 1e-12)  # rounding must not exceed the cap
+    return out if math.hypot(out.real, out.imag) <= vmax else out * (1.0 - 1e-12)  # rounding must not exceed the cap
 
 
 # --------------------------------------------------------------------------- constraints

@@ -18,6 +18,7 @@ class ProtocolConfig(BaseModel):
     conflict_time_interval_s: float = Field(2.0, ge=0, le=600, description="time_interval: wait per rank among equal-cost contenders")
     contention_settle_periods: float = Field(2.0, ge=0, le=100, description="a new contender holds still this many T so rivals' costs reach it before ranks are set")
     safe_altitude_m: float = Field(75.0, gt=0, le=1000, description="height a cut-off UAV climbs to and holds")
+    climb_rate_mps: float = Field(2.5, gt=0, le=20, description="climb rate of a cut-off UAV leaving its layer (ArduCopter WPNAV_SPEED_UP)")
     cruise_speed_mps: float = Field(5.0, gt=0, le=50, description="horizontal speed to targets")
     arrival_radius_m: float = Field(3.0, gt=0, le=100, description="a UAV is at a target point within this horizontal distance")
     control_period_s: float = Field(0.2, gt=0, le=10, description="period of the protocol/control tick")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Iterable
 
 import numpy as np
@@ -108,6 +108,7 @@ class Agent:
         self.watch = SelfWatch(config.lost_after_s)
         self.cut_off = False
         self.rtl = False
+        self.landing = False
         self.arrived = False
         self.replacement = Replacement(uav_id, mission, config)
         self.recovery = Recovery(settle_s=config.heartbeat_period_s)
@@ -122,6 +123,7 @@ class Agent:
         self._avoid = AvoidanceParams(safety_radius_m=config.safety_radius_m, layer_separation_m=config.layer_separation_m, max_speed_mps=config.cruise_speed_mps)
         self._limits = Limits(max_speed_mps=config.cruise_speed_mps)
         self._limits_any = Limits()  # how fast any airframe of the swarm may fly, for reach bounds
+        self._climb_out_s = 2 * config.lost_after_s + config.layer_separation_m / config.climb_rate_mps
         self._obstacles = np.array(mission.obstacles, dtype=float).reshape(-1, 3)
         self._now = 0.0
         self._quiet = (-1, None)  # (table version, target) for which _worth_a_look found nothing to do
@@ -332,8 +334,9 @@ class Agent:
             # Fly home on the layer with avoidance, then land: a plain autopilot RTL would not avoid anyone.
             hx, hy = self.mission.homes.get(self.id, self._xy())
             x, y = self._xy()
-            if math.hypot(hx - x, hy - y) > self.cfg.arrival_radius_m:
+            if not self.landing and math.hypot(hx - x, hy - y) > self.cfg.arrival_radius_m:
                 return Setpoint("goto", hx, hy, alt, speed=speed)
+            self.landing = True  # once over home, land whatever drifts: never climb back up
             return Setpoint("land", hx, hy, 0.0, speed=speed)
         if self.cut_off:
             hx, hy = self.hold_xy or self._xy()
@@ -357,6 +360,8 @@ class Agent:
         s = self.sample
         if not self.cfg.avoidance_enabled or sp.kind != "goto" or s is None or not s.airborne:
             return sp
+        if s.z - sp.z > self.cfg.layer_separation_m / 2 and self._layer_occupied(s.x, s.y, sp.z):
+            sp = replace(sp, z=s.z)  # velocity obstacles are horizontal: enter a layer only where it is clear
         state = State(s.x, s.y, s.z, s.vx, s.vy, s.vz)
         want = desired_velocity(state, Command(CommandKind.POSITION, sp.x, sp.y, sp.z, speed=sp.speed), self._limits)
         desired = np.array(want[:2])
@@ -364,9 +369,20 @@ class Agent:
         obstacles = self._near_obstacles(s)
         if len(ids) == 0 and len(obstacles) == 0:
             return sp
-        v = choose_velocity(self.id, np.array([s.x, s.y, s.z]), np.array([s.vx, s.vy, s.vz]), desired, ids, pos, vel, obstacles, self._avoid)
+        here, moving = np.array([s.x, s.y, s.z]), np.array([s.vx, s.vy, s.vz])
+        v = choose_velocity(self.id, here, moving, desired, ids, pos, vel, obstacles, self._avoid)
         if v[0] == desired[0] and v[1] == desired[1]:
             return sp  # nobody in the way: keep the exact position target
+        # Velocity obstacles extrapolate the desired velocity over the whole horizon, past the
+        # goal: near its goal a UAV would swerve around a neighbour it will never reach. Ask
+        # again with the speed that just reaches the goal within the horizon.
+        reach = math.hypot(sp.x - s.x, sp.y - s.y) / self._avoid.time_horizon_s
+        speed = math.hypot(desired[0], desired[1])
+        if speed > reach:
+            slow = desired * (reach / speed)
+            v = choose_velocity(self.id, here, moving, slow, ids, pos, vel, obstacles, self._avoid)
+            if v[0] == slow[0] and v[1] == slow[1]:
+                return sp  # the braking approach is clear: the autopilot stops on the point
         return Setpoint("velocity", sp.x, sp.y, sp.z, float(v[0]), float(v[1]), want[2], sp.speed)
 
     def _neighbours(self, s: VehicleSample, desired: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -391,12 +407,17 @@ class Agent:
         if len(idx) == 0:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
         age = (self._now * US - t.gps[idx].astype(np.float64)) / US
-        keep = ((t.status[idx] & _LOST) == 0) & (age <= self.cfg.lost_after_s)
-        idx, age = idx[keep], np.maximum(age[keep], 0.0)
+        lost = (t.status[idx] & _LOST) != 0
+        # A UAV just lost is climbing out of the layer where it was last seen (it cut itself
+        # off after Δ and climbs to the safe altitude): until it can have left, its last
+        # position stays an obstacle, so a replacer does not fly into it.
+        keep = np.where(lost, age <= self._climb_out_s, age <= self.cfg.lost_after_s)
+        idx, age, lost = idx[keep], np.maximum(age[keep], 0.0), lost[keep]
         if len(idx) == 0:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
         fo = f[idx].astype(np.float64)
         vel = fo[:, VX : VZ + 1]
+        vel[lost] = 0.0
         pos = fo[:, X : Z + 1] + vel * age[:, None]
         px, py = pos[:, 0] - s.x, pos[:, 1] - s.y
         wx, wy = vel[:, 0] - desired[0], vel[:, 1] - desired[1]
@@ -404,6 +425,19 @@ class Agent:
         if not (np.hypot(px + wx * tt, py + wy * tt) < contact + p.safety_radius_m).any():
             return _NO_IDS, _NO_ROWS, _NO_ROWS
         return t.uav[idx].astype(int), pos, vel
+
+    def _layer_occupied(self, x: float, y: float, z: float) -> bool:
+        """A live, fresh UAV on the layer at z within contact distance of (x, y)."""
+        t = self.table
+        n = t.n
+        if n == 0:
+            return False
+        f = t.f[:n]
+        p = self._avoid
+        contact = 2 * (p.safety_radius_m + p.margin_m)
+        age = (self._now * US - t.gps[:n].astype(np.float64)) / US
+        near = (np.hypot(f[:, X] - x, f[:, Y] - y) < contact) & (np.abs(f[:, Z] - z) < self.cfg.layer_separation_m)
+        return bool((near & ((t.status[:n] & _LOST) == 0) & (age <= self.cfg.lost_after_s)).any())
 
     def _near_obstacles(self, s: VehicleSample) -> np.ndarray:
         o = self._obstacles

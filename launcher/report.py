@@ -28,7 +28,7 @@ def print_summary(summary: dict, run_dir: Path | None = None, console: Console |
         lt.add_column("value")
         det = L["detected_at_s"]
         if det:
-            lt.add_row("detected by", ", ".join(f"{k}@{v - L['cut_at_s']:.1f}s" for k, v in sorted(det.items())))
+            lt.add_row("detected by (after the cut)", ", ".join(f"{k} +{v - L['cut_at_s']:.1f} s" for k, v in sorted(det.items())))
         r = L["replacement"]
         lt.add_row("replacement", "none" if r is None else f"UAV {r['uav']} -> T{r['target']} decided {r['decided_at_s']:.1f} s, arrived {r['arrived_at_s']:.1f} s")
         rc = L["recovery"]

@@ -71,7 +71,7 @@ def test_contention_guarantees_on_random_swarms(case):
         for uav, u in s.uavs.items():
             c = u.agent.replacement.contention
             if c is not None:
-                key = (uav, id(c))
+                key = (uav, c.target, c.entered_at)  # one contention episode
                 # Lemma 4.3.2: within one contention, the cost never rises
                 assert c.cost <= last_cost.get(key, c.cost), f"cost of {uav} rose"
                 last_cost[key] = c.cost
