@@ -74,6 +74,7 @@ class Medium(asyncio.DatagramProtocol):
         self.transport: asyncio.DatagramTransport | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
         self.resolved: dict[int, tuple[str, int]] = {}
+        self.listen: tuple[str, int] | None = None
 
     # -- datagrams ---------------------------------------------------------------------
     def connection_made(self, transport) -> None:  # type: ignore[override]
@@ -147,6 +148,7 @@ class Medium(asyncio.DatagramProtocol):
     def status(self) -> dict[str, Any]:
         return {
             "uavs": list(self.agents),
+            "listen": list(self.listen) if self.listen else None,
             "radio": self.radio.describe(),
             "counters": dict(self.counters),
             "rx_by_uav": {str(k): v for k, v in sorted(self.rx_by_uav.items())},
@@ -299,6 +301,7 @@ async def run(args: argparse.Namespace) -> int:
     medium = Medium(dict(args.agent), radio, args.seed)
     try:
         transport, _ = await loop.create_datagram_endpoint(lambda: medium, local_addr=args.listen)
+        medium.listen = tuple(transport.get_extra_info("sockname")[:2])
         server = await serve_control(medium, *args.control)
     except OSError as exc:
         print(f"medium: cannot open {exc}", file=sys.stderr)

@@ -182,8 +182,18 @@ class RealRun:
         self._wait("uav-sitl ready", lambda: self._sitl_ready(), [child])
 
     def _sitl_ready(self) -> bool:
+        """Our sitl (its TCP ports, not another run's on a contested control port) has booted."""
         st = self.sitl_status()
-        return st is not None and all(v.get("ready") for v in st["vehicles"])
+        if st is None:
+            return False
+        ports = [v.get("tcp_port") for v in st["vehicles"]]
+        mine = [self.ports.sitl_base + 10 * i for i in range(len(self.uavs))]
+        return ports == mine and all(v.get("ready") for v in st["vehicles"])
+
+    def _medium_ready(self) -> bool:
+        """Our medium answers: its UAV list and heartbeat port are this run's."""
+        st = self.medium({"op": "status"})
+        return st is not None and st.get("uavs") == self.uavs and st.get("listen") == [HOST, self.ports.medium_listen]
 
     def _start_medium(self) -> None:
         r = self.scn.radio
@@ -194,7 +204,7 @@ class RealRun:
         for u in self.uavs:
             argv += ["--agent", f"{u}={HOST}:{self.ports.heartbeat[u]}"]
         child = self.sup.spawn("medium", argv, self.out / "medium.log")
-        self._wait("medium answering", lambda: self.medium({"op": "ping"}) is not None, [child])
+        self._wait("medium answering", self._medium_ready, [child])
 
     def start_agent(self, uav: int) -> None:
         i = self.uavs.index(uav)
