@@ -401,30 +401,42 @@ class Agent:
         f = t.f[:n]
         contact = 2 * (p.safety_radius_m + p.margin_m)
         reach = contact + p.time_horizon_s * (self.cfg.cruise_speed_mps + self._limits_any.max_speed_mps)
-        dx, dy = f[:, X] - s.x, f[:, Y] - s.y
-        near = (dx * dx + dy * dy <= reach * reach) & (np.abs(f[:, Z] - s.z) <= p.layer_separation_m)
-        idx = np.nonzero(near)[0]
+        layer = p.layer_separation_m
+        if n <= 32:  # a handful of rows: plain floats beat a dozen small numpy calls
+            sx, sy, sz, r2 = s.x, s.y, s.z, reach * reach
+            idx = np.array([i for i, (x, y, z) in enumerate(f[:, :3].tolist()) if (x - sx) ** 2 + (y - sy) ** 2 <= r2 and abs(z - sz) <= layer], dtype=np.intp)
+        else:
+            dx, dy = f[:, X] - s.x, f[:, Y] - s.y
+            idx = np.nonzero((dx * dx + dy * dy <= reach * reach) & (np.abs(f[:, Z] - s.z) <= layer))[0]
         if len(idx) == 0:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
-        age = (self._now * US - t.gps[idx].astype(np.float64)) / US
-        lost = (t.status[idx] & _LOST) != 0
         # A UAV just lost is climbing out of the layer where it was last seen (it cut itself
         # off after Δ and climbs to the safe altitude): until it can have left, its last
         # position stays an obstacle, so a replacer does not fly into it.
-        keep = np.where(lost, age <= self._climb_out_s, age <= self.cfg.lost_after_s)
-        idx, age, lost = idx[keep], np.maximum(age[keep], 0.0), lost[keep]
-        if len(idx) == 0:
+        now_us = self._now * US
+        rows = []
+        for i, st, g in zip(idx.tolist(), t.status[idx].tolist(), t.gps[idx].tolist()):
+            age = (now_us - g) / US
+            lost = st & _LOST
+            if age > (self._climb_out_s if lost else self.cfg.lost_after_s):
+                continue
+            x, y, z, vx, vy, vz = f[i, :6].tolist()
+            if lost:
+                vx = vy = vz = 0.0
+            a = max(age, 0.0)
+            rows.append((i, x + vx * a, y + vy * a, z + vz * a, vx, vy, vz))
+        if not rows or not any(self._conflict(r, s, desired, contact + p.safety_radius_m) for r in rows):
             return _NO_IDS, _NO_ROWS, _NO_ROWS
-        fo = f[idx].astype(np.float64)
-        vel = fo[:, VX : VZ + 1]
-        vel[lost] = 0.0
-        pos = fo[:, X : Z + 1] + vel * age[:, None]
-        px, py = pos[:, 0] - s.x, pos[:, 1] - s.y
-        wx, wy = vel[:, 0] - desired[0], vel[:, 1] - desired[1]
-        tt = np.minimum(np.maximum(-(px * wx + py * wy) / np.maximum(wx * wx + wy * wy, 1e-9), 0.0), p.time_horizon_s)
-        if not (np.hypot(px + wx * tt, py + wy * tt) < contact + p.safety_radius_m).any():
-            return _NO_IDS, _NO_ROWS, _NO_ROWS
-        return t.uav[idx].astype(int), pos, vel
+        arr = np.array(rows)
+        return t.uav[arr[:, 0].astype(np.intp)].astype(int), arr[:, 1:4], arr[:, 4:7]
+
+    def _conflict(self, row: tuple, s: VehicleSample, desired: np.ndarray, within: float) -> bool:
+        """Closest approach within the horizon, both on their present course, closer than ``within``."""
+        px, py = row[1] - s.x, row[2] - s.y
+        wx, wy = row[4] - desired[0], row[5] - desired[1]
+        w2 = wx * wx + wy * wy
+        tt = 0.0 if w2 < 1e-9 else min(max(-(px * wx + py * wy) / w2, 0.0), self._avoid.time_horizon_s)
+        return math.hypot(px + wx * tt, py + wy * tt) < within
 
     def _layer_occupied(self, x: float, y: float, z: float) -> bool:
         """A live, fresh UAV on the layer at z within contact distance of (x, y)."""
