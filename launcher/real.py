@@ -291,8 +291,8 @@ class RealRun:
         self.rec.events.append(rec)
         self._log(f"t={t:.1f}s {e.action} " + " ".join(f"{k}={v}" for k, v in rec.items() if k not in ("t", "kind", "action")))
 
-    def sample(self) -> None:
-        """One telemetry row per running UAV at the sitl's instant, and the live view."""
+    def sample(self) -> dict | None:
+        """One telemetry row per running UAV at the sitl's instant, and the live view; the sitl's status."""
         st = self.sitl_status()
         agents = self.agent_statuses()
         radio = self.medium({"op": "status"})
@@ -312,9 +312,15 @@ class RealRun:
         if self.view is not None:
             shown = {u: agents.get(u) for u in self.agents}
             self.view.update(self.now(), self.uavs, shown, self.radio)
+        return st
 
     def run(self) -> None:
-        """The scenario clock: events at their times, telemetry every second, crash checks."""
+        """The scenario clock: events at their times, telemetry every second, crash checks.
+
+        The run ends at ``duration_s``, or earlier once an ``end`` event has been carried out,
+        no event is left and every vehicle has landed and disarmed: nothing can happen after
+        that, and the summary reads the same.
+        """
         events = list(self.scn.events)
         duration = self.mf.duration_s
         next_tel = 0.0
@@ -323,8 +329,11 @@ class RealRun:
             while events and events[0].at_s <= t:
                 self.apply(events.pop(0))
             if t >= next_tel:
-                self.sample()
+                st = self.sample()
                 next_tel += TELEMETRY_PERIOD_S
+                if self.ended and not events and st is not None and self._all_down(st):
+                    self._log(f"all vehicles landed at t={self.now():.1f}s: nothing is left to happen, the run ends")
+                    return
             nxt = min([next_tel, duration] + ([events[0].at_s] if events else []))
             time.sleep(max(0.0, min(0.1, nxt - self.now())))
         for e in events:  # events at exactly the duration
