@@ -119,3 +119,32 @@ def test_agent_commands_parse_and_agree_with_the_scenario(compose) -> None:
     sitl_ip = compose["services"]["sitl"]["networks"]["swarm"]["ipv4_address"]
     for i, u in enumerate(uavs):
         assert option(agents[u], "--mavlink") == f"tcp:{sitl_ip}:{base + 10 * i}"
+
+
+def test_docker_build_context_installs(tmp_path: Path) -> None:
+    """The files the Dockerfile copies (minus .dockerignore) are enough to build the package."""
+    import shutil
+
+    copies = [line.split()[1:-1] for line in (ROOT / "Dockerfile").read_text().splitlines() if line.startswith("COPY ")]
+    ctx = tmp_path / "ctx"
+    ctx.mkdir()
+    for names in copies:
+        for name in names:
+            src = ROOT / name
+            if src.is_dir():
+                shutil.copytree(src, ctx / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+            else:
+                shutil.copy(src, ctx / name)
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"), str(ctx)],
+                       capture_output=True, text=True, timeout=300)
+    if r.returncode != 0 and ("NewConnectionError" in r.stderr or "No matching distribution" in r.stderr):
+        pytest.skip("no package index for the build backend")
+    assert r.returncode == 0, r.stderr[-2000:]
+    (wheel,) = (tmp_path / "dist").glob("uav_swarm-*.whl")
+    with zipfile.ZipFile(wheel) as z:
+        names = set(z.namelist())
+        entry = next(n for n in names if n.endswith("entry_points.txt"))
+        scripts = z.read(entry).decode()
+    assert {"agent/cli.py", "sitl/cli.py", "launcher/medium.py", "launcher/real.py"} <= names
+    for script in ("uav-agent", "uav-sitl", "uav-launch", "uav-fault"):
+        assert script in scripts
