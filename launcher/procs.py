@@ -3,7 +3,8 @@
 Every child runs in its own session (its own process group), so a Ctrl-C on the terminal
 reaches only the launcher, which then stops the children in a known order: SIGTERM to each
 group, a bounded wait, then SIGKILL to whatever is left. ``stop_all`` runs from ``finally``
-blocks and from ``atexit``, so no path out of the launcher leaves a child behind.
+blocks and from ``atexit``, so no path out of the launcher leaves a child behind; on Linux
+each child also gets SIGTERM from the kernel if the launcher is killed outright.
 """
 from __future__ import annotations
 
@@ -14,9 +15,20 @@ import signal
 import socket
 import subprocess
 import time
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
+
+# Linux: a child asks the kernel for SIGTERM when the launcher dies, even by SIGKILL (which no
+# finally block sees), then becomes the real command by exec. A shim instead of preexec_fn,
+# because the live view runs a thread and forking with a preexec_fn is unsafe then.
+_DEATH_SIGNAL_SHIM = (
+    "import ctypes, os, signal, sys\n"
+    "ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)\n"
+    "if os.getppid() != int(sys.argv[1]): sys.exit(1)\n"
+    "os.execvp(sys.argv[2], sys.argv[2:])\n"
+)
 
 
 @dataclass
@@ -47,6 +59,8 @@ class Supervisor:
         """Start ``argv`` in a new session with stdout/stderr to ``log_path`` (or /dev/null)."""
         log = open(log_path, "ab", buffering=0) if log_path is not None else None
         out = log if log is not None else subprocess.DEVNULL
+        if sys.platform.startswith("linux"):
+            argv = [sys.executable, "-c", _DEATH_SIGNAL_SHIM, str(os.getpid()), *argv]
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=out, start_new_session=True, env=env)
         child = Child(name, proc, log)
         self.children.append(child)

@@ -204,3 +204,18 @@ def test_insert_starts_the_agent_at_its_time(tmp_path: Path) -> None:
     assert min(e["t"] for e in events if e.get("uav") == 2 and e["kind"] != "fault") > 5
     assert summary["final_assignment"] == {"0": 1, "1": 2}
     assert_clean(run)
+
+
+def test_sigkill_of_the_launcher_leaves_nothing(tmp_path: Path) -> None:
+    """Even a launcher killed outright (no finally block runs) takes its children with it."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("parent-death signal is Linux only")
+    proc, run = start(tmp_path, 300)
+    try:
+        wait_flying(proc, run)
+        proc.kill()
+        proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert_clean(run)
