@@ -32,8 +32,9 @@ from typing import Any
 from launcher.fault import event_record, event_request
 from launcher.live import LiveView
 from launcher.medium import DEFAULT_CONTROL as MEDIUM_CONTROL
-from launcher.medium import DEFAULT_LISTEN as MEDIUM_LISTEN
 from launcher.medium import sysid_map
+from launcher.rundir import write_run
+from launcher.summary import summarize
 from launcher.procs import ChildCrashed, Child, Supervisor, free_port, free_port_block, prefer_port
 from launcher.scenario import EndEvent, InsertEvent, Scenario, load_scenario
 from sitl.control import request_sync
@@ -452,9 +453,6 @@ def _on_sigterm(signum, frame) -> None:
 
 def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = True) -> dict:
     """Run the scenario with real processes; write the run directory and return its summary."""
-    from launcher.rundir import write_run
-    from launcher.summary import summarize
-
     scn = load_scenario(scenario_path)
     seed = scn.mission_file.seed if seed is None else seed
     out.mkdir(parents=True, exist_ok=True)
@@ -474,19 +472,20 @@ def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = Tru
             finally:
                 run.stop()
     except (LaunchError, ChildCrashed) as err:
-        _finish(run, scn, seed, wall0, write_run, summarize, plots=False)
+        _finish(run, scn, seed, wall0, plots=False)
         print(f"uav-launch: {err}", file=sys.stderr)
         raise SystemExit(1) from None
     finally:
         signal.signal(signal.SIGTERM, old)
-    summary = _finish(run, scn, seed, wall0, write_run, summarize, plots=plots and interrupted is None)
+    summary = _finish(run, scn, seed, wall0, plots=plots and interrupted is None)
     if interrupted:
         print(f"uav-launch: {interrupted}; partial run written to {out}", file=sys.stderr)
         raise SystemExit(130)
     return summary
 
 
-def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, write_run, summarize, plots: bool) -> dict:
+def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, plots: bool) -> dict:
+    """The run directory from what was recorded, also for a run cut short (then without plots)."""
     events = run.rec.events + run.agent_events() + live_faults(run.out, run.t0 or 0.0)
     events.sort(key=lambda e: e["t"])
     summary = summarize(scn, "real", seed, events, run.rec.telemetry, time.perf_counter() - wall0)
