@@ -17,7 +17,7 @@ from agent import heartbeat as hb
 from agent.config import ProtocolConfig
 from agent.detection import SelfWatch, suspect_stale
 from agent.fusion import HeartbeatTable
-from agent.heartbeat import COST, NONE_ID, VX, VY, VZ, X, Y, Z, Mode, Status
+from agent.heartbeat import COST, NONE_ID, X, Y, Z, Mode, Status
 from agent.avoidance import AvoidanceParams, choose_velocity
 from agent.mission import Mission, TargetTracker
 from sitl.model import Command, CommandKind, Limits, State, desired_velocity

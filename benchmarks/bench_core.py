@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from agent import heartbeat as hb  # noqa: E402
-from agent.core import Agent, VehicleSample  # noqa: E402
+from agent.core import Agent  # noqa: E402
 from agent.mission import Mission  # noqa: E402
 from launcher.scenario import load_scenario, scenario_from_dict  # noqa: E402
 from launcher.virtual import VirtualSwarm  # noqa: E402

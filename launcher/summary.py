@@ -6,7 +6,6 @@ a replacement, a recovery or a violation.
 """
 from __future__ import annotations
 
-import itertools
 import math
 from collections import defaultdict
 from typing import Any

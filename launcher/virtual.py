@@ -6,7 +6,6 @@ drives; this module only moves their datagrams, flies their setpoints and applie
 """
 from __future__ import annotations
 
-import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any, Callable

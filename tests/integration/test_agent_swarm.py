@@ -8,8 +8,6 @@ must take its high-priority target; after SIGCONT it recovers to the target left
 from __future__ import annotations
 
 import json
-import os
-import random
 import shutil
 import signal
 import socket
@@ -19,6 +17,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from tests.integration.swarmkit import free_port_block, free_udp_port, poll, port_is_free, protocol_events, query
 
 pytestmark = pytest.mark.integration
 
@@ -70,67 +70,6 @@ target = {i}
 )
 
 
-def _free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_port_block(n: int, step: int = 10, kind: int = socket.SOCK_STREAM) -> int:
-    """A base port b with b, b+step, ... all free (other test runs share this machine)."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000 - n * step)
-        if all(_free(base + i * step, kind) for i in range(n)):
-            return base
-    raise RuntimeError("no free port block")
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def query(port: int, op: str = "status", timeout: float = 1.0) -> dict | None:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.settimeout(timeout)
-        try:
-            s.sendto(json.dumps({"op": op}).encode(), ("127.0.0.1", port))
-            data, _ = s.recvfrom(65536)
-        except OSError:
-            return None
-    return json.loads(data)
-
-
-def poll(pred, timeout: float, what: str, procs=()):
-    deadline = time.monotonic() + timeout
-    while True:
-        for p in procs:
-            if p.poll() is not None:
-                raise AssertionError(f"{what}: process {p.args[:3]} exited with {p.returncode}")
-        value = pred()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not reached in {timeout} s")
-        time.sleep(0.1)
-
-
-def read_events(path: Path) -> list[dict]:
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if rec.get("src") == "protocol":
-            out.append(rec)
-    return out
-
-
 @pytest.fixture
 def swarm(tmp_path: Path):
     if shutil.which("uav-sitl", path=str(BIN)) is None:
@@ -150,7 +89,7 @@ def swarm(tmp_path: Path):
     status: dict[int, int] = {}
     logs: dict[int, Path] = {}
     try:
-        poll(lambda: not _free(base + 10 * (len(IDS) - 1), socket.SOCK_STREAM), 30, "sitl listening", [sitl])
+        poll(lambda: not port_is_free(base + 10 * (len(IDS) - 1), socket.SOCK_STREAM), 30, "sitl listening", [sitl])
         for i, uid in enumerate(IDS):
             status[uid] = free_udp_port()
             logs[uid] = tmp_path / f"agent-{uid}.log"
@@ -207,7 +146,7 @@ def test_four_agents_detect_loss_replace_and_recover(swarm) -> None:
     others = [u for u in IDS if u != 514]
 
     def lost_events(u):
-        return [e for e in read_events(logs[u]) if e["event"] == "lost" and e.get("subject") == 514]
+        return [e for e in protocol_events(logs[u]) if e["event"] == "lost" and e.get("subject") == 514]
 
     poll(lambda: all(lost_events(u) for u in others), 30, "514 lost at every other agent", [agents[u] for u in others])
     for u in others:
@@ -219,7 +158,7 @@ def test_four_agents_detect_loss_replace_and_recover(swarm) -> None:
 
     # the nearest low-priority UAV (515, on T1 at 30 m) takes the high-priority T0
     poll(lambda: (query(status[515]) or {}).get("target") == 0, 60, "515 (on T1, 20 m away) takes T0", [agents[u] for u in others])
-    taken = [e for e in read_events(logs[515]) if e["event"] == "target_taken"]
+    taken = [e for e in protocol_events(logs[515]) if e["event"] == "target_taken"]
     assert taken and taken[-1]["target"] == 0 and "cost" in taken[-1]
     for u in (516, 517):
         assert query(status[u])["target"] == IDS.index(u)  # the farther ones stay put
@@ -240,14 +179,14 @@ def test_four_agents_detect_loss_replace_and_recover(swarm) -> None:
 
     st = poll(recovered, 90, "514 recovers to the free target T1", procs)
     assert st[515]["target"] == 0
-    kinds = [e["event"] for e in read_events(logs[514])]
+    kinds = [e["event"] for e in protocol_events(logs[514])]
     assert "recovery_started" in kinds
     # every protocol log line carries the Event's fields verbatim
-    for e in read_events(logs[515]):
+    for e in protocol_events(logs[515]):
         assert {"event", "t", "kind", "uav"} <= e.keys() and e["event"] == e["kind"] and e["uav"] == 515
     # the core's clock never ran backwards, not even when 514 read the telemetry queued while stopped
     for uid in IDS:
-        ts = [e["t"] for e in read_events(logs[uid])]
+        ts = [e["t"] for e in protocol_events(logs[uid])]
         assert ts == sorted(ts), uid
 
     # clean shutdown: SIGTERM -> safe state, exit 0

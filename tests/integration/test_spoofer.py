@@ -11,11 +11,9 @@ any table, the vehicles flying in GUIDED; and the refusals are counted by reason
 """
 from __future__ import annotations
 
-import json
 import os
 import random
 import shutil
-import signal
 import socket
 import struct
 import subprocess
@@ -24,10 +22,10 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from tests.integration.swarmkit import free_port_block, free_udp_port, poll, port_is_free, protocol_events, query
 from agent import heartbeat as hb
 from agent import security as sec
 
@@ -66,65 +64,6 @@ conflict_time_interval_s = 1.0
 ) + "".join(
     f"\n[[uavs]]\nid = {uid}\nhome = [{hx}, {hy}]\ntarget = {i}\n" for i, (uid, (hx, hy)) in enumerate(zip(IDS, HOMES))
 )
-
-
-def _free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_port_block(n: int, step: int = 10) -> int:
-    for _ in range(200):
-        base = random.randrange(20000, 60000 - n * step)
-        if all(_free(base + i * step, socket.SOCK_STREAM) for i in range(n)):
-            return base
-    raise RuntimeError("no free port block")
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def query(port: int, timeout: float = 1.0) -> dict | None:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.settimeout(timeout)
-        try:
-            s.sendto(b'{"op": "status"}', ("127.0.0.1", port))
-            return json.loads(s.recvfrom(65536)[0])
-        except (OSError, ValueError):
-            return None
-
-
-def poll(pred, timeout: float, what: str, procs=()):
-    deadline = time.monotonic() + timeout
-    while True:
-        for p in procs:
-            if p.poll() is not None:
-                raise AssertionError(f"{what}: {p.args[:3]} exited with {p.returncode}")
-        value = pred()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not reached in {timeout} s")
-        time.sleep(0.2)
-
-
-def protocol_events(path: Path) -> list[dict]:
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except ValueError:
-            continue
-        if rec.get("src") == "protocol":
-            out.append(rec)
-    return out
 
 
 def write_key(path: Path, key: bytes, key_id: int = 0) -> Path:
@@ -248,7 +187,7 @@ def keyed_swarm(tmp_path: Path):
     status: dict[int, int] = {}
     logs: dict[int, Path] = {}
     try:
-        poll(lambda: not _free(base + 10 * (len(IDS) - 1), socket.SOCK_STREAM), 30, "sitl listening", [sitl])
+        poll(lambda: not port_is_free(base + 10 * (len(IDS) - 1), socket.SOCK_STREAM), 30, "sitl listening", [sitl])
         for i, uid in enumerate(IDS):
             status[uid] = free_udp_port()
             logs[uid] = tmp_path / f"agent-{uid}.log"

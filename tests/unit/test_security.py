@@ -4,7 +4,6 @@ from __future__ import annotations
 import os
 import struct
 
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
