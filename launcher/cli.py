@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -32,6 +33,7 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
     wall = time.perf_counter() - t0
     summary = summarize(scn, "virtual", swarm.seed, rec.events, rec.telemetry, wall)
     write_run(out, summary, rec.events, rec.telemetry)
+    shutil.copyfile(scenario_path, out / "scenario.toml")  # uav-report re-renders from it, as in real mode
     if plots:
         from launcher.plots import render_all
 

@@ -43,11 +43,13 @@ DEFAULT_RATES: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 4.0,
     mavlink.MAVLINK_MSG_ID_VFR_HUD: 2.0,
     mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 1.0,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
 }
 
 # ArduPilot's REQUEST_DATA_STREAM groups, restricted to the messages this vehicle has.
 STREAM_GROUPS: dict[int, tuple[int, ...]] = {
-    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT),
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (
+        mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
     mavlink.MAV_DATA_STREAM_POSITION: (
         mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
     mavlink.MAV_DATA_STREAM_EXTRA1: (mavlink.MAVLINK_MSG_ID_ATTITUDE,),
@@ -637,6 +639,16 @@ class Vehicle:
         variance = 0.05 if self.ready else 1.0
         return self.mav.ekf_status_report_encode(flags, variance, variance, variance, variance, 0.0)
 
+    def msg_extended_sys_state(self) -> mavlink.MAVLink_message:
+        """Landed state, which companion computers read to know the vehicle is airborne."""
+        if self.landed:
+            landed = mavlink.MAV_LANDED_STATE_ON_GROUND
+        elif self.mode == "LAND" or (self.mode == "RTL" and self.state.vz < -0.2):
+            landed = mavlink.MAV_LANDED_STATE_LANDING
+        else:
+            landed = mavlink.MAV_LANDED_STATE_IN_AIR
+        return self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
+
     def msg_home_position(self) -> mavlink.MAVLink_message:
         lat, lon, alt = self.origin.to_global(self.home[0], self.home[1], 0.0)
         return self.mav.home_position_encode(int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 0.0, 0.0, 0.0,
@@ -706,6 +718,7 @@ _ON_DEMAND: dict[int, Callable[[Vehicle], mavlink.MAVLink_message]] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: Vehicle.msg_attitude,
     mavlink.MAVLINK_MSG_ID_VFR_HUD: Vehicle.msg_vfr_hud,
     mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: Vehicle.msg_ekf_status,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: Vehicle.msg_extended_sys_state,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: Vehicle.msg_home_position,
     mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: Vehicle.msg_gps_global_origin,
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: Vehicle.msg_autopilot_version,
