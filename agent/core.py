@@ -17,7 +17,7 @@ from agent import heartbeat as hb
 from agent.config import ProtocolConfig
 from agent.detection import SelfWatch, suspect_stale
 from agent.fusion import HeartbeatTable
-from agent.heartbeat import COST, NONE_ID, X, Y, Z, Mode, Status
+from agent.heartbeat import COST, NONE_ID, VX, VZ, X, Y, Z, Mode, Status
 from agent.avoidance import AvoidanceParams, choose_velocity
 from agent.mission import Mission, TargetTracker
 from sitl.model import Command, CommandKind, Limits, State, desired_velocity
@@ -120,6 +120,7 @@ class Agent:
         self.counters: Counter[str] = Counter()
         self._events: list[Event] = []
         self._lost_us = int(config.lost_after_s * US)
+        self._lost_s = config.lost_after_s
         self._avoid = AvoidanceParams(safety_radius_m=config.safety_radius_m, layer_separation_m=config.layer_separation_m, max_speed_mps=config.cruise_speed_mps)
         self._limits = Limits(max_speed_mps=config.cruise_speed_mps)
         self._limits_any = Limits()  # how fast any airframe of the swarm may fly, for reach bounds
@@ -413,12 +414,14 @@ class Agent:
         # A UAV just lost is climbing out of the layer where it was last seen (it cut itself
         # off after Δ and climbs to the safe altitude): until it can have left, its last
         # position stays an obstacle, so a replacer does not fly into it.
+        if len(idx) > 8:
+            return self._neighbours_many(t, f, idx, s, desired, contact + p.safety_radius_m)
         now_us = self._now * US
         rows = []
         for i, st, g in zip(idx.tolist(), t.status[idx].tolist(), t.gps[idx].tolist()):
             age = (now_us - g) / US
             lost = st & _LOST
-            if age > (self._climb_out_s if lost else self.cfg.lost_after_s):
+            if age > (self._climb_out_s if lost else self._lost_s):
                 continue
             x, y, z, vx, vy, vz = f[i, :6].tolist()
             if lost:
@@ -429,6 +432,26 @@ class Agent:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
         arr = np.array(rows)
         return t.uav[arr[:, 0].astype(np.intp)].astype(int), arr[:, 1:4], arr[:, 4:7]
+
+    def _neighbours_many(self, t: HeartbeatTable, f: np.ndarray, idx: np.ndarray, s: VehicleSample, desired: np.ndarray, within: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The same selection as the scalar loop above, vectorized for crowded neighbourhoods."""
+        age = (self._now * US - t.gps[idx].astype(np.float64)) / US
+        lost = (t.status[idx] & _LOST) != 0
+        keep = np.where(lost, age <= self._climb_out_s, age <= self._lost_s)
+        idx, age, lost = idx[keep], np.maximum(age[keep], 0.0), lost[keep]
+        if len(idx) == 0:
+            return _NO_IDS, _NO_ROWS, _NO_ROWS
+        fo = f[idx].astype(np.float64)
+        vel = fo[:, VX : VZ + 1]
+        vel[lost] = 0.0
+        pos = fo[:, X : Z + 1] + vel * age[:, None]
+        px, py = pos[:, 0] - s.x, pos[:, 1] - s.y
+        wx, wy = vel[:, 0] - desired[0], vel[:, 1] - desired[1]
+        w2 = wx * wx + wy * wy
+        tt = np.where(w2 < 1e-9, 0.0, np.minimum(np.maximum(-(px * wx + py * wy) / np.maximum(w2, 1e-9), 0.0), self._avoid.time_horizon_s))
+        if not (np.hypot(px + wx * tt, py + wy * tt) < within).any():
+            return _NO_IDS, _NO_ROWS, _NO_ROWS
+        return t.uav[idx].astype(int), pos, vel
 
     def _conflict(self, row: tuple, s: VehicleSample, desired: np.ndarray, within: float) -> bool:
         """Closest approach within the horizon, both on their present course, closer than ``within``."""
@@ -476,7 +499,7 @@ class Agent:
         e = hb.empty_entries(1)
         s = self.sample or VehicleSample(*self._xy(), 0.0)
         e["uav"] = self.id
-        e["valency"] = min(0xFFFF, sum(1 for t in self.direct.values() if now - t <= self.cfg.lost_after_s))
+        e["valency"] = min(0xFFFF, sum(1 for t in self.direct.values() if now - t <= self._lost_s))
         e["total"] = min(0xFFFF, 1 + int((~self.table.lost_mask()).sum()))
         e["mode"] = self.mode()
         status = Status.NONE
