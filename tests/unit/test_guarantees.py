@@ -5,6 +5,8 @@ Swarms are random in size, layout, priorities, latency (up to 3T), jitter and lo
 """
 from __future__ import annotations
 
+import os
+
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from launcher.virtual import VirtualSwarm
@@ -59,7 +61,8 @@ def check_steady_state(sw, prios, victim, restored):
             assert not eligible, f"high target {t} empty while {eligible} could take it"
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# benchmarks/soak_guarantees.sh runs this with thousands of swarms
+@settings(max_examples=int(os.environ.get("GUARANTEE_EXAMPLES", "100")), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(swarms())
 def test_contention_guarantees_on_random_swarms(case):
     scn, ids, prios, restore = case
