@@ -1,11 +1,18 @@
 """Helpers for tests that run real uav-sitl and uav-agent processes on loopback."""
 from __future__ import annotations
 
+import contextlib
 import json
 import random
+import shutil
+import signal
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
+
+import pytest
 
 
 def port_is_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
@@ -69,3 +76,60 @@ def protocol_events(path: Path) -> list[dict]:
         if rec.get("src") == "protocol":
             out.append(rec)
     return out
+
+
+BIN = Path(sys.executable).parent
+
+
+@contextlib.contextmanager
+def run_swarm(tmp_path: Path, mission: Path, ids: list[int], homes: list[tuple[float, float]],
+              sitl_args: list[str] = (), agent_args: list[str] = (), agent_stderr=subprocess.DEVNULL):
+    """uav-sitl with one vehicle per UAV and one uav-agent each, over loopback broadcast.
+
+    Yields a dict with the processes, each agent's status port and log path, the heartbeat
+    port and the sitl's base port; stops everything (SIGCONT first, for stopped agents).
+    """
+    if shutil.which("uav-sitl", path=str(BIN)) is None:
+        pytest.skip("uav-sitl is not installed")
+    base = free_port_block(len(ids))
+    hb_port = free_udp_port()
+    sitl = subprocess.Popen(
+        [str(BIN / "uav-sitl"), "--count", str(len(ids)), "--ids", ",".join(str(i + 1) for i in range(len(ids))),
+         "--homes", ";".join(f"{x},{y}" for x, y in homes), "--origin", "1.2966,103.7764,0",
+         "--boot-delay", "1", "--base-port", str(base), "--no-udp", "--control", "off",
+         "--param", "FS_GCS_ENABLE=0", *sitl_args],
+        stdout=subprocess.DEVNULL, stderr=open(tmp_path / "sitl.log", "w"),
+    )
+    agents: dict[int, subprocess.Popen] = {}
+    status: dict[int, int] = {}
+    logs: dict[int, Path] = {}
+    try:
+        poll(lambda: not port_is_free(base + 10 * (len(ids) - 1), socket.SOCK_STREAM), 30, "sitl listening", [sitl])
+        for i, uid in enumerate(ids):
+            status[uid] = free_udp_port()
+            logs[uid] = tmp_path / f"agent-{uid}.log"
+            agents[uid] = subprocess.Popen(
+                [str(BIN / "uav-agent"), "--id", str(uid), "--mavlink", f"tcp:127.0.0.1:{base + 10 * i}",
+                 "--mission", str(mission), "--peers", f"127.255.255.255:{hb_port}", "--bind", "127.0.0.1",
+                 "--status", f"127.0.0.1:{status[uid]}", "--log-format", "json", "--log-file", str(logs[uid]),
+                 *agent_args],
+                stdout=subprocess.DEVNULL, stderr=agent_stderr,
+            )
+        yield {"agents": agents, "status": status, "logs": logs, "sitl": sitl, "hb_port": hb_port, "base": base, "tmp": tmp_path}
+    finally:
+        for p in agents.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.terminate()
+        _reap(agents.values())
+        sitl.terminate()
+        _reap([sitl])
+
+
+def _reap(procs) -> None:
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()

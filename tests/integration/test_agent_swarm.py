@@ -8,21 +8,17 @@ must take its high-priority target; after SIGCONT it recovers to the target left
 from __future__ import annotations
 
 import json
-import shutil
 import signal
-import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from tests.integration.swarmkit import free_port_block, free_udp_port, poll, port_is_free, protocol_events, query
+from tests.integration.swarmkit import poll, protocol_events, query, run_swarm
 
 pytestmark = pytest.mark.integration
 
-BIN = Path(sys.executable).parent
 HB_PERIOD_S = 0.5
 LOST_AFTER_PERIODS = 4
 DELTA_S = HB_PERIOD_S * LOST_AFTER_PERIODS
@@ -72,49 +68,10 @@ target = {i}
 
 @pytest.fixture
 def swarm(tmp_path: Path):
-    if shutil.which("uav-sitl", path=str(BIN)) is None:
-        pytest.skip("uav-sitl is not installed")
     mission = tmp_path / "mission.toml"
     mission.write_text(MISSION)
-    base = free_port_block(len(IDS))
-    hb_port = free_udp_port()
-    sitl = subprocess.Popen(
-        [str(BIN / "uav-sitl"), "--count", str(len(IDS)), "--ids", "1,2,3,4",
-         "--homes", ";".join(f"{x},{y}" for x, y in HOMES), "--origin", "1.2966,103.7764,0",
-         "--boot-delay", "1", "--base-port", str(base), "--no-udp", "--control", "off",
-         "--param", "FS_GCS_ENABLE=0"],
-        stdout=subprocess.DEVNULL, stderr=open(tmp_path / "sitl.log", "w"),
-    )
-    agents: dict[int, subprocess.Popen] = {}
-    status: dict[int, int] = {}
-    logs: dict[int, Path] = {}
-    try:
-        poll(lambda: not port_is_free(base + 10 * (len(IDS) - 1), socket.SOCK_STREAM), 30, "sitl listening", [sitl])
-        for i, uid in enumerate(IDS):
-            status[uid] = free_udp_port()
-            logs[uid] = tmp_path / f"agent-{uid}.log"
-            agents[uid] = subprocess.Popen(
-                [str(BIN / "uav-agent"), "--id", str(uid), "--mavlink", f"tcp:127.0.0.1:{base + 10 * i}",
-                 "--mission", str(mission), "--peers", f"127.255.255.255:{hb_port}", "--bind", "127.0.0.1",
-                 "--status", f"127.0.0.1:{status[uid]}", "--log-format", "json", "--log-file", str(logs[uid])],
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-            )
-        yield {"agents": agents, "status": status, "logs": logs, "sitl": sitl, "tmp": tmp_path}
-    finally:
-        for p in agents.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGCONT)
-                p.terminate()
-        for p in agents.values():
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        sitl.terminate()
-        try:
-            sitl.wait(10)
-        except subprocess.TimeoutExpired:
-            sitl.kill()
+    with run_swarm(tmp_path, mission, IDS, HOMES, agent_stderr=subprocess.PIPE) as sw:
+        yield sw
 
 
 def test_four_agents_detect_loss_replace_and_recover(swarm) -> None:

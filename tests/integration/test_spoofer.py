@@ -13,11 +13,8 @@ from __future__ import annotations
 
 import os
 import random
-import shutil
 import socket
 import struct
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -25,13 +22,12 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from tests.integration.swarmkit import free_port_block, free_udp_port, poll, port_is_free, protocol_events, query
+from tests.integration.swarmkit import poll, protocol_events, query, run_swarm
 from agent import heartbeat as hb
 from agent import security as sec
 
 pytestmark = pytest.mark.integration
 
-BIN = Path(sys.executable).parent
 HB_PERIOD_S = 0.5
 IDS = [514, 515, 516]
 HOMES = [(0.0, 0.0), (8.0, 0.0), (16.0, 0.0)]
@@ -168,52 +164,14 @@ def mavlink_attack(port: int, key: bytes) -> None:
 
 @pytest.fixture
 def keyed_swarm(tmp_path: Path):
-    if shutil.which("uav-sitl", path=str(BIN)) is None:
-        pytest.skip("uav-sitl is not installed")
     mission = tmp_path / "mission.toml"
     mission.write_text(MISSION)
     swarm_key = write_key(tmp_path / "swarm.key", os.urandom(32), key_id=3)
     vehicle_key = write_key(tmp_path / "vehicle.key", os.urandom(32))
-    base = free_port_block(len(IDS))
-    hb_port = free_udp_port()
-    sitl = subprocess.Popen(
-        [str(BIN / "uav-sitl"), "--count", str(len(IDS)), "--ids", "1,2,3",
-         "--homes", ";".join(f"{x},{y}" for x, y in HOMES), "--origin", "1.2966,103.7764,0",
-         "--boot-delay", "1", "--base-port", str(base), "--no-udp", "--control", "off",
-         "--param", "FS_GCS_ENABLE=0", "--signing-key", str(vehicle_key)],
-        stdout=subprocess.DEVNULL, stderr=open(tmp_path / "sitl.log", "w"),
-    )
-    agents: dict[int, subprocess.Popen] = {}
-    status: dict[int, int] = {}
-    logs: dict[int, Path] = {}
-    try:
-        poll(lambda: not port_is_free(base + 10 * (len(IDS) - 1), socket.SOCK_STREAM), 30, "sitl listening", [sitl])
-        for i, uid in enumerate(IDS):
-            status[uid] = free_udp_port()
-            logs[uid] = tmp_path / f"agent-{uid}.log"
-            agents[uid] = subprocess.Popen(
-                [str(BIN / "uav-agent"), "--id", str(uid), "--mavlink", f"tcp:127.0.0.1:{base + 10 * i}",
-                 "--mission", str(mission), "--peers", f"127.255.255.255:{hb_port}", "--bind", "127.0.0.1",
-                 "--status", f"127.0.0.1:{status[uid]}", "--log-format", "json", "--log-file", str(logs[uid]),
-                 "--key-file", str(swarm_key), "--vehicle-key-file", str(vehicle_key)],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            )
-        yield {"agents": agents, "status": status, "logs": logs, "sitl": sitl, "hb_port": hb_port,
-               "base": base, "vehicle_key": vehicle_key}
-    finally:
-        for p in agents.values():
-            if p.poll() is None:
-                p.terminate()
-        for p in agents.values():
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        sitl.terminate()
-        try:
-            sitl.wait(10)
-        except subprocess.TimeoutExpired:
-            sitl.kill()
+    with run_swarm(tmp_path, mission, IDS, HOMES, sitl_args=["--signing-key", str(vehicle_key)],
+                   agent_args=["--key-file", str(swarm_key), "--vehicle-key-file", str(vehicle_key)]) as sw:
+        sw["vehicle_key"] = vehicle_key
+        yield sw
 
 
 def steady(status: dict[int, int]):
