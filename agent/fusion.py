@@ -43,6 +43,7 @@ class HeartbeatTable:
         self.rows[self._echo]["uav"] = own_id
         self.n = 0
         self.version = 0  # bumped on every change, so readers can cache what they derive
+        self.any_lost = False  # True whenever some row (or the echo) may carry LOST: the merge's fast path is off
         self.rejected_full = 0  # entries about new UAVs dropped because the table is full
 
     @property
@@ -100,8 +101,21 @@ class HeartbeatTable:
             entries, slots = entries.view(_VOID)[ok].view(ENTRY_DTYPE), slots[ok]
         gps = entries["gps_us"]
         cur = self._gps[slots]
-        newer = (gps > cur) & (gps <= max_gps_us)
-        status_in = entries["status"] & _LOST
+        newer = gps > cur
+        status_in = entries["status"]
+        if not (self.any_lost or status_in.any()):
+            # the common case: no LOST bit anywhere, so only newer entries matter and nothing flips
+            if not newer.any():
+                return _NO_SLOTS, _NO_FLAGS
+            if gps[newer].max() > max_gps_us:
+                newer &= gps <= np.uint64(max_gps_us)
+            self._raw[slots[newer]] = entries.view(_VOID)[newer]
+            self.version += 1
+            return _NO_SLOTS, _NO_FLAGS
+        newer &= gps <= np.uint64(max_gps_us)
+        status_in = status_in & _LOST
+        if status_in.any():
+            self.any_lost = True
         was = self._status[slots] & _LOST
         diff = status_in != was
         if diff.any():
@@ -125,13 +139,15 @@ class HeartbeatTable:
 
     def mark_lost(self, slots: np.ndarray) -> None:
         self._status[slots] |= _LOST
+        self.any_lost = True
         self.version += 1
 
     def oldest_alive_gps_us(self) -> int | None:
         """GPS time of the stalest entry not yet lost: nothing can time out before it + Δ."""
-        view = self.view
-        alive = (view["status"] & _LOST) == 0
-        return int(view["gps_us"][alive].min()) if alive.any() else None
+        alive = (self._status[: self.n] & _LOST) == 0
+        # recomputed here, where the mask is at hand anyway; the echo row counts too
+        self.any_lost = not alive.all() or bool(self._status[self._echo] & _LOST)
+        return int(self._gps[: self.n][alive].min()) if alive.any() else None
 
     def lost_mask(self) -> np.ndarray:
         return (self.view["status"] & _LOST) != 0
