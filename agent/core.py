@@ -121,7 +121,10 @@ class Agent:
         self._events: list[Event] = []
         self._lost_us = int(config.lost_after_s * US)
         self._lost_s = config.lost_after_s
-        self._avoid = AvoidanceParams(safety_radius_m=config.safety_radius_m, layer_separation_m=config.layer_separation_m, max_speed_mps=config.cruise_speed_mps)
+        self._avoid = AvoidanceParams(
+            safety_radius_m=config.safety_radius_m, layer_separation_m=config.layer_separation_m,
+            max_speed_mps=config.cruise_speed_mps, margin_m=config.avoidance_margin_m,
+        )
         self._limits = Limits(max_speed_mps=config.cruise_speed_mps)
         self._limits_any = Limits()  # how fast any airframe of the swarm may fly, for reach bounds
         self._climb_out_s = 2 * config.lost_after_s + config.layer_separation_m / config.climb_rate_mps
