@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from tests.integration import swarmkit
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl.model import Origin
@@ -152,16 +154,7 @@ def log_records(path: Path) -> list[dict]:
 
 
 def poll(pred, timeout: float, what: str, proc: subprocess.Popen):
-    deadline = time.monotonic() + timeout
-    while True:
-        if proc.poll() is not None:
-            raise AssertionError(f"{what}: agent exited with {proc.returncode}")
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not reached in {timeout} s")
-        time.sleep(0.1)
+    return swarmkit.poll(pred, timeout, what, [proc])
 
 
 def start_agent(tmp_path: Path, vehicle_port: int, *extra: str):
