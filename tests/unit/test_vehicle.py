@@ -7,6 +7,7 @@ misbehaviour (refuse to arm, never acknowledge, fall back to LOITER, drop the li
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import socket
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agent.core import Setpoint as Sp
 from agent.vehicle import (
     GUIDED,
     LOITER,
@@ -214,16 +216,20 @@ def make_driver(conn: str, log: RecordingLog, **kw) -> tuple[VehicleDriver, dict
     return d, seen
 
 
-@dataclass
-class Sp:
-    kind: str
-    x: float = 0.0
-    y: float = 0.0
-    z: float = 0.0
-    vx: float = 0.0
-    vy: float = 0.0
-    vz: float = 0.0
-    speed: float | None = None
+@contextlib.asynccontextmanager
+async def tcp_flight(behaviour: "Behaviour | None" = None, **kw):
+    """An in-test autopilot on TCP and a running driver against it; both stopped afterwards."""
+    ap = TcpAutopilot(behaviour)
+    port = await ap.start()
+    log = RecordingLog()
+    d, seen = make_driver(f"tcp:127.0.0.1:{port}", log, **kw)
+    task = asyncio.create_task(d.run())
+    try:
+        yield ap, d, seen, log, task
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await ap.stop()
 
 
 # -- connection strings -------------------------------------------------------------------
@@ -261,12 +267,7 @@ def test_parse_connection_errors(text: str, fragment: str) -> None:
 
 
 async def test_bring_up_over_tcp_and_fly_setpoints() -> None:
-    ap = TcpAutopilot(Behaviour(boot_delay_s=1.0))
-    port = await ap.start()
-    log = RecordingLog()
-    d, seen = make_driver(f"tcp:127.0.0.1:{port}", log)
-    task = asyncio.create_task(d.run())
-    try:
+    async with tcp_flight(Behaviour(boot_delay_s=1.0)) as (ap, d, seen, log, task):
         await wait_for(lambda: d.phase == "flying", what="flying")
         assert ap.armed and ap.mode == GUIDED
         assert seen["links"] == [True]
@@ -297,19 +298,10 @@ async def test_bring_up_over_tcp_and_fly_setpoints() -> None:
         d.set_setpoint(Sp("rtl"))
         await wait_for(lambda: ap.mode == RTL and d.status()["mode"] == "RTL", what="RTL")
         assert not task.done()
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await ap.stop()
 
 
 async def test_refuses_to_arm_logs_and_retries_then_flies() -> None:
-    ap = TcpAutopilot(Behaviour(arm_result=mavlink.MAV_RESULT_DENIED))
-    port = await ap.start()
-    log = RecordingLog()
-    d, _ = make_driver(f"tcp:127.0.0.1:{port}", log)
-    task = asyncio.create_task(d.run())
-    try:
+    async with tcp_flight(Behaviour(arm_result=mavlink.MAV_RESULT_DENIED)) as (ap, d, _, log, task):
         await wait_for(lambda: ap.arm_attempts >= 3, what="arm retries")
         refused = log.events("command_refused")
         assert refused and "DENIED" in refused[-1]["detail"] and "ARM_DISARM" in refused[-1]["detail"]
@@ -319,19 +311,10 @@ async def test_refuses_to_arm_logs_and_retries_then_flies() -> None:
         assert "ARM_DISARM" in d.status()["last_error"]
         ap.b.arm_result = mavlink.MAV_RESULT_ACCEPTED  # the pilot fixed it
         await wait_for(lambda: d.phase == "flying", what="flying after refusals")
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await ap.stop()
 
 
 async def test_never_acks_times_out_and_retries_without_crash() -> None:
-    ap = TcpAutopilot(Behaviour(arm_result=None))
-    port = await ap.start()
-    log = RecordingLog()
-    d, _ = make_driver(f"tcp:127.0.0.1:{port}", log, command_timeout_s=0.2)
-    task = asyncio.create_task(d.run())
-    try:
+    async with tcp_flight(Behaviour(arm_result=None), command_timeout_s=0.2) as (ap, d, _, log, task):
         await wait_for(lambda: d.counters.command_timeouts >= 2, what="command timeouts")
         assert not task.done()
         assert d.phase == "arming"
@@ -342,37 +325,19 @@ async def test_never_acks_times_out_and_retries_without_crash() -> None:
         assert confs[:3] == [0, 1, 2]
         failed = log.events("command_failed")
         assert failed and "not acknowledged" in failed[-1]["detail"]
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await ap.stop()
 
 
 async def test_mode_fallback_is_corrected() -> None:
-    ap = TcpAutopilot()
-    port = await ap.start()
-    log = RecordingLog()
-    d, _ = make_driver(f"tcp:127.0.0.1:{port}", log)
-    task = asyncio.create_task(d.run())
-    try:
+    async with tcp_flight() as (ap, d, _, log, task):
         await wait_for(lambda: d.phase == "flying")
         d.set_setpoint(Sp("goto", x=1.0, y=2.0, z=30.0))
         ap.mode = LOITER  # e.g. the pilot or a failsafe switched modes
         await wait_for(lambda: d.counters.mode_fallbacks >= 1 and ap.mode == GUIDED, what="GUIDED restored")
         assert log.events("vehicle_mode_fallback")[0]["mode"] == "LOITER"
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await ap.stop()
 
 
 async def test_link_loss_reconnects_without_rearming() -> None:
-    ap = TcpAutopilot()
-    port = await ap.start()
-    log = RecordingLog()
-    d, seen = make_driver(f"tcp:127.0.0.1:{port}", log, link_timeout_s=1.0)
-    task = asyncio.create_task(d.run())
-    try:
+    async with tcp_flight(link_timeout_s=1.0) as (ap, d, seen, log, task):
         await wait_for(lambda: d.phase == "flying")
         arms = ap.arm_attempts
         ap.drop_client()
@@ -380,19 +345,10 @@ async def test_link_loss_reconnects_without_rearming() -> None:
         await wait_for(lambda: seen["links"][-1:] == [True] and d.phase == "flying", what="reconnected")
         assert ap.arm_attempts == arms  # still flying: no second arm, no second take-off
         assert d.counters.reconnects >= 1 and d.counters.link_losses >= 1
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await ap.stop()
 
 
 async def test_malformed_frames_are_dropped_and_counted() -> None:
-    ap = TcpAutopilot()
-    port = await ap.start()
-    log = RecordingLog()
-    d, _ = make_driver(f"tcp:127.0.0.1:{port}", log)
-    task = asyncio.create_task(d.run())
-    try:
+    async with tcp_flight() as (ap, d, _, log, task):
         await wait_for(lambda: d.link_up, what="link up")
         good = ap.mav.heartbeat_encode(2, 3, 0, 0, 4).pack(ap.mav)
         bad_crc = bytearray(good)
@@ -403,10 +359,6 @@ async def test_malformed_frames_are_dropped_and_counted() -> None:
         await wait_for(lambda: d.counters.bad_frames >= 3, what="bad frames counted")
         await wait_for(lambda: d.phase == "flying", what="still works")
         assert not task.done()
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await ap.stop()
 
 
 async def test_udpin_link_and_truncated_datagrams() -> None:
@@ -477,19 +429,10 @@ async def test_serial_link_over_pty() -> None:
 
 
 async def test_safe_stop_holds_in_loiter() -> None:
-    ap = TcpAutopilot()
-    port = await ap.start()
-    log = RecordingLog()
-    d, _ = make_driver(f"tcp:127.0.0.1:{port}", log)
-    task = asyncio.create_task(d.run())
-    try:
+    async with tcp_flight() as (ap, d, _, log, task):
         await wait_for(lambda: d.phase == "flying")
         result = await d.safe_stop("hold", timeout_s=1.0)
         assert result == "LOITER" and ap.mode == LOITER
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await ap.stop()
 
 
 # -- the daemon's GPS clock, fed by the vehicle's time reports -----------------------------
