@@ -101,6 +101,8 @@ def test_bad_arguments_exit_2(swarm) -> None:
 
 def test_vehicle_link_fault_reaches_the_sitl(swarm) -> None:
     proc, run = swarm
+    # cut a flying vehicle: a cut during arming is a different story (see the closing note)
+    poll(lambda: all((s := status(run, u)) and s["mode"] == "ON_TARGET" for u in (1, 2, 3, 4)), 90, "all on target", proc)
     r = fault("--run", str(run), "vehicle-link", "cut", "4", "--json")
     assert r.returncode == 0, r.stderr
     sysid = json.loads((run / "control.json").read_text())["sysids"]["4"]
@@ -125,7 +127,11 @@ def test_live_cut_and_restore_change_the_outcome(swarm) -> None:
     proc, run = swarm
     victim, target, others = roles()
     on_target = lambda: all((s := status(run, u)) and s["mode"] == "ON_TARGET" for u in [victim, *others])  # noqa: E731
-    poll(on_target, 90, "all on target", proc)
+    try:
+        poll(on_target, 90, "all on target", proc)
+    except AssertionError as err:
+        seen = {u: {k: (status(run, u) or {}).get(k) for k in ("mode", "target", "want", "cut_off", "lost", "vehicle_link")} for u in [victim, *others]}
+        raise AssertionError(f"{err}; agents: {seen}") from None
     assert status(run, victim)["target"] == target
 
     r = fault("--run", str(run), "cut", str(victim))
