@@ -63,7 +63,7 @@ class AvoidanceParams:
     time_horizon_s: float = 8.0
     max_speed_mps: float = 5.0  # cruise speed cap for the result
     obstacle_time_horizon_s: float = 5.0  # obstacles do not move: a shorter look-ahead suffices
-    margin_m: float = 1.5  # added to safety_radius_m internally to cover acceleration lag
+    margin_m: float = 3.0  # added to safety_radius_m internally: acceleration lag, heartbeat age, the autopilot's own approach
     escape_time_s: float = 1.0  # an overlapping pair aims to be apart again within this
     keep_right_deg: float = 15.0  # near head-on, the turn towards the right-hand side
     standoff_gap_m: float = 5.0  # within this of contact the lower ID has right of way

@@ -26,7 +26,7 @@ class ProtocolConfig(BaseModel):
     max_swarm_size: int = Field(256, ge=1, le=4096, description="bound on the peer table (memory and CPU bound under floods)")
     max_future_skew_s: float = Field(2.0, ge=0, le=3600, description="relayed entries stamped further than this in the future are dropped")
     safety_radius_m: float = Field(15.0, ge=0, le=1000, description="avoidance: each UAV's protected radius (pairs keep 2× this)")
-    avoidance_margin_m: float = Field(1.5, ge=0, le=100, description="avoidance: added to the safety radius for lag and heartbeat age (contact = 2 × (radius + margin))")
+    avoidance_margin_m: float = Field(3.0, ge=0, le=100, description="avoidance: added to the safety radius for lag and heartbeat age (contact = 2 × (radius + margin))")
     layer_separation_m: float = Field(10.0, ge=0, le=1000, description="avoidance: UAVs further apart vertically are on other layers")
     avoidance_enabled: bool = Field(True, description="fly velocity-obstacle-safe velocities instead of straight setpoints")
 
