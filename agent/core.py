@@ -142,9 +142,15 @@ class Agent:
 
     def receive_batch(self, now: float, datagrams: Iterable[bytes]) -> None:
         """Several datagrams read in one pass: each is checked alone, then all fuse at once."""
-        good = [dg for dg in (self._admit(now, d) for d in datagrams) if dg is not None]
-        if good:
-            self.receive_decoded(now, good)
+        datas = list(datagrams)
+        self.counters["datagrams_in"] += len(datas)
+        decoded, refused = hb.decode_many(datas, self.cfg.datagram_budget_bytes)
+        for reason in refused:
+            self.counters[f"dropped_{reason}"] += 1
+        if self.verifier is not None:
+            decoded = [dg for dg in decoded if self._authentic(dg, now)]
+        if decoded:
+            self.receive_decoded(now, decoded)
 
     def _admit(self, now: float, data: bytes) -> hb.Datagram | None:
         """Decode and authenticate one datagram, or count why not."""
@@ -154,12 +160,13 @@ class Agent:
         except hb.HeartbeatDecodeError as err:
             self.counters[f"dropped_{err.reason}"] += 1
             return None
-        if self.verifier is not None:
-            reason = self.verifier(dg, now)
-            if reason is not None:
-                self.counters[f"dropped_{reason}"] += 1
-                return None
-        return dg
+        return dg if self.verifier is None or self._authentic(dg, now) else None
+
+    def _authentic(self, dg: hb.Datagram, now: float) -> bool:
+        reason = self.verifier(dg, now)  # type: ignore[misc]
+        if reason is not None:
+            self.counters[f"dropped_{reason}"] += 1
+        return reason is None
 
     def receive_decoded(self, now: float, datagrams: Iterable[hb.Datagram]) -> None:
         """Fuse already decoded and verified datagrams (a batch fuses like one at a time)."""

@@ -134,8 +134,8 @@ def encode(
     return out
 
 
-def decode(data: bytes, budget_bytes: int = 1400) -> Datagram:
-    """Parse and validate untrusted bytes; raise HeartbeatDecodeError and nothing else."""
+def _header(data: bytes, budget_bytes: int) -> tuple[Header, int]:
+    """Check the framing of untrusted bytes: the header and the end of the entries."""
     n = len(data)
     if n > budget_bytes:
         raise HeartbeatDecodeError("oversize", f"{n} > {budget_bytes} bytes")
@@ -148,19 +148,86 @@ def decode(data: bytes, budget_bytes: int = 1400) -> Datagram:
         raise HeartbeatDecodeError("unknown_version", str(version))
     if flags & ~FLAG_TAG:
         raise HeartbeatDecodeError("malformed", f"unknown flags {flags:#x}")
-    tag_len = TAG_LEN if flags & FLAG_TAG else 0
     end = HEADER_LEN + count * ENTRY_LEN
-    if count == 0 or end + tag_len != n:
+    if count == 0 or end + (TAG_LEN if flags & FLAG_TAG else 0) != n:
         raise HeartbeatDecodeError("malformed", f"count {count} does not match {n} bytes")
-    entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=count, offset=HEADER_LEN)
+    if sender == NONE_ID:
+        raise HeartbeatDecodeError("malformed", "reserved sender ID")
+    return Header(version, flags, key_id, sender, count, seq, sent_us), end
+
+
+def _check_entries(entries: np.ndarray, sender: int) -> None:
     if not np.isfinite(entries["f"]).all():
         raise HeartbeatDecodeError("malformed", "non-finite number")
-    ids = entries["uav"]
-    if ids[0] != sender or sender == NONE_ID:
+    id_list = entries["uav"].tolist()
+    if id_list[0] != sender:
         raise HeartbeatDecodeError("malformed", "first entry is not the sender's")
-    id_list = ids.tolist()
-    if NONE_ID in id_list or len(set(id_list)) != count:
+    if NONE_ID in id_list or len(set(id_list)) != len(id_list):
         raise HeartbeatDecodeError("malformed", "reserved or repeated UAV ID")
-    header = Header(version, flags, key_id, sender, count, seq, sent_us)
+
+
+def decode(data: bytes, budget_bytes: int = 1400) -> Datagram:
+    """Parse and validate untrusted bytes; raise HeartbeatDecodeError and nothing else."""
+    header, end = _header(data, budget_bytes)
+    entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=header.count, offset=HEADER_LEN)
+    _check_entries(entries, header.sender)
     view = memoryview(data)
     return Datagram(header, entries, view[:end], bytes(view[end:]), view[HEADER_LEN:end])
+
+
+def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> tuple[list[Datagram], list[str]]:
+    """Decode a batch: the same verdicts as ``decode`` on each, with the entry checks run once.
+
+    Returns the good datagrams in order (their ``entries`` are views of one array) and the
+    reasons the others were refused. The entry checks run over the whole batch; only when
+    they find a fault are the datagrams checked one by one to refuse just the faulty ones.
+    """
+    heads: list[tuple[Header, int, bytes]] = []
+    reasons: list[str] = []
+    for data in datas:
+        try:
+            header, end = _header(data, budget_bytes)
+        except HeartbeatDecodeError as err:
+            reasons.append(err.reason)
+            continue
+        heads.append((header, end, data))
+    if not heads:
+        return [], reasons
+    counts = np.fromiter((h.count for h, _, _ in heads), np.intp, len(heads))
+    starts = np.zeros(len(heads) + 1, np.intp)
+    np.cumsum(counts, out=starts[1:])
+    big = np.frombuffer(b"".join([memoryview(d)[HEADER_LEN:end] for _, end, d in heads]), ENTRY_DTYPE)
+    if not _batch_clean(big, starts, heads):
+        return _decode_each(heads, reasons)
+    out = []
+    for k, (header, end, data) in enumerate(heads):
+        view = memoryview(data)
+        out.append(Datagram(header, big[starts[k] : starts[k + 1]], view[:end], bytes(view[end:]), view[HEADER_LEN:end]))
+    return out, reasons
+
+
+def _batch_clean(big: np.ndarray, starts: np.ndarray, heads: list) -> bool:
+    """All entries finite, each datagram led by its sender, no reserved or repeated ID in one."""
+    if not np.isfinite(big["f"]).all():
+        return False
+    ids = big["uav"]
+    senders = np.fromiter((h.sender for h, _, _ in heads), np.uint16, len(heads))
+    if not (ids[starts[:-1]] == senders).all() or (ids == NONE_ID).any():
+        return False
+    # a repeat inside one datagram: (datagram, ID) pairs must all differ
+    key = np.repeat(np.arange(len(heads), dtype=np.uint32) << np.uint32(16), np.diff(starts)) | ids
+    return len(np.unique(key)) == len(key)
+
+
+def _decode_each(heads: list, reasons: list[str]) -> tuple[list[Datagram], list[str]]:
+    out = []
+    for header, end, data in heads:
+        entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=header.count, offset=HEADER_LEN)
+        try:
+            _check_entries(entries, header.sender)
+        except HeartbeatDecodeError as err:
+            reasons.append(err.reason)
+            continue
+        view = memoryview(data)
+        out.append(Datagram(header, entries, view[:end], bytes(view[end:]), view[HEADER_LEN:end]))
+    return out, reasons

@@ -104,3 +104,42 @@ def test_single_bit_flips_never_escape_as_other_errors(pos, byte, bit):
         hb.decode(bytes(data))
     except hb.HeartbeatDecodeError:
         pass
+
+
+def _verdict(data):
+    try:
+        dg = hb.decode(data)
+    except hb.HeartbeatDecodeError as err:
+        return err.reason
+    return dg.header, dg.entries.tobytes(), bytes(dg.signed), dg.tag
+
+
+def _flip(data: bytes, pos: int, bit: int) -> bytes:
+    b = bytearray(data)
+    b[pos % len(b)] ^= 1 << bit
+    return bytes(b)
+
+
+def _repeat_id(data: bytes) -> bytes:
+    b = bytearray(data)
+    b[hb.HEADER_LEN + 2 * hb.ENTRY_LEN : hb.HEADER_LEN + 2 * hb.ENTRY_LEN + 2] = b[hb.HEADER_LEN + hb.ENTRY_LEN : hb.HEADER_LEN + hb.ENTRY_LEN + 2]
+    return bytes(b)
+
+
+_GOOD = [hb.encode(s, s, 10 * s, entries([s]), entries([s + 100, s + 200, s + 300]))[0] for s in range(1, 9)]
+_BAD_NAN = bytearray(_GOOD[0])
+struct.pack_into("<f", _BAD_NAN, hb.HEADER_LEN + 8, float("nan"))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 7), st.sampled_from(["ok", "flip", "nan", "repeat", "cut"]),
+                          st.integers(0, 300), st.integers(0, 7)), max_size=12))
+def test_a_batch_decodes_like_each_datagram_alone(plan):
+    batch = []
+    for k, how, pos, bit in plan:
+        d = _GOOD[k]
+        batch.append({"ok": d, "flip": _flip(d, pos, bit), "nan": bytes(_BAD_NAN), "repeat": _repeat_id(d), "cut": d[: pos % len(d)]}[how])
+    alone = [_verdict(d) for d in batch]
+    good, refused = hb.decode_many(batch)
+    assert [(dg.header, dg.entries.tobytes(), bytes(dg.signed), dg.tag) for dg in good] == [v for v in alone if not isinstance(v, str)]
+    assert sorted(refused) == sorted(v for v in alone if isinstance(v, str))
