@@ -144,13 +144,14 @@ class Agent:
         """Several datagrams read in one pass: each is checked alone, then all fuse at once."""
         datas = list(datagrams)
         self.counters["datagrams_in"] += len(datas)
-        decoded, refused = hb.decode_many(datas, self.cfg.datagram_budget_bytes)
+        decoded, joined, refused = hb.decode_many(datas, self.cfg.datagram_budget_bytes)
         for reason in refused:
             self.counters[f"dropped_{reason}"] += 1
         if self.verifier is not None:
-            decoded = [dg for dg in decoded if self._authentic(dg, now)]
+            kept = [dg for dg in decoded if self._authentic(dg, now)]
+            decoded, joined = kept, (joined if len(kept) == len(decoded) else None)
         if decoded:
-            self.receive_decoded(now, decoded)
+            self.receive_decoded(now, decoded, joined)
 
     def _admit(self, now: float, data: bytes) -> hb.Datagram | None:
         """Decode and authenticate one datagram, or count why not."""
@@ -168,21 +169,28 @@ class Agent:
             self.counters[f"dropped_{reason}"] += 1
         return reason is None
 
-    def receive_decoded(self, now: float, datagrams: Iterable[hb.Datagram]) -> None:
-        """Fuse already decoded and verified datagrams (a batch fuses like one at a time)."""
+    def receive_decoded(self, now: float, datagrams: Iterable[hb.Datagram], joined: np.ndarray | None = None) -> None:
+        """Fuse already decoded and verified datagrams (a batch fuses like one at a time).
+
+        ``joined``, when given, is all their entries end to end (what ``decode_many`` made).
+        """
         parts = []
         direct = self.direct
         for dg in datagrams:
             sender = dg.header.sender
             if sender == self.id:
                 self.counters["dropped_own"] += 1
+                joined = None
                 continue
             direct[sender] = now
             parts.append(dg)
         if not parts:
             return
         self.counters["datagrams_fused"] += len(parts)
-        entries = parts[0].entries if len(parts) == 1 else np.frombuffer(b"".join([dg.body for dg in parts]), hb.ENTRY_DTYPE)
+        if len(parts) == 1:
+            entries = parts[0].entries
+        else:
+            entries = joined if joined is not None else np.frombuffer(b"".join([dg.body for dg in parts]), hb.ENTRY_DTYPE)
         self.watch.heard(now)
         flipped, lost_now = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US), unique=len(parts) == 1)
         if len(flipped):

@@ -4,7 +4,8 @@ Every protocol decision is the core's (``agent.core.Agent``). The daemon only
 
 * keeps the clock: GPS time from the vehicle (SYSTEM_TIME / GPS_RAW_INT) carried forward
   on the monotonic clock between reports,
-* feeds the core: heartbeat datagrams from the transport, vehicle samples and link state,
+* feeds the core: heartbeat datagrams from the transport (queued, fused as one batch before
+  each tick), vehicle samples and link state,
 * ticks the core every ``control_period_s`` and carries out its Output: datagrams to the
   transport, the setpoint to the vehicle driver (which streams it at the same fixed rate),
   events to the log (one structured line each),
@@ -16,6 +17,7 @@ Every protocol decision is the core's (``agent.core.Agent``). The daemon only
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import os
 import signal
@@ -32,6 +34,8 @@ from agent.config import ProtocolConfig
 from agent.transport import Address, PeerSpec, UdpTransport
 from agent.vehicle import ConnectionSpec, VehicleDriver
 from agent.vehicle import VehicleSample as DriverSample
+
+MAX_PENDING_DATAGRAMS = 1024  # queued between ticks before a batch is fused early
 
 
 @dataclass
@@ -187,13 +191,18 @@ class Daemon:
     # -- inputs to the core ------------------------------------------------------------
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
-        """Queue the datagram; everything read in one loop pass fuses as one batch."""
+        """Queue the datagram: what arrived since the last tick fuses as one batch before it.
+
+        The core decides only in ticks, so fusing earlier would change nothing but the
+        cost: one batch per control period decodes and fuses far cheaper than one call per
+        datagram. The received-at time is then the tick's, at most one control period late.
+        """
         if not self.clock.ready:
             self.dropped_before_clock += 1
             return
         self._pending.append(data)
-        if len(self._pending) == 1:
-            asyncio.get_running_loop().call_soon(self._flush_datagrams)
+        if len(self._pending) >= MAX_PENDING_DATAGRAMS:  # a flood: fuse now rather than hoard
+            self._flush_datagrams()
 
     def _flush_datagrams(self) -> None:
         batch, self._pending = self._pending, []
@@ -375,6 +384,10 @@ class Daemon:
                           signing_key_id=self.verifier.keys.signing_id)
         if self.opts.vehicle_key is not None:
             self.log.info("vehicle_link_signed", src="daemon")
+        # Everything allocated so far (modules, the MAVLink dialect, the mission) lives as long
+        # as the process: keep it out of the collector's scans, which otherwise run often
+        # under the steady churn of datagrams.
+        gc.freeze()
         vehicle_task = asyncio.create_task(self.vehicle.run(), name="vehicle")
         tick_task = asyncio.create_task(self._tick_loop(), name="tick")
         stop_task = asyncio.create_task(self.stopping.wait())

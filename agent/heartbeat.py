@@ -175,12 +175,19 @@ def decode(data: bytes, budget_bytes: int = 1400) -> Datagram:
     return Datagram(header, entries, view[:end], bytes(view[end:]), view[HEADER_LEN:end])
 
 
-def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> tuple[list[Datagram], list[str]]:
+class Batch(NamedTuple):
+    """What ``decode_many`` makes of a batch: the good datagrams, all their entries, the refusals."""
+
+    datagrams: list[Datagram]
+    entries: np.ndarray  # the good datagrams' entries end to end, in order
+    refused: list[str]  # one reason per refused datagram
+
+
+def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> Batch:
     """Decode a batch: the same verdicts as ``decode`` on each, with the entry checks run once.
 
-    Returns the good datagrams in order (their ``entries`` are views of one array) and the
-    reasons the others were refused. The entry checks run over the whole batch; only when
-    they find a fault are the datagrams checked one by one to refuse just the faulty ones.
+    The entry checks run over the whole batch; only when they find a fault are the
+    datagrams checked one by one, to refuse just the faulty ones.
     """
     heads: list[tuple[Header, int, bytes]] = []
     reasons: list[str] = []
@@ -192,34 +199,37 @@ def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> tuple[list[Data
             continue
         heads.append((header, end, data))
     if not heads:
-        return [], reasons
-    counts = np.fromiter((h.count for h, _, _ in heads), np.intp, len(heads))
-    starts = np.zeros(len(heads) + 1, np.intp)
-    np.cumsum(counts, out=starts[1:])
+        return Batch([], empty_entries(), reasons)
     big = np.frombuffer(b"".join([memoryview(d)[HEADER_LEN:end] for _, end, d in heads]), ENTRY_DTYPE)
-    if not _batch_clean(big, starts, heads):
-        return _decode_each(heads, reasons)
+    counts = [h.count for h, _, _ in heads]
+    if not _batch_clean(big, counts, heads):
+        good = _decode_each(heads, reasons)
+        return Batch(good, np.frombuffer(b"".join([dg.body for dg in good]), ENTRY_DTYPE), reasons)
     out = []
-    for k, (header, end, data) in enumerate(heads):
+    at = 0
+    for header, end, data in heads:
         view = memoryview(data)
-        out.append(Datagram(header, big[starts[k] : starts[k + 1]], view[:end], bytes(view[end:]), view[HEADER_LEN:end]))
-    return out, reasons
+        out.append(Datagram(header, big[at : at + header.count], view[:end], data[end:], view[HEADER_LEN:end]))
+        at += header.count
+    return Batch(out, big, reasons)
 
 
-def _batch_clean(big: np.ndarray, starts: np.ndarray, heads: list) -> bool:
+def _batch_clean(big: np.ndarray, counts: list[int], heads: list) -> bool:
     """All entries finite, each datagram led by its sender, no reserved or repeated ID in one."""
     if not np.isfinite(big["f"]).all():
         return False
     ids = big["uav"]
-    senders = np.fromiter((h.sender for h, _, _ in heads), np.uint16, len(heads))
-    if not (ids[starts[:-1]] == senders).all() or (ids == NONE_ID).any():
+    firsts = np.zeros(len(counts), np.intp)
+    np.cumsum(counts[:-1], out=firsts[1:])
+    if ids[firsts].tolist() != [h.sender for h, _, _ in heads] or (ids == NONE_ID).any():
         return False
     # a repeat inside one datagram: (datagram, ID) pairs must all differ
-    key = np.repeat(np.arange(len(heads), dtype=np.uint32) << np.uint32(16), np.diff(starts)) | ids
-    return len(np.unique(key)) == len(key)
+    key = np.repeat(np.arange(len(heads), dtype=np.uint32) << np.uint32(16), counts) | ids
+    key.sort()
+    return not (key[1:] == key[:-1]).any()
 
 
-def _decode_each(heads: list, reasons: list[str]) -> tuple[list[Datagram], list[str]]:
+def _decode_each(heads: list, reasons: list[str]) -> list[Datagram]:
     out = []
     for header, end, data in heads:
         entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=header.count, offset=HEADER_LEN)
@@ -230,4 +240,4 @@ def _decode_each(heads: list, reasons: list[str]) -> tuple[list[Datagram], list[
             continue
         view = memoryview(data)
         out.append(Datagram(header, entries, view[:end], bytes(view[end:]), view[HEADER_LEN:end]))
-    return out, reasons
+    return out

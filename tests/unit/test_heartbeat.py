@@ -140,6 +140,7 @@ def test_a_batch_decodes_like_each_datagram_alone(plan):
         d = _GOOD[k]
         batch.append({"ok": d, "flip": _flip(d, pos, bit), "nan": bytes(_BAD_NAN), "repeat": _repeat_id(d), "cut": d[: pos % len(d)]}[how])
     alone = [_verdict(d) for d in batch]
-    good, refused = hb.decode_many(batch)
+    good, joined, refused = hb.decode_many(batch)
     assert [(dg.header, dg.entries.tobytes(), bytes(dg.signed), dg.tag) for dg in good] == [v for v in alone if not isinstance(v, str)]
+    assert joined.tobytes() == b"".join(dg.entries.tobytes() for dg in good)
     assert sorted(refused) == sorted(v for v in alone if isinstance(v, str))
