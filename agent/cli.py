@@ -147,6 +147,17 @@ def _log_stream(path: str | None):
         raise UsageError(f"--log-file {path}: cannot open: {exc.strerror or exc}") from None
 
 
+def _without_rich() -> None:
+    """Keep the terminal-UI library out of the agent process.
+
+    structlog imports rich for pretty tracebacks whenever it is installed (the launcher's
+    tables need it): about 5 MB resident that a daemon on a companion computer, logging
+    JSON lines, never uses. structlog falls back to plain tracebacks without it.
+    """
+    if "rich" not in sys.modules and "structlog" not in sys.modules:
+        sys.modules["rich"] = None  # type: ignore[assignment]
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args, opts = parse_options(argv)
@@ -183,5 +194,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+def entry() -> int:
+    """The ``uav-agent`` console script: a process of its own, so it may leave rich out."""
+    _without_rich()
+    return main()
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(entry())
