@@ -221,7 +221,7 @@ class Daemon:
     # -- status ------------------------------------------------------------------------
 
     def status(self) -> dict[str, Any]:
-        self._flush_datagrams()  # a status read in the same loop pass as datagrams must count them
+        self._flush_datagrams()  # a status read between ticks must count what is queued
         core = self.core.status()
         self.transport.refresh_kernel_drops()
         return {

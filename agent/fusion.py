@@ -93,7 +93,7 @@ class HeartbeatTable:
                 entries = _newest_per_uav(entries, self._scratch)
         ids = entries["uav"]
         slots = self._slot[ids]
-        if slots.min() < 0:  # rare: unseen UAVs; never let a future-stamped entry claim a slot
+        if np.count_nonzero(slots < 0):  # rare: unseen UAVs; never let a future-stamped entry claim a slot
             entries = entries.view(_VOID)[entries["gps_us"] <= max_gps_us].view(ENTRY_DTYPE)
             ids = entries["uav"]
             slots = self._allocate(ids, self._slot[ids])
@@ -103,13 +103,20 @@ class HeartbeatTable:
         cur = self._gps[slots]
         newer = gps > cur
         status_in = entries["status"]
-        if not (self.any_lost or status_in.any()):
+        # np.count_nonzero is the cheapest reduction numpy has: on these short arrays the
+        # call overhead, not the data, is the cost
+        if not self.any_lost and not np.count_nonzero(status_in):
             # the common case: no LOST bit anywhere, so only newer entries matter and nothing flips
-            if not newer.any():
+            k = np.count_nonzero(newer)
+            if not k:
                 return _NO_SLOTS, _NO_FLAGS
-            if gps[newer].max() > max_gps_us:
+            if np.count_nonzero(gps > np.uint64(max_gps_us)):
                 newer &= gps <= np.uint64(max_gps_us)
-            self._raw[slots[newer]] = entries.view(_VOID)[newer]
+                k = -1
+            if k == len(slots):
+                self._raw[slots] = entries.view(_VOID)
+            else:
+                self._raw[slots[newer]] = entries.view(_VOID)[newer]
             self.version += 1
             return _NO_SLOTS, _NO_FLAGS
         newer &= gps <= np.uint64(max_gps_us)

@@ -157,7 +157,8 @@ def _header(data: bytes, budget_bytes: int) -> tuple[Header, int]:
 
 
 def _check_entries(entries: np.ndarray, sender: int) -> None:
-    if not np.isfinite(entries["f"]).all():
+    f = entries["f"]
+    if np.count_nonzero(np.isfinite(f)) != f.size:
         raise HeartbeatDecodeError("malformed", "non-finite number")
     id_list = entries["uav"].tolist()
     if id_list[0] != sender:

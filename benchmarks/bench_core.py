@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_core.py            # all
     .venv/bin/python benchmarks/bench_core.py fuse       # one datagram, µs
+    .venv/bin/python benchmarks/bench_core.py batch      # per datagram, one control period's batch, µs
     .venv/bin/python benchmarks/bench_core.py swarm      # paper-case1 and 100 UAVs x 600 s, wall s
 
 Figures and the machine they were taken on are in docs/protocol.md.
@@ -53,6 +54,33 @@ def bench_fuse(repeat: int = 20000) -> float:
     return statistics.median(samples)
 
 
+def bench_batch(n_peers: int = 100, periods: int = 40, per_period: int = 5) -> float:
+    """µs per datagram when one control period's datagrams fuse as one batch (the daemon's way).
+
+    n_peers peers each relay their whole table (n_peers entries, split by the budget) every
+    period; a period's datagrams are cut into ``per_period`` batches (T = 0.5 s, 0.1 s ticks).
+    """
+    scn = load_scenario(ROOT / "configs" / "paper-case1.toml")
+    cfg = scn.mission_file.protocol.model_copy(update={"max_swarm_size": 256})
+    agent = Agent(1, Mission.from_file(scn.mission_file), cfg)
+    e = hb.empty_entries(n_peers)
+    e["uav"] = np.arange(1000, 1000 + n_peers)
+    e["target"] = e["want"] = e["replacement"] = hb.NONE_ID
+    batches = []
+    for k in range(periods):
+        t_us = 10**15 + k * 500_000
+        e["gps_us"] = t_us
+        dgs = [d for i in range(n_peers) for d in hb.encode(1000 + i, 0, t_us, e[i : i + 1], np.concatenate((e[:i], e[i + 1 :])))]
+        step = -(-len(dgs) // per_period)
+        batches += [(t_us / 1e6 + 0.01, dgs[j : j + step]) for j in range(0, len(dgs), step)]
+    agent.receive_batch(*batches[0])
+    t0 = time.perf_counter()
+    for now, b in batches[1:]:
+        agent.receive_batch(now, b)
+    dt = time.perf_counter() - t0
+    return dt / sum(len(b) for _, b in batches[1:]) * 1e6
+
+
 def big_swarm(n: int = 100, duration_s: float = 600.0) -> dict:
     side = int(np.ceil(np.sqrt(n)))
     pts = [(60.0 * (i % side), 60.0 * (i // side)) for i in range(n)]
@@ -78,9 +106,11 @@ def bench_swarm() -> dict[str, float]:
 
 
 def main(argv: list[str]) -> None:
-    what = argv[1:] or ["fuse", "swarm"]
+    what = argv[1:] or ["fuse", "batch", "swarm"]
     if "fuse" in what:
         print(f"decode+validate+fuse, {hb.max_entries(1400)}-entry datagram: {bench_fuse():.2f} µs (median of 20 x 1000)")
+    if "batch" in what:
+        print(f"decode+validate+fuse in batches of one control period (100 peers, full tables): {bench_batch():.2f} µs per datagram")
     if "swarm" in what:
         for k, v in bench_swarm().items():
             print(f"{k}: {v:.2f}")
