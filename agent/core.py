@@ -30,6 +30,7 @@ _CUT_OFF = int(Status.CUT_OFF)
 _GONE = _LOST | _CUT_OFF
 _NO_IDS = np.empty(0, dtype=int)
 _NO_ROWS = np.empty((0, 3))
+_NO_OBSTACLES = np.empty((0, 3))
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,9 +130,11 @@ class Agent:
         self._limits_any = Limits()  # how fast any airframe of the swarm may fly, for reach bounds
         self._climb_out_s = 2 * config.lost_after_s + config.layer_separation_m / config.climb_rate_mps
         self._obstacles = np.array(mission.obstacles, dtype=float).reshape(-1, 3)
+        self._obstacle_list = [tuple(o) for o in self._obstacles.tolist()]
         self._now = 0.0
         self._quiet = (-1, None)  # (table version, target) for which _worth_a_look found nothing to do
         self._next_stale_us: tuple[int, int | None] = (-1, None)  # (table version, earliest timeout)
+        self._rows: tuple[int, int, list[tuple]] = (-1, 0, [])  # (table version, rows, the rows as tuples)
 
     # -- inputs ----------------------------------------------------------------
     def receive(self, now: float, data: bytes) -> None:
@@ -422,34 +425,48 @@ class Agent:
         reach = contact + p.time_horizon_s * (self.cfg.cruise_speed_mps + self._limits_any.max_speed_mps)
         layer = p.layer_separation_m
         if n <= 32:  # a handful of rows: plain floats beat a dozen small numpy calls
-            sx, sy, sz, r2 = s.x, s.y, s.z, reach * reach
-            idx = np.array([i for i, (x, y, z) in enumerate(f[:, :3].tolist()) if (x - sx) ** 2 + (y - sy) ** 2 <= r2 and abs(z - sz) <= layer], dtype=np.intp)
-        else:
-            dx, dy = f[:, X] - s.x, f[:, Y] - s.y
-            idx = np.nonzero((dx * dx + dy * dy <= reach * reach) & (np.abs(f[:, Z] - s.z) <= layer))[0]
+            return self._neighbours_few(s, desired, reach, contact + p.safety_radius_m)
+        dx, dy = f[:, X] - s.x, f[:, Y] - s.y
+        idx = np.nonzero((dx * dx + dy * dy <= reach * reach) & (np.abs(f[:, Z] - s.z) <= layer))[0]
         if len(idx) == 0:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
-        # A UAV just lost is climbing out of the layer where it was last seen (it cut itself
-        # off after Δ and climbs to the safe altitude): until it can have left, its last
-        # position stays an obstacle, so a replacer does not fly into it.
-        if len(idx) > 8:
-            return self._neighbours_many(t, f, idx, s, desired, contact + p.safety_radius_m)
+        return self._neighbours_many(t, f, idx, s, desired, contact + p.safety_radius_m)
+
+    def _table_rows(self) -> list[tuple]:
+        """The table as tuples (uav, x, y, z, vx, vy, vz, status, gps_us), rebuilt only when it
+        changes: the neighbour filter reads it every control tick, heartbeats come every T."""
+        t = self.table
+        if self._rows[0] != t.version or self._rows[1] != t.n:
+            n = t.n
+            cols = t.f[:n, :6].T.tolist()
+            self._rows = (t.version, n, list(zip(t.uav[:n].tolist(), *cols, t.status[:n].tolist(), t.gps[:n].tolist())))
+        return self._rows[2]
+
+    def _neighbours_few(self, s: VehicleSample, desired: np.ndarray, reach: float, within: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The selection for a small table, in plain floats.
+
+        A UAV just lost is climbing out of the layer where it was last seen (it cut itself
+        off after Δ and climbs to the safe altitude): until it can have left, its last
+        position stays an obstacle, so a replacer does not fly into it.
+        """
+        sx, sy, sz, r2, layer = s.x, s.y, s.z, reach * reach, self._avoid.layer_separation_m
         now_us = self._now * US
         rows = []
-        for i, st, g in zip(idx.tolist(), t.status[idx].tolist(), t.gps[idx].tolist()):
+        for uav, x, y, z, vx, vy, vz, st, g in self._table_rows():
+            if (x - sx) ** 2 + (y - sy) ** 2 > r2 or abs(z - sz) > layer:
+                continue
             age = (now_us - g) / US
             lost = st & _LOST
             if age > (self._climb_out_s if lost else self._lost_s):
                 continue
-            x, y, z, vx, vy, vz = f[i, :6].tolist()
             if lost:
                 vx = vy = vz = 0.0
             a = max(age, 0.0)
-            rows.append((i, x + vx * a, y + vy * a, z + vz * a, vx, vy, vz))
-        if not rows or not any(self._conflict(r, s, desired, contact + p.safety_radius_m) for r in rows):
+            rows.append((uav, x + vx * a, y + vy * a, z + vz * a, vx, vy, vz))
+        if not rows or not any(self._conflict(r, s, desired, within) for r in rows):
             return _NO_IDS, _NO_ROWS, _NO_ROWS
         arr = np.array(rows)
-        return t.uav[arr[:, 0].astype(np.intp)].astype(int), arr[:, 1:4], arr[:, 4:7]
+        return arr[:, 0].astype(int), arr[:, 1:4], arr[:, 4:7]
 
     def _neighbours_many(self, t: HeartbeatTable, f: np.ndarray, idx: np.ndarray, s: VehicleSample, desired: np.ndarray, within: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The same selection as the scalar loop above, vectorized for crowded neighbourhoods."""
@@ -497,8 +514,9 @@ class Agent:
         if len(o) == 0:
             return o
         p = self._avoid
-        gap = np.hypot(o[:, 0] - s.x, o[:, 1] - s.y) - o[:, 2] - p.safety_radius_m - p.margin_m
-        return o[gap <= p.obstacle_time_horizon_s * self.cfg.cruise_speed_mps + 1.0]
+        within = p.obstacle_time_horizon_s * self.cfg.cruise_speed_mps + 1.0 + p.safety_radius_m + p.margin_m
+        near = [k for k, (x, y, r) in enumerate(self._obstacle_list) if math.hypot(x - s.x, y - s.y) - r <= within]
+        return o[near] if near else _NO_OBSTACLES
 
     def mode(self) -> Mode:
         if self.rtl:

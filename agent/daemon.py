@@ -163,6 +163,7 @@ class Daemon:
             bind=opts.bind,
             max_datagram_bytes=opts.protocol.datagram_budget_bytes,
             accept_from=opts.accept_from or None,
+            polled=True,  # drained before each tick: the core decides only in ticks
         )
         self.transport.on_error = lambda what, exc: self.log.warning("transport_error", what=what, detail=str(exc))
         self.vehicle = VehicleDriver(
@@ -193,9 +194,10 @@ class Daemon:
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         """Queue the datagram: what arrived since the last tick fuses as one batch before it.
 
-        The core decides only in ticks, so fusing earlier would change nothing but the
-        cost: one batch per control period decodes and fuses far cheaper than one call per
-        datagram. The received-at time is then the tick's, at most one control period late.
+        The core decides only in ticks, so reading and fusing earlier would change nothing
+        but the cost: the socket is drained once per tick (no wake-up per datagram) and one
+        batch per control period decodes and fuses far cheaper than one call per datagram.
+        The received-at time is then the tick's, at most one control period late.
         """
         if not self.clock.ready:
             self.dropped_before_clock += 1
@@ -205,6 +207,7 @@ class Daemon:
             self._flush_datagrams()
 
     def _flush_datagrams(self) -> None:
+        self.transport.drain()
         batch, self._pending = self._pending, []
         if batch:
             self.core.receive_batch(self.clock.now(), batch)
@@ -304,6 +307,7 @@ class Daemon:
             if loop.time() >= deadline:
                 self.clock.use_system_time()
                 return
+            self.transport.drain()  # counted as dropped before the clock, not left to overflow
             await asyncio.sleep(0.05)
 
     async def _tick_loop(self) -> None:

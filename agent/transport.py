@@ -20,6 +20,13 @@ Addressing modes (``--peers``):
     unicast list (a static peer list or a radio-medium relay). One socket bound to
     ``--bind HOST:PORT`` both receives and sends; a datagram is sent to every peer except
     ourselves.
+
+Receiving is event-driven (a callback per datagram, from the event loop) or, with
+``polled=True``, left to the owner: ``drain()`` reads everything queued in the kernel
+since the last call. The daemon polls once per control tick, because the core decides only
+in ticks: one wake-up per tick instead of one per datagram. The receive buffer then holds
+one control period of traffic; it is grown to RECEIVE_BUFFER_BYTES, and overflows are
+counted (``kernel_drops``).
 """
 from __future__ import annotations
 
@@ -40,11 +47,19 @@ MAX_UDP_PAYLOAD = 65507
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 
 
+MAX_DRAIN_DATAGRAMS = 4096  # read per drain() at most: a flood must not stall the tick
+
+
 def _grow_receive_buffer(sock: socket.socket) -> None:
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
-    except OSError:
-        pass
+    # SO_RCVBUFFORCE passes net.core.rmem_max where the process may (CAP_NET_ADMIN)
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, RECEIVE_BUFFER_BYTES)
+            return
+        except OSError:
+            continue
 
 
 class EndpointError(ValueError):
@@ -188,6 +203,7 @@ class UdpTransport:
         max_datagram_bytes: int = 1400,
         accept_from: list[str] | None = None,
         multicast_ttl: int = 1,
+        polled: bool = False,
     ) -> None:
         self.peers = peers
         self.on_datagram = on_datagram
@@ -198,8 +214,11 @@ class UdpTransport:
         self.sending = True
         self._accept_nets = [ipaddress.IPv4Network(a, strict=False) for a in (accept_from or [])]
         self._peer_hosts = {h for h, _ in peers.addresses}
+        self.polled = polled
         self._rx: asyncio.DatagramTransport | None = None
         self._tx: asyncio.DatagramTransport | None = None
+        self._rx_sock: socket.socket | None = None
+        self._tx_sock: socket.socket | None = None
         self._own: set[Address] = set()
         self._own_port: int | None = None
         self._own_hosts: set[str] = set()
@@ -216,8 +235,10 @@ class UdpTransport:
             sock.bind((self.bind_host, self.bind_port))
             _grow_receive_buffer(sock)
             sock.setblocking(False)
-            self._rx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=sock)
-            self._tx = self._rx
+            self._rx_sock = self._tx_sock = sock
+            if not self.polled:
+                self._rx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=sock)
+                self._tx = self._rx
         else:
             group, port = self.peers.addresses[0]
             rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -244,35 +265,37 @@ class UdpTransport:
                     tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(self.bind_host))
             tx.bind((self.bind_host, self.bind_port if self.bind_port != port else 0))
             tx.setblocking(False)
-            try:
-                self._rx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=rx)
-                self._tx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=tx)
-            except BaseException:
-                rx.close()
-                tx.close()
-                raise
-        host, port = self._tx.get_extra_info("sockname")[:2]
+            self._rx_sock, self._tx_sock = rx, tx
+            if not self.polled:
+                try:
+                    self._rx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=rx)
+                    self._tx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=tx)
+                except BaseException:
+                    rx.close()
+                    tx.close()
+                    self._rx_sock = self._tx_sock = None
+                    raise
+        host, port = self._tx_sock.getsockname()[:2]
         self._own_port = port
         self._own_hosts = {host} if host != "0.0.0.0" else _local_ipv4_addresses()
 
     @property
     def local_address(self) -> Address | None:
         """Address our datagrams are sent from."""
-        if self._tx is None:
+        if self._tx_sock is None:
             return None
-        return tuple(self._tx.get_extra_info("sockname")[:2])  # type: ignore[return-value]
+        return tuple(self._tx_sock.getsockname()[:2])  # type: ignore[return-value]
 
     @property
     def receive_address(self) -> Address | None:
-        if self._rx is None:
+        if self._rx_sock is None:
             return None
-        return tuple(self._rx.get_extra_info("sockname")[:2])  # type: ignore[return-value]
+        return tuple(self._rx_sock.getsockname()[:2])  # type: ignore[return-value]
 
     def refresh_kernel_drops(self) -> int:
         """Datagrams the kernel dropped because our receive queue was full (Linux /proc/net/udp)."""
         inodes = set()
-        for t in (self._rx, self._tx):
-            sock = t.get_extra_info("socket") if t is not None else None
+        for sock in (self._rx_sock, self._tx_sock):
             if sock is not None:
                 try:
                     inodes.add(str(os.fstat(sock.fileno()).st_ino))
@@ -296,13 +319,36 @@ class UdpTransport:
         for t in {id(self._rx): self._rx, id(self._tx): self._tx}.values():
             if t is not None:
                 t.close()
+        if self.polled:
+            for sock in {id(self._rx_sock): self._rx_sock, id(self._tx_sock): self._tx_sock}.values():
+                if sock is not None:
+                    sock.close()
         self._rx = self._tx = None
+        self._rx_sock = self._tx_sock = None
+
+    def drain(self, limit: int = MAX_DRAIN_DATAGRAMS) -> int:
+        """Polled mode: deliver what the kernel has queued (at most ``limit``); return how many."""
+        if not self.polled:
+            return 0
+        got = 0
+        for sock in {id(self._rx_sock): self._rx_sock, id(self._tx_sock): self._tx_sock}.values():
+            while sock is not None and got < limit:
+                try:
+                    data, addr = sock.recvfrom(MAX_UDP_PAYLOAD)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:  # e.g. an ICMP error queued on the socket: counted, not fatal
+                    self.counters.receive_errors += 1
+                    continue
+                got += 1
+                self._on_datagram(data, addr)
+        return got
 
     # -- data path ---------------------------------------------------------------------
 
     def send(self, data: bytes) -> None:
         """Send one datagram to the peers. Oversize datagrams are refused and counted."""
-        if not self.sending or self._tx is None:
+        if not self.sending or self._tx_sock is None:
             return
         if len(data) > self.max_datagram_bytes or len(data) > MAX_UDP_PAYLOAD:
             self.counters.send_errors += 1
@@ -312,7 +358,10 @@ class UdpTransport:
             if self.peers.mode == "unicast" and own is not None and self._is_own(addr):
                 continue
             try:
-                self._tx.sendto(data, addr)
+                if self._tx is not None:
+                    self._tx.sendto(data, addr)
+                else:  # polled: straight to the non-blocking socket; a full buffer loses this one
+                    self._tx_sock.sendto(data, addr)
             except OSError as exc:
                 self.counters.send_errors += 1
                 if self.on_error:

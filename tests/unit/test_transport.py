@@ -226,3 +226,37 @@ async def test_close_stops_sending() -> None:
     t.close()
     t.send(b"late")
     assert t.counters.datagrams_out == 0
+
+
+@pytest.mark.parametrize("peers_of", [
+    lambda port, other: f"127.255.255.255:{port}",
+    lambda port, other: f"239.77.1.{random.randint(1, 250)}:{port}",
+    lambda port, other: f"127.0.0.1:{port},127.0.0.1:{other}",
+])
+async def test_polled_transport_delivers_only_when_drained(peers_of) -> None:
+    port, other = free_udp_port(), free_udp_port()
+    peers = parse_peers(peers_of(port, other))
+    unicast = peers.mode == "unicast"
+    sink, sender_sink = Sink(), Sink()
+    polled = UdpTransport(peers, sink, bind=("127.0.0.1", port if unicast else 0), polled=True)
+    sender = UdpTransport(peers, sender_sink, bind=("127.0.0.1", other if unicast else 0))
+    await polled.start()
+    await sender.start()
+    try:
+        for i in range(50):
+            sender.send(f"hb-{i}".encode())
+        polled.send(b"from-polled")
+        await wait_for(lambda: len(sender_sink.got) == 1)  # polled sending works as before
+        await asyncio.sleep(0.2)
+        assert sink.got == []  # nothing is read behind the owner's back
+        assert polled.drain(limit=20) == 20
+        got = polled.drain()
+        # own datagrams looping back are read and ignored, the rest arrive in order
+        assert sink.payloads == [f"hb-{i}".encode() for i in range(50)]
+        assert got == 30 + polled.counters.own_ignored
+        assert polled.drain() == 0
+        assert polled.counters.datagrams_in == 50
+    finally:
+        polled.close()
+        sender.close()
+    assert polled.drain() == 0  # closed: nothing to read, no error
