@@ -28,6 +28,7 @@ US = 1_000_000
 _LOST = int(Status.LOST)
 _CUT_OFF = int(Status.CUT_OFF)
 _GONE = _LOST | _CUT_OFF
+_RTL = int(Mode.RTL)
 _NO_IDS = np.empty(0, dtype=int)
 _NO_ROWS = np.empty((0, 3))
 _NO_OBSTACLES = np.empty((0, 3))
@@ -135,6 +136,8 @@ class Agent:
         self._quiet = (-1, None)  # (table version, target) for which _worth_a_look found nothing to do
         self._next_stale_us: tuple[int, int | None] = (-1, None)  # (table version, earliest timeout)
         self._rows: tuple[int, int, list[tuple]] = (-1, 0, [])  # (table version, rows, the rows as tuples)
+        self._peer_cache: tuple[int, int, list[Peer]] = (-1, 0, [])  # (table version, rows, live peers)
+        self._calm: tuple[tuple | None, float] = (None, 0.0)  # (neighbour query, valid until µs): nobody in the way
 
     # -- inputs ----------------------------------------------------------------
     def receive(self, now: float, data: bytes) -> None:
@@ -306,13 +309,27 @@ class Agent:
     def _peers(self) -> tuple[Peer, list[Peer]]:
         x, y = self._xy()
         me = Peer(self.id, x, y, self.target, self.replacement.want, self._cost(), self.mission.tier_of(self.target), True)
-        view = self.table.view
+        return me, self._live_peers()
+
+    def _live_peers(self) -> list[Peer]:
+        """The live rows of the table as Peers, rebuilt only when the table changes."""
+        t = self.table
+        if self._peer_cache[0] == t.version and self._peer_cache[1] == t.n:
+            return self._peer_cache[2]
+        view = t.view
+        rows = view[(view["status"] & _LOST) == 0]
+        f = rows["f"]
+        tier_of = self.mission.tier_of
         peers = []
-        for row in view[(view["status"] & _LOST) == 0]:
-            target = _opt(row["target"])
-            active = not (row["status"] & Status.CUT_OFF) and row["mode"] != Mode.RTL
-            peers.append(Peer(int(row["uav"]), float(row["f"][X]), float(row["f"][Y]), target, _opt(row["want"]), float(row["f"][COST]), self.mission.tier_of(target), active))
-        return me, peers
+        for uav, x, y, cost, target, want, st, mode in zip(
+            rows["uav"].tolist(), f[:, X].tolist(), f[:, Y].tolist(), f[:, COST].tolist(), rows["target"].tolist(),
+            rows["want"].tolist(), rows["status"].tolist(), rows["mode"].tolist(),
+        ):
+            target = None if target == NONE_ID else target
+            active = not (st & _CUT_OFF) and mode != _RTL
+            peers.append(Peer(uav, x, y, target, None if want == NONE_ID else want, cost, tier_of(target), active))
+        self._peer_cache = (t.version, t.n, peers)
+        return peers
 
     def _cost(self) -> float:
         c = self.replacement.cost
@@ -426,11 +443,35 @@ class Agent:
         layer = p.layer_separation_m
         if n <= 32:  # a handful of rows: plain floats beat a dozen small numpy calls
             return self._neighbours_few(s, desired, reach, contact + p.safety_radius_m)
+        key = (t.version, n, s.x, s.y, s.z, float(desired[0]), float(desired[1]))
+        if self._calm[0] == key and self._now * US < self._calm[1]:
+            return _NO_IDS, _NO_ROWS, _NO_ROWS
         dx, dy = f[:, X] - s.x, f[:, Y] - s.y
         idx = np.nonzero((dx * dx + dy * dy <= reach * reach) & (np.abs(f[:, Z] - s.z) <= layer))[0]
-        if len(idx) == 0:
-            return _NO_IDS, _NO_ROWS, _NO_ROWS
-        return self._neighbours_many(t, f, idx, s, desired, contact + p.safety_radius_m)
+        found = _NO_IDS, _NO_ROWS, _NO_ROWS
+        if len(idx):
+            found = self._neighbours_many(t, f, idx, s, desired, contact + p.safety_radius_m)
+        if len(found[0]) == 0:
+            self._remember_calm(key)
+        return found
+
+    def _remember_calm(self, key: tuple) -> None:
+        """Remember that nobody is in the way, for as long as that cannot change by itself.
+
+        When every UAV in the table stands still, their positions no longer move with the
+        heartbeats' age, so the answer holds until the table changes, we move, our desired
+        velocity changes, or some row's age crosses its freshness limit.
+        """
+        t = self.table
+        n = t.n
+        f = t.f[:n]
+        lost = (t.status[:n] & _LOST) != 0
+        if np.count_nonzero(f[~lost, VX : VZ + 1]):
+            self._calm = (None, 0.0)
+            return
+        deadline = t.gps[:n].astype(np.float64) + np.where(lost, self._climb_out_s, self._lost_s) * US
+        later = deadline[deadline > self._now * US]
+        self._calm = (key, float(later.min()) if len(later) else math.inf)
 
     def _table_rows(self) -> list[tuple]:
         """The table as tuples (uav, x, y, z, vx, vy, vz, status, gps_us), rebuilt only when it

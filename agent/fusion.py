@@ -89,7 +89,8 @@ class HeartbeatTable:
         """
         if not unique and len(entries) > 1:
             ids = entries["uav"]
-            if len(set(ids.tolist())) != len(ids):
+            # a big batch is relayed tables, full of repeats: reduce it without looking
+            if len(ids) > 256 or len(set(ids.tolist())) != len(ids):
                 entries = _newest_per_uav(entries, self._scratch)
         ids = entries["uav"]
         slots = self._slot[ids]

@@ -10,6 +10,7 @@ Figures and the machine they were taken on are in docs/protocol.md.
 from __future__ import annotations
 
 import statistics
+import struct
 import sys
 import time
 from pathlib import Path
@@ -36,13 +37,34 @@ def full_datagram(n_entries: int, sender: int = 1, gps_us: int = 10**15) -> byte
     return data
 
 
-def bench_fuse(repeat: int = 20000) -> float:
-    """µs per datagram for decode + validate + fuse into a table that already knows the UAVs."""
+def bench_fuse(repeat: int = 20000) -> dict[str, float]:
+    """µs per datagram for decode + validate + fuse into a table that already knows the UAVs.
+
+    'just received': each datagram is made (a fresh GPS time patched into a template) right
+    before it is fused and timed alone, so it is in the cache as one recvfrom() leaves it.
+    'pre-built': 20 000 distinct datagrams (28 MB) made first, then fused in blocks of
+    1000, so most come from main memory.
+    """
     scn = load_scenario(ROOT / "configs" / "paper-case1.toml")
-    agent = Agent(9999, Mission.from_file(scn.mission_file), scn.mission_file.protocol)
     n = hb.max_entries(1400)
-    datas = [full_datagram(n, gps_us=10**15 + k * 1000) for k in range(repeat)]
     now = 10**15 / 1e6 + 1000
+    out = {}
+    agent = Agent(9999, Mission.from_file(scn.mission_file), scn.mission_file.protocol)
+    template = bytearray(full_datagram(n))
+    gps_at = [hb.HEADER_LEN + k * hb.ENTRY_LEN + 36 for k in range(n)]  # the entries' gps_us fields
+    agent.receive(now, bytes(template))
+    times = []
+    for k in range(1, repeat + 1):
+        for off in gps_at:
+            struct.pack_into("<Q", template, off, 10**15 + k * 1000)
+        data = bytes(template)
+        t0 = time.perf_counter_ns()
+        agent.receive(now, data)
+        times.append(time.perf_counter_ns() - t0)
+    assert agent.counters["datagrams_fused"] == repeat + 1, agent.counters
+    out["just received"] = statistics.median(times) / 1000
+    agent = Agent(9999, Mission.from_file(scn.mission_file), scn.mission_file.protocol)
+    datas = [full_datagram(n, gps_us=10**15 + k * 1000) for k in range(repeat)]
     agent.receive(now, datas[0])
     samples = []
     for chunk in range(0, repeat, 1000):
@@ -51,7 +73,8 @@ def bench_fuse(repeat: int = 20000) -> float:
             agent.receive(now, d)
         samples.append((time.perf_counter() - t0) / 1000 * 1e6)
     assert agent.counters["datagrams_fused"] == repeat + 1, agent.counters
-    return statistics.median(samples)
+    out["pre-built"] = statistics.median(samples)
+    return out
 
 
 def bench_batch(n_peers: int = 100, periods: int = 40, per_period: int = 5) -> float:
@@ -108,7 +131,8 @@ def bench_swarm() -> dict[str, float]:
 def main(argv: list[str]) -> None:
     what = argv[1:] or ["fuse", "batch", "swarm"]
     if "fuse" in what:
-        print(f"decode+validate+fuse, {hb.max_entries(1400)}-entry datagram: {bench_fuse():.2f} µs (median of 20 x 1000)")
+        for k, v in bench_fuse().items():
+            print(f"decode+validate+fuse, {hb.max_entries(1400)}-entry datagram, {k}: {v:.2f} µs")
     if "batch" in what:
         print(f"decode+validate+fuse in batches of one control period (100 peers, full tables): {bench_batch():.2f} µs per datagram")
     if "swarm" in what:
