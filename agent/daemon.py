@@ -204,10 +204,15 @@ class Daemon:
             return
         self._pending.append(data)
         if len(self._pending) >= MAX_PENDING_DATAGRAMS:  # a flood: fuse now rather than hoard
-            self._flush_datagrams()
+            self._fuse_pending()
 
     def _flush_datagrams(self) -> None:
+        """Read what the kernel queued, then fuse everything pending."""
         self.transport.drain()
+        self._fuse_pending()
+
+    def _fuse_pending(self) -> None:
+        # called from inside drain() on a flood, so it must not drain again itself
         batch, self._pending = self._pending, []
         if batch:
             self.core.receive_batch(self.clock.now(), batch)

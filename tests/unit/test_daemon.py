@@ -1,0 +1,42 @@
+"""The daemon's receive path over a real loopback socket: queued in the kernel, read per tick."""
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+from agent import daemon as daemon_mod
+from agent.cli import parse_options
+from agent.daemon import Daemon
+from agent.transport import MAX_DRAIN_DATAGRAMS
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def test_a_flood_is_read_at_most_one_drain_bound_per_flush() -> None:
+    port = free_udp_port()
+    _, opts = parse_options(["--id", "1", "--mavlink", "tcp:127.0.0.1:5760", "--mission", str(ROOT / "configs" / "quick.toml"),
+                             "--peers", f"127.255.255.255:{port}", "--bind", "127.0.0.1"])
+    d = Daemon(opts)
+    await d.transport.start()
+    d.clock.use_system_time()
+    sent = MAX_DRAIN_DATAGRAMS + 2 * daemon_mod.MAX_PENDING_DATAGRAMS
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            for _ in range(sent):
+                s.sendto(b"not a heartbeat", ("127.255.255.255", port))
+        d._flush_datagrams()
+        # fusing early on a flood must not read the socket again: one drain, one bound
+        assert d.core.counters["datagrams_in"] == MAX_DRAIN_DATAGRAMS
+        assert d._pending == []
+        d._flush_datagrams()
+        assert d.core.counters["datagrams_in"] + d.transport.refresh_kernel_drops() == sent
+        assert d.core.counters["dropped_truncated"] == d.core.counters["datagrams_in"]
+    finally:
+        d.transport.close()
