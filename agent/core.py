@@ -137,7 +137,8 @@ class Agent:
         self._next_stale_us: tuple[int, int | None] = (-1, None)  # (table version, earliest timeout)
         self._rows: tuple[int, int, list[tuple]] = (-1, 0, [])  # (table version, rows, the rows as tuples)
         self._peer_cache: tuple[int, int, list[Peer]] = (-1, 0, [])  # (table version, rows, live peers)
-        self._calm: tuple[tuple | None, float] = (None, 0.0)  # (neighbour query, valid until µs): nobody in the way
+        self._calm: tuple | None = None  # the neighbour query last answered "nobody in the way" in a still table
+        self._still: tuple[int, int, bool] = (-1, 0, False)  # (table version, rows, every live row still)
 
     # -- inputs ----------------------------------------------------------------
     def receive(self, now: float, data: bytes) -> None:
@@ -443,35 +444,28 @@ class Agent:
         layer = p.layer_separation_m
         if n <= 32:  # a handful of rows: plain floats beat a dozen small numpy calls
             return self._neighbours_few(s, desired, reach, contact + p.safety_radius_m)
+        # Nobody in the way, with every UAV in the table standing still, stays so until the
+        # table changes, we move or we want another velocity: positions no longer move with
+        # the heartbeats' age, and as rows age past their limits they only drop out.
         key = (t.version, n, s.x, s.y, s.z, float(desired[0]), float(desired[1]))
-        if self._calm[0] == key and self._now * US < self._calm[1]:
+        if self._calm == key:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
         dx, dy = f[:, X] - s.x, f[:, Y] - s.y
         idx = np.nonzero((dx * dx + dy * dy <= reach * reach) & (np.abs(f[:, Z] - s.z) <= layer))[0]
         found = _NO_IDS, _NO_ROWS, _NO_ROWS
         if len(idx):
             found = self._neighbours_many(t, f, idx, s, desired, contact + p.safety_radius_m)
-        if len(found[0]) == 0:
-            self._remember_calm(key)
+        self._calm = key if len(found[0]) == 0 and self._table_still() else None
         return found
 
-    def _remember_calm(self, key: tuple) -> None:
-        """Remember that nobody is in the way, for as long as that cannot change by itself.
-
-        When every UAV in the table stands still, their positions no longer move with the
-        heartbeats' age, so the answer holds until the table changes, we move, our desired
-        velocity changes, or some row's age crosses its freshness limit.
-        """
+    def _table_still(self) -> bool:
+        """Every live UAV in the table reports zero velocity (known once per table version)."""
         t = self.table
-        n = t.n
-        f = t.f[:n]
-        lost = (t.status[:n] & _LOST) != 0
-        if np.count_nonzero(f[~lost, VX : VZ + 1]):
-            self._calm = (None, 0.0)
-            return
-        deadline = t.gps[:n].astype(np.float64) + np.where(lost, self._climb_out_s, self._lost_s) * US
-        later = deadline[deadline > self._now * US]
-        self._calm = (key, float(later.min()) if len(later) else math.inf)
+        if self._still[:2] != (t.version, t.n):
+            n = t.n
+            live = (t.status[:n] & _LOST) == 0
+            self._still = (t.version, n, not np.count_nonzero(t.f[:n][live, VX : VZ + 1]))
+        return self._still[2]
 
     def _table_rows(self) -> list[tuple]:
         """The table as tuples (uav, x, y, z, vx, vy, vz, status, gps_us), rebuilt only when it
