@@ -167,13 +167,19 @@ def _check_entries(entries: np.ndarray, sender: int) -> None:
         raise HeartbeatDecodeError("malformed", "reserved or repeated UAV ID")
 
 
+def _datagram(header: Header, end: int, data: bytes, entries: np.ndarray | None = None) -> Datagram:
+    """The Datagram of framed bytes; its entries are checked here unless given already checked."""
+    if entries is None:
+        entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=header.count, offset=HEADER_LEN)
+        _check_entries(entries, header.sender)
+    view = memoryview(data)
+    return Datagram(header, entries, view[:end], bytes(view[end:]), view[HEADER_LEN:end])
+
+
 def decode(data: bytes, budget_bytes: int = 1400) -> Datagram:
     """Parse and validate untrusted bytes; raise HeartbeatDecodeError and nothing else."""
     header, end = _header(data, budget_bytes)
-    entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=header.count, offset=HEADER_LEN)
-    _check_entries(entries, header.sender)
-    view = memoryview(data)
-    return Datagram(header, entries, view[:end], bytes(view[end:]), view[HEADER_LEN:end])
+    return _datagram(header, end, data)
 
 
 class Batch(NamedTuple):
@@ -209,8 +215,7 @@ def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> Batch:
     out = []
     at = 0
     for header, end, data in heads:
-        view = memoryview(data)
-        out.append(Datagram(header, big[at : at + header.count], view[:end], data[end:], view[HEADER_LEN:end]))
+        out.append(_datagram(header, end, data, big[at : at + header.count]))
         at += header.count
     return Batch(out, big, reasons)
 
@@ -233,12 +238,8 @@ def _batch_clean(big: np.ndarray, counts: list[int], heads: list) -> bool:
 def _decode_each(heads: list, reasons: list[str]) -> list[Datagram]:
     out = []
     for header, end, data in heads:
-        entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=header.count, offset=HEADER_LEN)
         try:
-            _check_entries(entries, header.sender)
+            out.append(_datagram(header, end, data))
         except HeartbeatDecodeError as err:
             reasons.append(err.reason)
-            continue
-        view = memoryview(data)
-        out.append(Datagram(header, entries, view[:end], bytes(view[end:]), view[HEADER_LEN:end]))
     return out
