@@ -295,12 +295,11 @@ class UdpTransport:
     def refresh_kernel_drops(self) -> int:
         """Datagrams the kernel dropped because our receive queue was full (Linux /proc/net/udp)."""
         inodes = set()
-        for sock in (self._rx_sock, self._tx_sock):
-            if sock is not None:
-                try:
-                    inodes.add(str(os.fstat(sock.fileno()).st_ino))
-                except OSError:
-                    pass
+        for sock in self._sockets():
+            try:
+                inodes.add(str(os.fstat(sock.fileno()).st_ino))
+            except OSError:
+                pass
         total = 0
         try:
             with open("/proc/net/udp", encoding="ascii") as f:
@@ -314,15 +313,15 @@ class UdpTransport:
         self.counters.kernel_drops = total
         return total
 
+    def _sockets(self) -> list[socket.socket]:
+        """The open sockets, each once (unicast mode receives and sends on one)."""
+        return _distinct(self._rx_sock, self._tx_sock)
+
     def close(self) -> None:
         self.sending = False
-        for t in {id(self._rx): self._rx, id(self._tx): self._tx}.values():
-            if t is not None:
-                t.close()
-        if self.polled:
-            for sock in {id(self._rx_sock): self._rx_sock, id(self._tx_sock): self._tx_sock}.values():
-                if sock is not None:
-                    sock.close()
+        # an event-driven endpoint closes its socket; a polled one is ours to close
+        for closable in _distinct(self._rx, self._tx) if not self.polled else self._sockets():
+            closable.close()
         self._rx = self._tx = None
         self._rx_sock = self._tx_sock = None
 
@@ -331,8 +330,8 @@ class UdpTransport:
         if not self.polled:
             return 0
         got = 0
-        for sock in {id(self._rx_sock): self._rx_sock, id(self._tx_sock): self._tx_sock}.values():
-            while sock is not None and got < limit:
+        for sock in self._sockets():
+            while got < limit:
                 try:
                     data, addr = sock.recvfrom(MAX_UDP_PAYLOAD)
                 except (BlockingIOError, InterruptedError):
@@ -404,6 +403,11 @@ class UdpTransport:
             self.on_datagram(data, (host, port))
         except Exception:  # noqa: BLE001 - a bad datagram must never take the daemon down
             self.counters.dropped_malformed += 1
+
+
+def _distinct(*items):
+    """The items that are not None, each object once, in order."""
+    return list({id(x): x for x in items if x is not None}.values())
 
 
 def _local_ipv4_addresses() -> set[str]:
