@@ -39,10 +39,10 @@ import numpy as np
 
 from agent import heartbeat as hb
 from launcher.radio import LinkConditions, RadioModel
+from sitl.control import serve_json_lines
 
 DEFAULT_CONTROL = ("127.0.0.1", 47900)
 DEFAULT_LISTEN = ("127.0.0.1", 47100)
-MAX_LINE = 64 * 1024
 EXIT_USAGE = 2
 
 
@@ -220,23 +220,8 @@ _OPS = {
 
 
 async def serve_control(medium: Medium, host: str, port: int) -> asyncio.AbstractServer:
-    """JSON-lines control server; raises OSError when the port is taken."""
-
-    async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        try:
-            while line := await reader.readline():
-                try:
-                    reply = medium.handle(json.loads(line))
-                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                    reply = {"ok": False, "error": f"invalid JSON: {exc}"}
-                writer.write(json.dumps(reply).encode() + b"\n")
-                await writer.drain()
-        except (ConnectionError, asyncio.LimitOverrunError, ValueError):
-            pass
-        finally:
-            writer.close()
-
-    return await asyncio.start_server(client, host, port, limit=MAX_LINE, reuse_address=True)
+    """JSON-lines control server, the same protocol as uav-sitl's; raises OSError when the port is taken."""
+    return await serve_json_lines(medium.handle, host, port)
 
 
 # -- command line ----------------------------------------------------------------------

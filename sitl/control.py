@@ -20,7 +20,7 @@ import asyncio
 import json
 import math
 import socket
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 from sitl.params import ParamError
 
@@ -107,11 +107,24 @@ def _param(swarm: Swarm, request: dict[str, Any]) -> dict[str, Any]:
 
 async def serve(swarm: Swarm, host: str, port: int) -> asyncio.AbstractServer:
     """Start the control server; raises OSError when the port is taken."""
+    return await serve_json_lines(lambda request: handle_request(swarm, request), host, port)
+
+
+async def serve_json_lines(handle: Callable[[Any], dict[str, Any]], host: str, port: int) -> asyncio.AbstractServer:
+    """A TCP server answering each JSON line with ``handle(request)`` as one JSON line.
+
+    A line that is not JSON gets an error reply; an over-long line or a broken connection
+    ends that client only. Raises OSError when the port is taken.
+    """
 
     async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
             while line := await reader.readline():
-                writer.write(_reply_line(swarm, line))
+                try:
+                    reply = handle(json.loads(line))
+                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                    reply = {"ok": False, "error": f"invalid JSON: {exc}"}
+                writer.write(json.dumps(reply).encode() + b"\n")
                 await writer.drain()
         except (ConnectionError, asyncio.LimitOverrunError, ValueError):
             pass
@@ -119,16 +132,6 @@ async def serve(swarm: Swarm, host: str, port: int) -> asyncio.AbstractServer:
             writer.close()
 
     return await asyncio.start_server(client, host, port, limit=MAX_LINE, reuse_address=True)
-
-
-def _reply_line(swarm: Swarm, line: bytes) -> bytes:
-    try:
-        request = json.loads(line)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        reply: dict[str, Any] = {"ok": False, "error": f"invalid JSON: {exc}"}
-    else:
-        reply = handle_request(swarm, request)
-    return json.dumps(reply).encode() + b"\n"
 
 
 async def request(host: str, port: int, msg: dict[str, Any], timeout: float = 5.0) -> dict[str, Any]:

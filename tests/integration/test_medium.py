@@ -48,7 +48,7 @@ def medium():
             assert proc.poll() is None, proc.stderr.read().decode()
             assert time.monotonic() < deadline, "medium did not start"
             time.sleep(0.05)
-    yield {"ctl": ctl, "socks": socks, "to": ("127.0.0.1", listen)}
+    yield {"ctl": ctl, "socks": socks, "to": ("127.0.0.1", listen), "control": control}
     proc.terminate()
     assert proc.wait(10) == 0
     for s in socks.values():
@@ -132,6 +132,9 @@ def test_control_errors(medium) -> None:
     assert not ctl({"op": "partition", "groups": [[1, 2]]})["ok"]
     assert not ctl({"op": "partition", "groups": [[1, 2], [2, 3]]})["ok"]
     assert not ctl({"op": "explode"})["ok"]
+    with socket.create_connection(("127.0.0.1", medium["control"])) as raw:
+        raw.sendall(b"{not json\n")
+        assert b"invalid JSON" in raw.recv(4096)
     assert ctl({"op": "ping"})["ok"]
 
 
