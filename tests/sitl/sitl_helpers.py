@@ -15,6 +15,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from sitl.control import request_sync  # noqa: E402
+from tests.integration.swarmkit import port_is_free  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 mavlink = mavutil.mavlink
@@ -28,22 +29,13 @@ FAST_PARAMS = {
 }
 
 
-def _free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def free_base(count: int, rng: random.Random) -> int:
     """A base port whose ``count`` TCP ports, UDP ports and control port (base-7) are all free."""
     for _ in range(200):
         base = rng.randrange(20000, 60000 - 10 * count)
         tcp = [base + 10 * i for i in range(count)] + [base - 7]
         udp = [base + 1 + 10 * i for i in range(count)]
-        if all(_free(p, socket.SOCK_STREAM) for p in tcp) and all(_free(p, socket.SOCK_DGRAM) for p in udp):
+        if all(port_is_free(p, socket.SOCK_STREAM) for p in tcp) and all(port_is_free(p, socket.SOCK_DGRAM) for p in udp):
             return base
     raise RuntimeError("no free port range found")
 
