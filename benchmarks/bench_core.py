@@ -37,6 +37,12 @@ def full_datagram(n_entries: int, sender: int = 1, gps_us: int = 10**15) -> byte
     return data
 
 
+def paper_agent(uav: int, **protocol) -> Agent:
+    """An agent on paper-case1's mission, with protocol fields changed as given."""
+    mf = load_scenario(ROOT / "configs" / "paper-case1.toml").mission_file
+    return Agent(uav, Mission.from_file(mf), mf.protocol.model_copy(update=protocol))
+
+
 def bench_fuse(repeat: int = 20000) -> dict[str, float]:
     """µs per datagram for decode + validate + fuse into a table that already knows the UAVs.
 
@@ -45,11 +51,10 @@ def bench_fuse(repeat: int = 20000) -> dict[str, float]:
     'pre-built': 20 000 distinct datagrams (28 MB) made first, then fused in blocks of
     1000, so most come from main memory.
     """
-    scn = load_scenario(ROOT / "configs" / "paper-case1.toml")
     n = hb.max_entries(1400)
     now = 10**15 / 1e6 + 1000
     out = {}
-    agent = Agent(9999, Mission.from_file(scn.mission_file), scn.mission_file.protocol)
+    agent = paper_agent(9999)
     template = bytearray(full_datagram(n))
     gps_at = [hb.HEADER_LEN + k * hb.ENTRY_LEN + 36 for k in range(n)]  # the entries' gps_us fields
     agent.receive(now, bytes(template))
@@ -63,7 +68,7 @@ def bench_fuse(repeat: int = 20000) -> dict[str, float]:
         times.append(time.perf_counter_ns() - t0)
     assert agent.counters["datagrams_fused"] == repeat + 1, agent.counters
     out["just received"] = statistics.median(times) / 1000
-    agent = Agent(9999, Mission.from_file(scn.mission_file), scn.mission_file.protocol)
+    agent = paper_agent(9999)
     datas = [full_datagram(n, gps_us=10**15 + k * 1000) for k in range(repeat)]
     agent.receive(now, datas[0])
     samples = []
@@ -83,9 +88,7 @@ def bench_batch(n_peers: int = 100, periods: int = 40, per_period: int = 5) -> f
     n_peers peers each relay their whole table (n_peers entries, split by the budget) every
     period; a period's datagrams are cut into ``per_period`` batches (T = 0.5 s, 0.1 s ticks).
     """
-    scn = load_scenario(ROOT / "configs" / "paper-case1.toml")
-    cfg = scn.mission_file.protocol.model_copy(update={"max_swarm_size": 256})
-    agent = Agent(1, Mission.from_file(scn.mission_file), cfg)
+    agent = paper_agent(1, max_swarm_size=256)
     e = hb.empty_entries(n_peers)
     e["uav"] = np.arange(1000, 1000 + n_peers)
     e["target"] = e["want"] = e["replacement"] = hb.NONE_ID
