@@ -111,10 +111,10 @@ class HeartbeatTable:
             k = np.count_nonzero(newer)
             if not k:
                 return _NO_SLOTS, _NO_FLAGS
-            if np.count_nonzero(gps > np.uint64(max_gps_us)):
+            future = np.count_nonzero(gps > np.uint64(max_gps_us))
+            if future:
                 newer &= gps <= np.uint64(max_gps_us)
-                k = -1
-            if k == len(slots):
+            if k == len(slots) and not future:
                 self._raw[slots] = entries.view(_VOID)
             else:
                 self._raw[slots[newer]] = entries.view(_VOID)[newer]
