@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.heartbeat import ENTRY_DTYPE, NONE_ID, Status
+from agent.heartbeat import ENTRY_DTYPE, NONE_ID, Status, count_nonzero as _count
 
 _LOST = np.uint8(int(Status.LOST))
 _VOID = np.dtype(("V", ENTRY_DTYPE.itemsize))
-_NO_SLOTS = np.empty(0, np.int32)
+_NO_SLOTS = np.empty(0, np.intp)
 _NO_FLAGS = np.empty(0, bool)
 
 
@@ -22,13 +22,15 @@ class HeartbeatTable:
 
     Row ``capacity`` is a spare that receives the relayed copies of our own entry: the same
     newest-wins rule then tracks how the swarm last echoed us, with no special case on the
-    hot path, and the spare row is never part of ``view``.
+    hot path, and the spare row is never part of ``view``. Row ``capacity + 1`` is where
+    every unseen ID points: its GPS time is the largest there is, so no entry is newer than
+    it, and "all entries newer" also says "no unseen UAV" without a second test.
     """
 
     def __init__(self, own_id: int, capacity: int) -> None:
         self.own_id = own_id
         self.capacity = capacity
-        self.rows = np.zeros(capacity + 1, dtype=ENTRY_DTYPE)
+        self.rows = np.zeros(capacity + 2, dtype=ENTRY_DTYPE)
         self._gps = self.rows["gps_us"]  # persistent field views: indexing them is plain numpy
         self._status = self.rows["status"]
         self.f = self.rows["f"]  # x, y, z, vx, vy, vz, cost per row (float32 view)
@@ -37,8 +39,11 @@ class HeartbeatTable:
         self.status = self._status
         self._scratch = np.zeros(0x10000, dtype=np.uint64)  # per-ID maxima of a batch, kept zeroed between uses
         self._raw = self.rows.view(_VOID)  # whole-entry copies through a void view skip per-field work
-        self._slot = np.full(0x10000, -1, dtype=np.int32)
         self._echo = capacity
+        self._unseen = capacity + 1
+        self._gps[self._unseen] = np.iinfo(np.uint64).max
+        # intp slots: numpy gathers and scatters with native indices without a conversion pass
+        self._slot = np.full(0x10000, self._unseen, dtype=np.intp)
         self._slot[own_id] = self._echo
         self.rows[self._echo]["uav"] = own_id
         self.n = 0
@@ -60,16 +65,13 @@ class HeartbeatTable:
         """That newest echo carries LOST: the swarm does not hear us."""
         return bool(self._status[self._echo] & _LOST)
 
-    def slot_of(self, uav: int) -> int:
-        return int(self._slot[uav])
-
     def get(self, uav: int) -> np.void | None:
         s = self._slot[uav]
         return self.rows[s] if 0 <= s < self._echo else None
 
     def _allocate(self, ids: np.ndarray, slots: np.ndarray) -> np.ndarray:
-        """Slots for IDs, making room for unseen ones while capacity lasts (-1 when full)."""
-        for uav in np.unique(ids[slots < 0]):
+        """Slots for IDs, making room for unseen ones while capacity lasts (still unseen when full)."""
+        for uav in np.unique(ids[slots == self._unseen]):
             if self.n >= self.capacity:
                 self.rejected_full += int((ids == uav).sum())
                 continue
@@ -92,39 +94,45 @@ class HeartbeatTable:
             # a big batch is relayed tables, full of repeats: reduce it without looking
             if len(ids) > 256 or len(set(ids.tolist())) != len(ids):
                 entries = _newest_per_uav(entries, self._scratch)
-        ids = entries["uav"]
-        slots = self._slot[ids]
-        if np.count_nonzero(slots < 0):  # rare: unseen UAVs; never let a future-stamped entry claim a slot
-            entries = entries.view(_VOID)[entries["gps_us"] <= max_gps_us].view(ENTRY_DTYPE)
-            ids = entries["uav"]
-            slots = self._allocate(ids, self._slot[ids])
-            ok = slots >= 0
-            entries, slots = entries.view(_VOID)[ok].view(ENTRY_DTYPE), slots[ok]
+        # on these short arrays the calls, not the data, are the cost: the common case
+        # (a fresh datagram, no LOST bit anywhere) is kept to the fewest numpy calls
+        slots = self._slot.take(entries["uav"])
         gps = entries["gps_us"]
-        cur = self._gps[slots]
-        newer = gps > cur
-        status_in = entries["status"]
-        # np.count_nonzero is the cheapest reduction numpy has: on these short arrays the
-        # call overhead, not the data, is the cost
-        if not self.any_lost and not np.count_nonzero(status_in):
-            # the common case: no LOST bit anywhere, so only newer entries matter and nothing flips
-            k = np.count_nonzero(newer)
-            if not k:
-                return _NO_SLOTS, _NO_FLAGS
-            future = np.count_nonzero(gps > np.uint64(max_gps_us))
-            if future:
-                newer &= gps <= np.uint64(max_gps_us)
-            if k == len(slots) and not future:
-                self._raw[slots] = entries.view(_VOID)
-            else:
-                self._raw[slots[newer]] = entries.view(_VOID)[newer]
+        newer = np.greater(gps, self._gps[slots])
+        quiet = not self.any_lost and not _count(entries["status"])
+        limit = np.uint64(max_gps_us)
+        if quiet and _count(newer) == len(slots) and not _count(np.greater(gps, limit)):
+            self._raw[slots] = entries.view(_VOID)
             self.version += 1
             return _NO_SLOTS, _NO_FLAGS
-        newer &= gps <= np.uint64(max_gps_us)
-        status_in = status_in & _LOST
+        if _count(np.equal(slots, self._unseen)):
+            entries, slots = self._admit(entries, max_gps_us)
+            gps = entries["gps_us"]
+            newer = np.greater(gps, self._gps[slots])
+        newer &= np.less_equal(gps, limit)
+        if quiet:  # only newer entries matter and nothing flips
+            if not _count(newer):
+                return _NO_SLOTS, _NO_FLAGS
+            self._raw[slots[newer]] = entries.view(_VOID)[newer]
+            self.version += 1
+            return _NO_SLOTS, _NO_FLAGS
+        return self._merge_lost(entries, slots, gps, newer)
+
+    def _admit(self, entries: np.ndarray, max_gps_us: int) -> tuple[np.ndarray, np.ndarray]:
+        """Give unseen UAVs rows; a future-stamped entry never claims one, and a full table drops them."""
+        entries = entries.view(_VOID)[entries["gps_us"] <= max_gps_us].view(ENTRY_DTYPE)
+        ids = entries["uav"]
+        slots = self._allocate(ids, self._slot[ids])
+        ok = slots != self._unseen
+        return entries.view(_VOID)[ok].view(ENTRY_DTYPE), slots[ok]
+
+    def _merge_lost(self, entries: np.ndarray, slots: np.ndarray, gps: np.ndarray, newer: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The merge where LOST bits are about: they travel at equal time and flip."""
+        status_in = entries["status"] & _LOST
         if status_in.any():
             self.any_lost = True
         was = self._status[slots] & _LOST
+        cur = self._gps[slots]
         diff = status_in != was
         if diff.any():
             # a newer entry brings its own LOST bit; an equal-time one can only add LOST

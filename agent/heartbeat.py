@@ -27,6 +27,11 @@ FLAG_TAG = 0x01
 TAG_LEN = 16
 NONE_ID = 0xFFFF  # "no UAV" / "no target" in the 16-bit ID fields
 
+try:  # numpy 2's C count_nonzero: np.count_nonzero wraps it in Python, most of its cost on short arrays
+    from numpy._core.multiarray import count_nonzero
+except ImportError:  # pragma: no cover - numpy 1.x
+    count_nonzero = np.count_nonzero
+
 HEADER = struct.Struct("<2sBBBBHHIQ")
 HEADER_LEN = HEADER.size
 
@@ -92,9 +97,22 @@ class Datagram(NamedTuple):
 
     header: Header
     entries: np.ndarray
-    signed: memoryview  # the bytes the tag covers (header + entries)
-    tag: bytes
-    body: memoryview  # the entries' bytes, for joining batches without copies
+    data: bytes  # the datagram as received
+    end: int  # where the entries end and the tag begins
+
+    @property
+    def signed(self) -> memoryview:
+        """The bytes the tag covers (header + entries)."""
+        return memoryview(self.data)[: self.end]
+
+    @property
+    def tag(self) -> bytes:
+        return bytes(self.data[self.end :])
+
+    @property
+    def body(self) -> memoryview:
+        """The entries' bytes, for joining batches without copies."""
+        return memoryview(self.data)[HEADER_LEN : self.end]
 
 
 def max_entries(budget_bytes: int, with_tag: bool = True) -> int:
@@ -158,12 +176,13 @@ def _header(data: bytes, budget_bytes: int) -> tuple[Header, int]:
 
 def _check_entries(entries: np.ndarray, sender: int) -> None:
     f = entries["f"]
-    if np.count_nonzero(np.isfinite(f)) != f.size:
+    if count_nonzero(np.isfinite(f)) != f.size:
         raise HeartbeatDecodeError("malformed", "non-finite number")
     id_list = entries["uav"].tolist()
     if id_list[0] != sender:
         raise HeartbeatDecodeError("malformed", "first entry is not the sender's")
-    if NONE_ID in id_list or len(set(id_list)) != len(id_list):
+    ids = set(id_list)
+    if len(ids) != len(id_list) or NONE_ID in ids:
         raise HeartbeatDecodeError("malformed", "reserved or repeated UAV ID")
 
 
@@ -172,8 +191,7 @@ def _datagram(header: Header, end: int, data: bytes, entries: np.ndarray | None 
     if entries is None:
         entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=header.count, offset=HEADER_LEN)
         _check_entries(entries, header.sender)
-    view = memoryview(data)
-    return Datagram(header, entries, view[:end], bytes(view[end:]), view[HEADER_LEN:end])
+    return Datagram(header, entries, data, end)
 
 
 def decode(data: bytes, budget_bytes: int = 1400) -> Datagram:

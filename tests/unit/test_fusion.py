@@ -96,3 +96,59 @@ def test_batch_fusion_equals_one_datagram_at_a_time(datagrams):
             newest = max(g for dg in datagrams for u, g, _ in dg if u == uav)
             lost = any(lost for dg in datagrams for u, g, lost in dg if u == uav and g == newest)
             assert a["gps_us"] == newest and bool(a["status"] & 1) == lost
+
+
+def reference_merge(model: dict, own: int, capacity: int, entries: list, max_gps: int) -> set:
+    """Algorithm 1 written plainly over a dict {uav: (gps, lost)}; returns the UAVs whose LOST bit flipped.
+
+    A full table keeps the lowest of a datagram's unseen IDs.
+    """
+    for uav in sorted({u for u, g, _ in entries if g <= max_gps and u not in model}):
+        if len(model) - 1 < capacity:
+            model[uav] = (0, False)
+    flipped = set()
+    for uav, gps, lost in entries:
+        if gps > max_gps or uav not in model:
+            continue
+        cur, was = model[uav]
+        if gps > cur:
+            model[uav] = (gps, lost)
+        elif gps == cur and lost and not was:
+            model[uav] = (cur, True)
+        if uav != own and model[uav][1] != was:
+            flipped.add(uav)
+    return flipped
+
+
+# UAV 1 is the table's own; times straddle the future limit; some datagrams repeat a UAV
+datagram_st = st.lists(st.tuples(st.integers(1, 9), st.integers(0, 12), st.booleans()), min_size=1, max_size=8)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(datagram_st, min_size=1, max_size=8), st.integers(2, 9), st.integers(6, 12))
+def test_merge_matches_algorithm_1_written_plainly(datagrams, capacity, max_gps):
+    """Every path of the merge (fresh, stale, unseen, future, full, LOST at equal time) keeps Algorithm 1."""
+    table = HeartbeatTable(1, capacity)
+    model = {1: (0, False)}
+    for dg in datagrams:
+        unique = len({u for u, _, _ in dg}) == len(dg)
+        rows = cat(*[e(u, g, x=float(g), status=Status.LOST if lost else 0) for u, g, lost in dg])
+        slots, _ = table.merge(rows, max_gps, unique=unique)
+        want = reference_merge(model, 1, capacity, dg if unique else _newest(dg), max_gps)
+        assert set(table.rows["uav"][slots].tolist()) == want
+    for uav in range(2, 10):
+        row = table.get(uav)
+        assert (row is None) == (uav not in model)
+        if row is not None:
+            assert (int(row["gps_us"]), bool(row["status"] & Status.LOST)) == model[uav]
+            assert row["f"][0] == float(row["gps_us"]) or row["gps_us"] == 0
+    assert (table.echo_gps_us, table.echo_lost) == model[1]
+
+
+def _newest(dg: list) -> list:
+    """A batch's reduction: per UAV the newest time, LOST if any entry at that time carries it."""
+    best: dict = {}
+    for uav, gps, lost in dg:
+        g, l = best.get(uav, (-1, False))
+        best[uav] = (gps, lost) if gps > g else (g, l or lost) if gps == g else (g, l)
+    return [(u, g, l) for u, (g, l) in best.items()]
