@@ -46,6 +46,11 @@ import numpy as np
 __all__ = ["AvoidanceParams", "choose_velocity"]
 
 _EPS = 1e-9
+# Up to this many neighbours and obstacles the step runs in plain Python complex numbers:
+# a numpy call costs ~0.5-1 µs whatever its length, and the vectorized step makes about a
+# hundred of them, while one constraint in plain floats costs a few µs. Both paths compute
+# the same geometry; tests/unit/test_avoidance.py holds them to the same answers.
+FEW = 24
 
 # Per-constraint geometry: relative position, relative velocity, combined radius,
 # 1 / horizon, own share of the avoidance (complex plane vectors, real scalars).
@@ -94,9 +99,13 @@ def choose_velocity(
     v_own = _finite_or_zero(float(vel[0]), float(vel[1]))
     if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
         return np.array((pref.real, pref.imag))  # own position unknown: nothing to avoid with
-    normal, offset = _constraints(own_id, complex(px, py), pz, v_own, others_ids,
-                                  others_pos, others_vel, obstacles, params)
-    best = _solve(normal, offset, pref, vmax) if normal.size else pref
+    if len(others_ids) + len(obstacles) <= FEW:
+        best = _solve_few(*_constraints_few(own_id, complex(px, py), pz, v_own, others_ids, others_pos,
+                                            others_vel, obstacles, params), pref, vmax)
+    else:
+        normal, offset = _constraints(own_id, complex(px, py), pz, v_own, others_ids,
+                                      others_pos, others_vel, obstacles, params)
+        best = _solve(normal, offset, pref, vmax) if normal.size else pref
     best = _clip_speed(_finite_or_zero(best.real, best.imag), vmax)
     return np.array((best.real, best.imag))
 
@@ -335,3 +344,129 @@ def _best_candidate(cand: np.ndarray, normal: np.ndarray, offset: np.ndarray, pr
     slack = (cand[:, None] * normal.conj()[None, :]).real - offset[None, :]
     score = slack.min(axis=1) - 1e-6 * np.abs(cand - pref)
     return complex(cand[int(np.argmax(score))])
+
+
+# --------------------------------------------------------------------------- few constraints
+#
+# The same construction, one constraint at a time in plain complex numbers, for the common
+# case of a handful of neighbours. Each function mirrors its vectorized namesake above.
+
+
+def _constraints_few(own_id: int, here: complex, z: float, v_own: complex, others_ids: np.ndarray,
+                     others_pos: np.ndarray, others_vel: np.ndarray, obstacles: np.ndarray,
+                     params: AvoidanceParams) -> tuple[list[complex], list[float]]:
+    """``_constraints`` for a few inputs: the binding half-planes as lists, obstacles first."""
+    r_own = params.safety_radius_m + params.margin_m
+    vmax = params.max_speed_mps
+    normals: list[complex] = []
+    offsets: list[float] = []
+    for rel_p, rel_v, radius, inv_tau, share in _terms_few(own_id, here, z, v_own, others_ids, others_pos,
+                                                           others_vel, obstacles, r_own, params):
+        normal, u_n = _orca_one(rel_p, rel_v, radius, inv_tau, params)
+        offset = (v_own * normal.conjugate()).real + share * u_n
+        if offset > -vmax:
+            normals.append(normal)
+            offsets.append(offset)
+    return normals, offsets
+
+
+def _terms_few(own_id: int, here: complex, z: float, v_own: complex, others_ids: np.ndarray,
+               others_pos: np.ndarray, others_vel: np.ndarray, obstacles: np.ndarray, r_own: float,
+               params: AvoidanceParams) -> list[tuple[complex, complex, float, float, float]]:
+    """``_obstacle_terms`` then ``_neighbour_terms``, one input at a time."""
+    vmax = params.max_speed_mps
+    terms = []
+    tau = params.obstacle_time_horizon_s
+    for ox, oy, orad in np.asarray(obstacles, dtype=float).reshape(-1, 3).tolist():
+        rel_p = complex(ox - here.real, oy - here.imag)
+        radius = abs(orad) + r_own
+        dist = abs(rel_p)
+        if dist < radius + tau * vmax:  # NaN: False
+            terms.append((rel_p if dist >= 1e-6 else 1e-6 + 0j, v_own, radius, 1.0 / tau, 1.0))
+    radius, tau = 2.0 * r_own, params.time_horizon_s
+    near_r, layer2 = radius + tau * vmax, params.layer_separation_m ** 2
+    stopped = abs(v_own) < params.standoff_speed_mps
+    ids = np.asarray(others_ids).reshape(-1).tolist()
+    pos = np.asarray(others_pos, dtype=float).reshape(-1, 3).tolist()
+    vel = np.asarray(others_vel, dtype=float).reshape(-1, 3).tolist()
+    for uav, (x, y, oz), (vx, vy, _vz) in zip(ids, pos, vel):
+        rx, ry, rz = x - here.real, y - here.imag, oz - z
+        reach = near_r + tau * math.sqrt(max(vx * vx + vy * vy, vmax * vmax))
+        if not (rx * rx + ry * ry < reach * reach and rz * rz <= layer2):
+            continue
+        rel_p = complex(rx, ry)
+        lower = own_id < uav
+        dist = abs(rel_p)
+        standoff = radius < dist < radius + params.standoff_gap_m
+        if standoff and lower and stopped:
+            continue  # a stopped UAV with right of way ignores those that must give way
+        share = (0.0 if lower else 1.0) if standoff else 0.5
+        if dist < 1e-6:
+            rel_p = complex(1e-6 if lower else -1e-6)
+        terms.append((rel_p, v_own - complex(vx, vy), radius, 1.0 / tau, share))
+    return terms
+
+
+def _orca_one(rel_p: complex, rel_v: complex, radius: float, inv_tau: float,
+              params: AvoidanceParams) -> tuple[complex, float]:
+    """``_orca`` for one constraint: the outward normal at the escape point and ``u . normal``."""
+    dist = abs(rel_p)
+    overlap = dist <= radius
+    inv_t = 1.0 / params.escape_time_s if overlap else inv_tau
+    w = rel_v - rel_p * inv_t
+    w_len = abs(w)
+    p_conj_hat = rel_p.conjugate() / dist
+    wp = w * p_conj_hat
+    on_arc = overlap or (wp.real < 0.0 and wp.real * wp.real > (radius * w_len / dist) ** 2)
+    sin_a = min(radius / dist, 1.0)
+    leg_turn = complex(sin_a, math.sqrt(1.0 - sin_a * sin_a))
+    if not on_arc:
+        normal = (leg_turn.conjugate() if wp.imag > 0.0 else leg_turn) / -p_conj_hat
+        return normal, -(rel_v * normal.conjugate()).real
+    unit_w = -1.0 / p_conj_hat if w_len < 1e-12 else w / w_len
+    if overlap:
+        normal = unit_w
+    else:
+        normal = unit_w * _turn(params.keep_right_deg)
+        if (normal * p_conj_hat).real > -sin_a:  # past the arc's end: the right leg
+            normal = leg_turn / -p_conj_hat
+            return normal, -(rel_v * normal.conjugate()).real
+    return normal, radius * inv_t - (w * normal.conjugate()).real
+
+
+def _solve_few(normal: list[complex], offset: list[float], pref: complex, vmax: float) -> complex:
+    """``_solve`` over lists."""
+    v = pref
+    for i, (n, b) in enumerate(zip(normal, offset)):
+        if (v * n.conjugate()).real >= b - _EPS:
+            continue
+        step = _on_line_few(i, normal, offset, pref, vmax)
+        if step is None:
+            return _least_violation(np.array(normal, complex), np.array(offset), pref, vmax)
+        v = step
+    return v
+
+
+def _on_line_few(i: int, normal: list[complex], offset: list[float], pref: complex, vmax: float) -> complex | None:
+    """``_on_line`` over lists."""
+    n, b = normal[i], offset[i]
+    if abs(b) > vmax:
+        return None
+    origin, along = b * n, n * 1j
+    half = math.sqrt(vmax * vmax - b * b)
+    lo, hi = -half, half
+    for m, c in zip(normal[:i], offset[:i]):
+        m_conj = m.conjugate()
+        denom = (along * m_conj).real
+        numer = c - (origin * m_conj).real
+        if abs(denom) < 1e-12:
+            if numer > _EPS:
+                return None  # parallel and wholly on the forbidden side
+        elif denom > 0.0:
+            lo = max(lo, numer / denom)
+        else:
+            hi = min(hi, numer / denom)
+    if lo > hi + 1e-9:
+        return None
+    t_best = min(max(((pref - origin) * along.conjugate()).real, lo), hi)
+    return origin + t_best * along

@@ -7,7 +7,7 @@ virtual-time swarm and ``uav-sitl`` fly exactly the same vehicle.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import Enum
 
 EARTH_RADIUS_M = 6_378_137.0
@@ -126,7 +126,7 @@ def step(state: State, cmd: Command, dt: float, limits: Limits = Limits()) -> St
         vz = max(vz, 0.0)
         if vz == 0.0:
             vx = vy = 0.0
-    return replace(state, x=x, y=y, z=z, vx=vx, vy=vy, vz=vz)
+    return State(x, y, z, vx, vy, vz)
 
 
 @dataclass(frozen=True)

@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from unittest import mock
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from agent import avoidance
 from agent.avoidance import AvoidanceParams, choose_velocity
 from sitl import model
 
@@ -324,3 +326,21 @@ def test_output_is_finite_and_within_max_speed(case):
     assert out.shape == (2,)
     assert np.all(np.isfinite(out))
     assert math.hypot(out[0], out[1]) <= PARAMS.max_speed_mps
+
+
+@settings(max_examples=500, deadline=None)
+@given(situations())
+def test_few_and_vectorized_paths_give_the_same_step(case):
+    """A handful of inputs runs in plain floats, a crowd in numpy: the same half-planes, the same answer."""
+    here, z = complex(case["pos"][0], case["pos"][1]), case["pos"][2]
+    scene = (case["own_id"], here, z, complex(case["vel"][0], case["vel"][1]), case["others_ids"],
+             case["others_pos"], case["others_vel"], case["obstacles"], PARAMS)
+    normal, offset = avoidance._constraints(*scene)
+    few_normal, few_offset = avoidance._constraints_few(*scene)
+    assert len(few_normal) == len(normal)
+    assert np.allclose(few_normal, normal, rtol=1e-9, atol=1e-9)
+    assert np.allclose(few_offset, offset, rtol=1e-9, atol=1e-9)
+    few = choose_velocity(params=PARAMS, **case)
+    with mock.patch.object(avoidance, "FEW", -1):
+        vectorized = choose_velocity(params=PARAMS, **case)
+    assert np.allclose(few, vectorized, rtol=0.0, atol=1e-7)
