@@ -90,8 +90,8 @@ def choose_velocity(
 
     ``pos``/``vel`` are the own (3,) ENU state, ``desired`` the (2,) wanted horizontal
     velocity, ``others_*`` the (n,) IDs and (n, 3) states of the fresh neighbours, and
-    ``obstacles`` (m, 3) rows ``[x, y, radius]``. The result is finite with norm at most
-    ``params.max_speed_mps``.
+    ``obstacles`` (m, 3) rows ``[x, y, radius]``; arrays or plain sequences. The result is
+    finite with norm at most ``params.max_speed_mps``.
     """
     vmax = float(params.max_speed_mps)
     pref = _clip_speed(_finite_or_zero(float(desired[0]), float(desired[1])), vmax)
@@ -377,7 +377,7 @@ def _terms_few(own_id: int, here: complex, z: float, v_own: complex, others_ids:
     vmax = params.max_speed_mps
     terms = []
     tau = params.obstacle_time_horizon_s
-    for ox, oy, orad in np.asarray(obstacles, dtype=float).reshape(-1, 3).tolist():
+    for ox, oy, orad in _rows(obstacles, 3):
         rel_p = complex(ox - here.real, oy - here.imag)
         radius = abs(orad) + r_own
         dist = abs(rel_p)
@@ -386,10 +386,7 @@ def _terms_few(own_id: int, here: complex, z: float, v_own: complex, others_ids:
     radius, tau = 2.0 * r_own, params.time_horizon_s
     near_r, layer2 = radius + tau * vmax, params.layer_separation_m ** 2
     stopped = abs(v_own) < params.standoff_speed_mps
-    ids = np.asarray(others_ids).reshape(-1).tolist()
-    pos = np.asarray(others_pos, dtype=float).reshape(-1, 3).tolist()
-    vel = np.asarray(others_vel, dtype=float).reshape(-1, 3).tolist()
-    for uav, (x, y, oz), (vx, vy, _vz) in zip(ids, pos, vel):
+    for uav, (x, y, oz), (vx, vy, _vz) in zip(_rows(others_ids, 1), _rows(others_pos, 3), _rows(others_vel, 3)):
         rx, ry, rz = x - here.real, y - here.imag, oz - z
         reach = near_r + tau * math.sqrt(max(vx * vx + vy * vy, vmax * vmax))
         if not (rx * rx + ry * ry < reach * reach and rz * rz <= layer2):
@@ -405,6 +402,13 @@ def _terms_few(own_id: int, here: complex, z: float, v_own: complex, others_ids:
             rel_p = complex(1e-6 if lower else -1e-6)
         terms.append((rel_p, v_own - complex(vx, vy), radius, 1.0 / tau, share))
     return terms
+
+
+def _rows(values, width: int) -> list:
+    """Rows of an array as lists of Python numbers (plain sequences pass through)."""
+    if isinstance(values, np.ndarray):
+        return values.reshape(-1, width).tolist() if width > 1 else values.reshape(-1).tolist()
+    return values
 
 
 def _orca_one(rel_p: complex, rel_v: complex, radius: float, inv_tau: float,

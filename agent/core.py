@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -404,12 +404,12 @@ class Agent:
             sp = replace(sp, z=s.z)  # velocity obstacles are horizontal: enter a layer only where it is clear
         state = State(s.x, s.y, s.z, s.vx, s.vy, s.vz)
         want = desired_velocity(state, Command(CommandKind.POSITION, sp.x, sp.y, sp.z, speed=sp.speed), self._limits)
-        desired = np.array(want[:2])
+        desired = want[:2]
         ids, pos, vel = self._neighbours(s, desired)
         obstacles = self._near_obstacles(s)
         if len(ids) == 0 and len(obstacles) == 0:
             return sp
-        here, moving = np.array([s.x, s.y, s.z]), np.array([s.vx, s.vy, s.vz])
+        here, moving = (s.x, s.y, s.z), (s.vx, s.vy, s.vz)
         v = choose_velocity(self.id, here, moving, desired, ids, pos, vel, obstacles, self._avoid)
         if v[0] == desired[0] and v[1] == desired[1]:
             return sp  # nobody in the way: keep the exact position target
@@ -419,13 +419,13 @@ class Agent:
         reach = math.hypot(sp.x - s.x, sp.y - s.y) / self._avoid.time_horizon_s
         speed = math.hypot(desired[0], desired[1])
         if speed > reach:
-            slow = desired * (reach / speed)
+            slow = (desired[0] * (reach / speed), desired[1] * (reach / speed))
             v = choose_velocity(self.id, here, moving, slow, ids, pos, vel, obstacles, self._avoid)
             if v[0] == slow[0] and v[1] == slow[1]:
                 return sp  # the braking approach is clear: the autopilot stops on the point
         return Setpoint("velocity", sp.x, sp.y, sp.z, float(v[0]), float(v[1]), want[2], sp.speed)
 
-    def _neighbours(self, s: VehicleSample, desired: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _neighbours(self, s: VehicleSample, desired: tuple[float, float]) -> tuple[Sequence, Sequence, Sequence]:
         """Same-layer, live, fresh neighbours near us, or none if no conflict lies within the horizon.
 
         Positions are brought forward to now along their last velocity, so a heartbeat's age
@@ -477,7 +477,7 @@ class Agent:
             self._rows = (t.version, n, list(zip(t.uav[:n].tolist(), *cols, t.status[:n].tolist(), t.gps[:n].tolist())))
         return self._rows[2]
 
-    def _neighbours_few(self, s: VehicleSample, desired: np.ndarray, reach: float, within: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _neighbours_few(self, s: VehicleSample, desired: tuple[float, float], reach: float, within: float) -> tuple[list, list, list]:
         """The selection for a small table, in plain floats.
 
         A UAV just lost is climbing out of the layer where it was last seen (it cut itself
@@ -485,8 +485,11 @@ class Agent:
         position stays an obstacle, so a replacer does not fly into it.
         """
         sx, sy, sz, r2, layer = s.x, s.y, s.z, reach * reach, self._avoid.layer_separation_m
+        dvx, dvy = float(desired[0]), float(desired[1])
+        horizon = self._avoid.time_horizon_s
         now_us = self._now * US
         rows = []
+        conflict = False
         for uav, x, y, z, vx, vy, vz, st, g in self._table_rows():
             if (x - sx) ** 2 + (y - sy) ** 2 > r2 or abs(z - sz) > layer:
                 continue
@@ -497,13 +500,14 @@ class Agent:
             if lost:
                 vx = vy = vz = 0.0
             a = max(age, 0.0)
-            rows.append((uav, x + vx * a, y + vy * a, z + vz * a, vx, vy, vz))
-        if not rows or not any(self._conflict(r, s, desired, within) for r in rows):
+            row = (uav, x + vx * a, y + vy * a, z + vz * a, vx, vy, vz)
+            rows.append(row)
+            conflict = conflict or _conflict(row[1] - sx, row[2] - sy, vx - dvx, vy - dvy, horizon, within)
+        if not conflict:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
-        arr = np.array(rows)
-        return arr[:, 0].astype(int), arr[:, 1:4], arr[:, 4:7]
+        return [r[0] for r in rows], [r[1:4] for r in rows], [r[4:7] for r in rows]
 
-    def _neighbours_many(self, t: HeartbeatTable, f: np.ndarray, idx: np.ndarray, s: VehicleSample, desired: np.ndarray, within: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _neighbours_many(self, t: HeartbeatTable, f: np.ndarray, idx: np.ndarray, s: VehicleSample, desired: tuple[float, float], within: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The same selection as the scalar loop above, vectorized for crowded neighbourhoods."""
         age = (self._now * US - t.gps[idx].astype(np.float64)) / US
         lost = (t.status[idx] & _LOST) != 0
@@ -522,14 +526,6 @@ class Agent:
         if not (np.hypot(px + wx * tt, py + wy * tt) < within).any():
             return _NO_IDS, _NO_ROWS, _NO_ROWS
         return t.uav[idx].astype(int), pos, vel
-
-    def _conflict(self, row: tuple, s: VehicleSample, desired: np.ndarray, within: float) -> bool:
-        """Closest approach within the horizon, both on their present course, closer than ``within``."""
-        px, py = row[1] - s.x, row[2] - s.y
-        wx, wy = row[4] - desired[0], row[5] - desired[1]
-        w2 = wx * wx + wy * wy
-        tt = 0.0 if w2 < 1e-9 else min(max(-(px * wx + py * wy) / w2, 0.0), self._avoid.time_horizon_s)
-        return math.hypot(px + wx * tt, py + wy * tt) < within
 
     def _layer_occupied(self, x: float, y: float, z: float) -> bool:
         """A live, fresh UAV on the layer at z within contact distance of (x, y)."""
@@ -569,21 +565,23 @@ class Agent:
     def own_entry(self, now: float) -> np.ndarray:
         e = hb.empty_entries(1)
         s = self.sample or VehicleSample(*self._xy(), 0.0)
-        e["uav"] = self.id
-        e["valency"] = min(0xFFFF, sum(1 for t in self.direct.values() if now - t <= self._lost_s))
-        e["total"] = min(0xFFFF, 1 + int((~self.table.lost_mask()).sum()))
-        e["mode"] = self.mode()
         status = Status.NONE
         if self.cut_off:
             status |= Status.CUT_OFF
         if not self.link_up:
             status |= Status.LINK_STALE
-        e["status"] = status
-        e["f"] = (s.x, s.y, s.z, s.vx, s.vy, s.vz, self._cost())
-        e["gps_us"] = int((now if self.link_up else self.sample_t) * US)
-        e["replacement"] = NONE_ID if self.replaced is None else self.replaced
-        e["target"] = NONE_ID if self.target is None else self.target
-        e["want"] = NONE_ID if self.replacement.want is None else self.replacement.want
+        e[0] = (  # one record assignment: a numpy call per field would cost more than the rest of the heartbeat
+            self.id,
+            min(0xFFFF, sum(1 for t in self.direct.values() if now - t <= self._lost_s)),
+            min(0xFFFF, 1 + int((~self.table.lost_mask()).sum())),
+            self.mode(),
+            status,
+            (s.x, s.y, s.z, s.vx, s.vy, s.vz, self._cost()),
+            int((now if self.link_up else self.sample_t) * US),
+            NONE_ID if self.replaced is None else self.replaced,
+            NONE_ID if self.target is None else self.target,
+            NONE_ID if self.replacement.want is None else self.replacement.want,
+        )
         return e
 
     def _heartbeat(self, now: float) -> list[bytes]:
@@ -619,3 +617,14 @@ class Agent:
             "vehicle_link": self.link_up,
             "counters": dict(self.counters),
         }
+
+
+def _conflict(px: float, py: float, wx: float, wy: float, horizon_s: float, within: float) -> bool:
+    """Closest approach within the horizon, both on their present course, closer than ``within``.
+
+    (px, py) is the neighbour's position relative to us, (wx, wy) its velocity relative to
+    the one we want to fly.
+    """
+    w2 = wx * wx + wy * wy
+    tt = 0.0 if w2 < 1e-9 else min(max(-(px * wx + py * wy) / w2, 0.0), horizon_s)
+    return math.hypot(px + wx * tt, py + wy * tt) < within
