@@ -99,6 +99,7 @@ class Datagram(NamedTuple):
     entries: np.ndarray
     data: bytes  # the datagram as received
     end: int  # where the entries end and the tag begins
+    body: memoryview  # the entries' bytes, for joining batches without copies
 
     @property
     def signed(self) -> memoryview:
@@ -108,11 +109,6 @@ class Datagram(NamedTuple):
     @property
     def tag(self) -> bytes:
         return bytes(self.data[self.end :])
-
-    @property
-    def body(self) -> memoryview:
-        """The entries' bytes, for joining batches without copies."""
-        return memoryview(self.data)[HEADER_LEN : self.end]
 
 
 def max_entries(budget_bytes: int, with_tag: bool = True) -> int:
@@ -191,7 +187,7 @@ def _datagram(header: Header, end: int, data: bytes, entries: np.ndarray | None 
     if entries is None:
         entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=header.count, offset=HEADER_LEN)
         _check_entries(entries, header.sender)
-    return Datagram(header, entries, data, end)
+    return Datagram(header, entries, data, end, memoryview(data)[HEADER_LEN:end])
 
 
 def decode(data: bytes, budget_bytes: int = 1400) -> Datagram:

@@ -122,9 +122,12 @@ def big_swarm(n: int = 100, duration_s: float = 600.0) -> dict:
 
 def bench_swarm() -> dict[str, float]:
     out = {}
-    t0 = time.perf_counter()
-    VirtualSwarm(load_scenario(ROOT / "configs" / "paper-case1.toml")).run()
-    out["paper-case1 (10 UAVs, 600 s) wall s"] = time.perf_counter() - t0
+    walls = []
+    for _ in range(5):  # a virtual machine's neighbours shift single runs by ±10 %: the median of five
+        t0 = time.perf_counter()
+        VirtualSwarm(load_scenario(ROOT / "configs" / "paper-case1.toml")).run()
+        walls.append(time.perf_counter() - t0)
+    out["paper-case1 (10 UAVs, 600 s) wall s, median of 5"] = statistics.median(walls)
     t0 = time.perf_counter()
     VirtualSwarm(scenario_from_dict(big_swarm())).run()
     out["100 UAVs, 600 s wall s"] = time.perf_counter() - t0
