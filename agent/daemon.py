@@ -6,9 +6,10 @@ Every protocol decision is the core's (``agent.core.Agent``). The daemon only
   on the monotonic clock between reports,
 * feeds the core: heartbeat datagrams from the transport (queued, fused as one batch before
   each tick), vehicle samples and link state,
-* ticks the core every ``control_period_s`` and carries out its Output: datagrams to the
-  transport, the setpoint to the vehicle driver (which streams it at the same fixed rate),
-  events to the log (one structured line each),
+* ticks the core every ``control_period_s``, locked to the vehicle's position reports
+  (which come at that rate), and carries out its Output: datagrams to the transport, the
+  setpoint to the vehicle driver (which sends it at once), events to the log (one
+  structured line each),
 * commands RTL at mission end (``duration_s`` after the vehicle first reached flight) or on
   request from the status socket,
 * answers the status socket and SIGUSR1, and shuts down on SIGINT/SIGTERM: stop sending,
@@ -36,6 +37,16 @@ from agent.vehicle import ConnectionSpec, VehicleDriver
 from agent.vehicle import VehicleSample as DriverSample
 
 MAX_PENDING_DATAGRAMS = 1024  # queued between ticks before a batch is fused early
+# The core hands the vehicle a setpoint every control tick and the driver sends it at once;
+# the driver sends the last one again only if the core falls silent this long. Well inside
+# ArduCopter's 3 s GUIDED velocity timeout; position targets do not expire.
+SETPOINT_KEEPALIVE_S = 1.0
+# A tick may come this early (fraction of the control period) when a position report
+# arrives, and comes this late at most when none does. The vehicle reports position at the
+# control rate, so ticks lock onto the reports: the tick runs on the sample's wake-up,
+# with the freshest sample, instead of on a timer of its own.
+TICK_EARLY = 0.7
+TICK_LATE = 1.25
 
 
 @dataclass
@@ -170,7 +181,8 @@ class Daemon:
             opts.connection,
             opts.mission.origin,
             takeoff_altitude_m=opts.mission.altitude_m,
-            setpoint_period_s=opts.protocol.control_period_s,
+            setpoint_period_s=SETPOINT_KEEPALIVE_S,
+            position_rate_hz=1.0 / opts.protocol.control_period_s,
             on_sample=self._on_sample,
             on_link=self._on_vehicle_link,
             on_time=self.clock.observe,
@@ -184,6 +196,8 @@ class Daemon:
         self.dropped_before_clock = 0
         self.ticks = 0
         self.late_ticks = 0
+        self._tick_wake: asyncio.Future | None = None  # the tick loop's wait, while a sample may end it
+        self._tick_earliest = 0.0  # loop time from which a sample ends that wait
         self.last_setpoint: Setpoint | None = None
         self._status_transport: asyncio.DatagramTransport | None = None
         self.status_address: Address | None = None
@@ -221,6 +235,9 @@ class Daemon:
         if not self.clock.ready:
             return
         self.core.update_vehicle(self.clock.now(), VehicleSample(s.x, s.y, s.z, s.vx, s.vy, s.vz, s.airborne))
+        wake = self._tick_wake
+        if wake is not None and not wake.done() and asyncio.get_running_loop().time() >= self._tick_earliest:
+            wake.set_result(None)
 
     def _on_vehicle_link(self, up: bool) -> None:
         if self.clock.ready:
@@ -321,35 +338,47 @@ class Daemon:
             return
         loop = asyncio.get_running_loop()
         period = self.cfg.control_period_s
-        next_t = loop.time()
         while not self.stopping.is_set():
-            self._flush_datagrams()
-            now = self.clock.now()
-            out = self.core.tick(now)
-            self.ticks += 1
-            for dg in out.datagrams:
-                self.transport.send(dg)
-            if out.setpoint is not None:
-                self.vehicle.set_setpoint(out.setpoint)
-                self.last_setpoint = out.setpoint
-            for ev in out.events:
-                log_event(self.log, ev)
-            if self.mission_start is None and self.vehicle.phase == "flying":
-                self.mission_start = now
-                self.log.info("mission_started", src="daemon", gps_time=round(now, 3), duration_s=self.opts.duration_s)
-            if (
-                self.mission_start is not None
-                and self.opts.duration_s is not None
-                and now - self.mission_start >= self.opts.duration_s
-            ):
-                self._command_rtl("mission end")
-            next_t += period
-            delay = next_t - loop.time()
-            if delay < -period:  # paused (SIGSTOP) or overloaded: do not burst to catch up
+            self._tick()
+            start = loop.time()
+            await self._until_tick(start + TICK_EARLY * period, start + TICK_LATE * period)
+            if loop.time() - start > (TICK_LATE + 1.0) * period:  # paused (SIGSTOP) or overloaded
                 self.late_ticks += 1
-                next_t = loop.time()
-                delay = 0.0
-            await asyncio.sleep(max(0.0, delay))
+
+    async def _until_tick(self, earliest: float, latest: float) -> None:
+        """Wait for a position report after ``earliest``, or until ``latest`` (loop times)."""
+        loop = asyncio.get_running_loop()
+        wake = self._tick_wake = loop.create_future()
+        self._tick_earliest = earliest
+        timer = loop.call_at(latest, _resolve, wake)
+        try:
+            await wake
+        finally:
+            timer.cancel()
+            self._tick_wake = None
+
+    def _tick(self) -> None:
+        """One control tick: fuse what arrived, tick the core, carry out its output."""
+        self._flush_datagrams()
+        now = self.clock.now()
+        out = self.core.tick(now)
+        self.ticks += 1
+        for dg in out.datagrams:
+            self.transport.send(dg)
+        if out.setpoint is not None:
+            self.vehicle.set_setpoint(out.setpoint)
+            self.last_setpoint = out.setpoint
+        for ev in out.events:
+            log_event(self.log, ev)
+        if self.mission_start is None and self.vehicle.phase == "flying":
+            self.mission_start = now
+            self.log.info("mission_started", src="daemon", gps_time=round(now, 3), duration_s=self.opts.duration_s)
+        if (
+            self.mission_start is not None
+            and self.opts.duration_s is not None
+            and now - self.mission_start >= self.opts.duration_s
+        ):
+            self._command_rtl("mission end")
 
     async def _start_status(self) -> None:
         if self.opts.status is None:
@@ -421,3 +450,8 @@ class Daemon:
         self.log.info("agent_stopped", src="daemon", safe_state=self.opts.safe_state, result=result,
                       transport=self.transport.counters.as_dict())
         return code
+
+
+def _resolve(fut: asyncio.Future) -> None:
+    if not fut.done():
+        fut.set_result(None)

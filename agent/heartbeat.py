@@ -212,7 +212,18 @@ def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> Batch:
     """
     heads: list[tuple[Header, int, bytes]] = []
     reasons: list[str] = []
+    unpack, least = HEADER.unpack_from, HEADER_LEN + ENTRY_LEN
     for data in datas:
+        # the framing checks of _header, inlined for the common good datagram; anything
+        # else goes through _header itself, which names the reason
+        n = len(data)
+        if least <= n <= budget_bytes:
+            magic, version, flags, key_id, _res, sender, count, seq, sent_us = unpack(data)
+            end = HEADER_LEN + count * ENTRY_LEN
+            if (magic == MAGIC and version == VERSION and count and sender != NONE_ID
+                    and end + (TAG_LEN if flags == FLAG_TAG else 0 if flags == 0 else n) == n):
+                heads.append((Header(version, flags, key_id, sender, count, seq, sent_us), end, data))
+                continue
         try:
             header, end = _header(data, budget_bytes)
         except HeartbeatDecodeError as err:

@@ -381,26 +381,29 @@ class UdpTransport:
         return True
 
     def _on_datagram(self, data: bytes, addr) -> None:
-        host, port = addr[0], addr[1]
-        if self._is_own((host, port)):
-            self.counters.own_ignored += 1
+        host = addr[0]
+        addr = (host, addr[1])  # an IPv4 socket address, whatever the event loop handed over
+        c = self.counters
+        if self._is_own(addr):
+            c.own_ignored += 1
             return
         if len(data) > self.max_datagram_bytes:
-            self.counters.dropped_oversize += 1
+            c.dropped_oversize += 1
             return
+        if self._accept_nets or self.peers.mode == "unicast":
+            try:
+                ok = self._accepted_sender(host)
+            except ValueError:
+                ok = False
+            if not ok:
+                c.dropped_unknown_sender += 1
+                return
+        c.datagrams_in += 1
+        c.bytes_in += len(data)
+        if len(c.senders) < 4096:
+            c.senders.add(addr)
         try:
-            ok = self._accepted_sender(host)
-        except ValueError:
-            ok = False
-        if not ok:
-            self.counters.dropped_unknown_sender += 1
-            return
-        self.counters.datagrams_in += 1
-        self.counters.bytes_in += len(data)
-        if len(self.counters.senders) < 4096:
-            self.counters.senders.add((host, port))
-        try:
-            self.on_datagram(data, (host, port))
+            self.on_datagram(data, addr)
         except Exception:  # noqa: BLE001 - a bad datagram must never take the daemon down
             self.counters.dropped_malformed += 1
 

@@ -14,8 +14,9 @@ Bring-up, with every command waiting for its COMMAND_ACK (timeout, retries):
 4. set GUIDED and confirm it in the HEARTBEAT's custom_mode;
 5. arm and confirm it in the HEARTBEAT's base_mode;
 6. NAV_TAKEOFF to the mission altitude and wait for the climb;
-7. fly: stream SET_POSITION_TARGET_GLOBAL_INT at a fixed rate, re-set GUIDED if the vehicle
-   falls back to another mode, switch to RTL/LAND when asked.
+7. fly: send SET_POSITION_TARGET_GLOBAL_INT as the core gives setpoints (again after
+   ``setpoint_period_s`` if it falls silent), re-set GUIDED if the vehicle falls back to
+   another mode, switch to RTL/LAND when asked.
 
 A refusal (DENIED, TEMPORARILY_REJECTED, FAILED, UNSUPPORTED) or a missing ACK is logged
 with the vehicle's latest STATUSTEXT and the step is retried with back-off; it is never
@@ -85,13 +86,20 @@ _IGN_YAW = 1024 | 2048
 MASK_POSITION = _IGN_VEL | _IGN_ACC | _IGN_YAW
 MASK_VELOCITY = _IGN_POS | _IGN_ACC | _IGN_YAW
 
-# telemetry we ask for, Hz
-STREAMS = {
+# Telemetry on the agent's link, Hz; None turns a default stream off. Like ArduPilot, the
+# rates belong to the link (serial port) the request came in on, so a ground station on
+# another link keeps its own. Every message is a wake-up of the agent: it asks only for
+# what it reads, the rest at 1 Hz; the driver sets the position rate (``position_rate_hz``).
+STREAMS: dict[int, float | None] = {
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
-    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 2.0,
-    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 2.0,
-    mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0,
-    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 1.0,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: None,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: None,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: None,
+    mavlink.MAVLINK_MSG_ID_VFR_HUD: None,
 }
 
 _UNIX_US_PLAUSIBLE = 1_000_000_000 * 1_000_000  # µs: after 2001, so not a time-since-boot
@@ -448,6 +456,7 @@ class VehicleDriver:
         *,
         takeoff_altitude_m: float,
         setpoint_period_s: float = 0.2,
+        position_rate_hz: float = 10.0,
         on_sample: Callable[[VehicleSample], None] | None = None,
         on_link: Callable[[bool], None] | None = None,
         on_time: Callable[[float, float], None] | None = None,
@@ -467,6 +476,8 @@ class VehicleDriver:
         self.origin = origin
         self.takeoff_altitude_m = takeoff_altitude_m
         self.setpoint_period_s = setpoint_period_s
+        # the position stream at the rate it is used: each report is a wake-up of the agent
+        self.streams = {**STREAMS, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: position_rate_hz}
         self.on_sample = on_sample or (lambda s: None)
         self.on_link = on_link or (lambda up: None)
         self.on_time = on_time or (lambda gps, mono: None)
@@ -517,15 +528,27 @@ class VehicleDriver:
         self._speed_task: asyncio.Task | None = None
         self._stopping = False
         self._tasks: list[asyncio.Task] = []
+        self._fly_wake = asyncio.Event()  # set_setpoint wants another mode: the fly loop acts now
+        self._setpoint_sent_at = -math.inf  # monotonic s
 
     # -- public ------------------------------------------------------------------------
 
     def set_setpoint(self, setpoint: Any) -> None:
-        """The core's latest setpoint; flown at the fixed setpoint rate once in flight."""
+        """The core's latest setpoint: sent at once when flying in GUIDED, else it wakes the mode change.
+
+        Sending here rather than from a timer of its own saves the agent a wake-up per setpoint.
+        """
         if setpoint is not None and getattr(setpoint, "kind", None) == "hold":
             if self.setpoint is None or getattr(self.setpoint, "kind", None) != "hold":
                 self._hold_point = None
         self.setpoint = setpoint
+        if self.phase != "flying":
+            return
+        want = self._desired_mode()
+        if want == GUIDED and self.custom_mode == GUIDED:
+            self._send_setpoint()
+        elif want is not None and want != self.custom_mode:
+            self._fly_wake.set()
 
     def status(self) -> dict:
         s = self.sample
@@ -547,10 +570,7 @@ class VehicleDriver:
 
     async def run(self) -> None:
         """Run until cancelled: connect, bring up, fly; reconnect on link loss."""
-        self._tasks = [
-            asyncio.create_task(self._companion_heartbeat(), name="vehicle-heartbeat"),
-            asyncio.create_task(self._watchdog(), name="vehicle-watchdog"),
-        ]
+        self._tasks = [asyncio.create_task(self._housekeeping(), name="vehicle-housekeeping")]
         backoff = 0.5
         try:
             while not self._stopping:
@@ -655,18 +675,17 @@ class VehicleDriver:
             self.log.info("vehicle_link_up", target_system=self.target_system)
         self.on_link(up)
 
-    async def _watchdog(self) -> None:
-        while True:
-            await asyncio.sleep(0.25)
-            if self.link_up and self._last_hb_mono is not None:
-                if time.monotonic() - self._last_hb_mono > self.link_timeout_s:
-                    self.log.warning("vehicle_heartbeat_timeout", timeout_s=self.link_timeout_s)
-                    self._set_link(False)
-                    self._link_closed.set()  # reopen the link and start the bring-up again
+    async def _housekeeping(self) -> None:
+        """Our HEARTBEAT to the vehicle every second, and the vehicle's HEARTBEAT timeout.
 
-    async def _companion_heartbeat(self) -> None:
+        One loop for both: each wake-up of the agent costs more than the work it does.
+        """
+        period = min(1.0, max(0.1, self.link_timeout_s / 3))
+        beat_at = -math.inf
         while True:
-            if self._link is not None:
+            now = time.monotonic()
+            if self._link is not None and now - beat_at >= 1.0 - 1e-3:
+                beat_at = now
                 self._send(
                     self.mav.heartbeat_encode(
                         mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
@@ -676,7 +695,12 @@ class VehicleDriver:
                         mavlink.MAV_STATE_ACTIVE,
                     )
                 )
-            await asyncio.sleep(1.0)
+            if self.link_up and self._last_hb_mono is not None:
+                if now - self._last_hb_mono > self.link_timeout_s:
+                    self.log.warning("vehicle_heartbeat_timeout", timeout_s=self.link_timeout_s)
+                    self._set_link(False)
+                    self._link_closed.set()  # reopen the link and start the bring-up again
+            await asyncio.sleep(period)
 
     def _send(self, msg) -> None:
         try:
@@ -950,10 +974,16 @@ class VehicleDriver:
         return None
 
     async def _fly(self) -> None:
+        """Keep the vehicle in the mode the setpoint needs, and its setpoint alive.
+
+        Setpoints go out from ``set_setpoint`` as the core makes them; this loop wakes every
+        ``setpoint_period_s`` (or at once when a setpoint needs another mode) to correct a
+        mode fallback and to send the last setpoint again if none went out meanwhile.
+        """
         loop = asyncio.get_running_loop()
-        next_t = loop.time()
         last_mode_try = -math.inf
         while True:
+            self._fly_wake.clear()
             want = self._desired_mode()
             if want is not None and self.custom_mode != want and loop.time() - last_mode_try > 2.0:
                 last_mode_try = loop.time()
@@ -971,14 +1001,12 @@ class VehicleDriver:
                     await self._set_mode(want)
                 except CommandFailed as exc:
                     self._error("command_refused" if isinstance(exc, CommandRefused) else "command_failed", f"flying: {exc}")
-            if self.custom_mode == GUIDED and want == GUIDED:
+            if self.custom_mode == GUIDED and want == GUIDED and time.monotonic() - self._setpoint_sent_at >= 0.9 * self.setpoint_period_s:
                 self._send_setpoint()
-            next_t += self.setpoint_period_s
-            delay = next_t - loop.time()
-            if delay < -self.setpoint_period_s:
-                next_t = loop.time()
-                delay = 0
-            await asyncio.sleep(max(0.0, delay))
+            try:
+                await asyncio.wait_for(self._fly_wake.wait(), self.setpoint_period_s)
+            except asyncio.TimeoutError:
+                pass
 
     def _send_setpoint(self) -> None:
         sp = self.setpoint
@@ -1009,6 +1037,7 @@ class VehicleDriver:
         else:
             return
         self.counters.setpoints_sent += 1
+        self._setpoint_sent_at = time.monotonic()
         self._send(msg)
 
     def _maybe_change_speed(self, speed: float | None) -> None:
@@ -1029,9 +1058,10 @@ class VehicleDriver:
 
     async def _request_streams(self) -> None:
         legacy = False
-        for msg_id, hz in STREAMS.items():
+        for msg_id, hz in self.streams.items():
             try:
-                await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, timeout_s=1.0, retries=2)
+                await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1 if hz is None else 1e6 / hz,
+                                   timeout_s=1.0, retries=2)
             except CommandRefused as exc:
                 # FAILED: the vehicle does not send this message; UNSUPPORTED: it lacks the command
                 self.log.warning("stream_request_failed", message=msg_id, detail=str(exc))
@@ -1042,7 +1072,8 @@ class VehicleDriver:
         if legacy:
             # older autopilots: REQUEST_DATA_STREAM (no ACK defined), position at the highest rate
             self._send(self.mav.request_data_stream_encode(
-                self.target_system, self.target_component, mavlink.MAV_DATA_STREAM_ALL, int(max(STREAMS.values())), 1
+                self.target_system, self.target_component, mavlink.MAV_DATA_STREAM_ALL,
+                int(max(hz for hz in self.streams.values() if hz is not None)), 1
             ))
 
 
