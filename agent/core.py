@@ -145,20 +145,22 @@ class Agent:
         """A datagram from the network. Anything malformed or unauthentic is dropped and counted."""
         dg = self._admit(now, data)
         if dg is not None:
-            self.receive_decoded(now, [dg])
+            self._fuse(now, [dg.header.sender], [dg.header.count], dg.entries)
 
     def receive_batch(self, now: float, datagrams: Iterable[bytes]) -> None:
         """Several datagrams read in one pass: each is checked alone, then all fuse at once."""
         datas = list(datagrams)
         self.counters["datagrams_in"] += len(datas)
-        decoded, joined, refused = hb.decode_many(datas, self.cfg.datagram_budget_bytes)
-        for reason in refused:
+        batch = hb.decode_many(datas, self.cfg.datagram_budget_bytes)
+        for reason in batch.refused:
             self.counters[f"dropped_{reason}"] += 1
-        if self.verifier is not None:
-            kept = [dg for dg in decoded if self._authentic(dg, now)]
-            decoded, joined = kept, (joined if len(kept) == len(decoded) else None)
-        if decoded:
-            self.receive_decoded(now, decoded, joined)
+        if self.verifier is None:
+            self._fuse(now, batch.senders, batch.counts, batch.entries)
+            return
+        decoded = batch.datagrams()
+        kept = [dg for dg in decoded if self._authentic(dg, now)]
+        if kept:
+            self.receive_decoded(now, kept, batch.entries if len(kept) == len(decoded) else None)
 
     def _admit(self, now: float, data: bytes) -> hb.Datagram | None:
         """Decode and authenticate one datagram, or count why not."""
@@ -181,25 +183,28 @@ class Agent:
 
         ``joined``, when given, is all their entries end to end (what ``decode_many`` made).
         """
-        parts = []
-        direct = self.direct
-        for dg in datagrams:
-            sender = dg.header.sender
-            if sender == self.id:
-                self.counters["dropped_own"] += 1
-                joined = None
-                continue
-            direct[sender] = now
-            parts.append(dg)
-        if not parts:
+        dgs = list(datagrams)
+        if not dgs:
             return
-        self.counters["datagrams_fused"] += len(parts)
-        if len(parts) == 1:
-            entries = parts[0].entries
-        else:
-            entries = joined if joined is not None else np.frombuffer(b"".join([dg.body for dg in parts]), hb.ENTRY_DTYPE)
+        if joined is None:
+            joined = dgs[0].entries if len(dgs) == 1 else np.frombuffer(b"".join([dg.body for dg in dgs]), hb.ENTRY_DTYPE)
+        self._fuse(now, [dg.header.sender for dg in dgs], [dg.header.count for dg in dgs], joined)
+
+    def _fuse(self, now: float, senders: list[int], counts: list[int], entries: np.ndarray) -> None:
+        """Fuse the entries of datagrams from ``senders`` (``counts`` entries each, end to end)."""
+        if self.id in senders:  # our own, echoed back: counted, not fused
+            mine = [s == self.id for s in senders]
+            self.counters["dropped_own"] += sum(mine)
+            entries = entries[np.repeat(~np.array(mine), counts)]
+            senders = [s for s, m in zip(senders, mine) if not m]
+        if not senders:
+            return
+        direct = self.direct
+        for sender in senders:
+            direct[sender] = now
+        self.counters["datagrams_fused"] += len(senders)
         self.watch.heard(now)
-        flipped, lost_now = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US), unique=len(parts) == 1)
+        flipped, lost_now = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US), unique=len(senders) == 1)
         if len(flipped):
             uavs = self.table.rows["uav"][flipped]
             for uav, lost in zip(uavs.tolist(), lost_now.tolist()):

@@ -169,16 +169,21 @@ class HeartbeatTable:
         return (self.view["status"] & _LOST) != 0
 
 
-def _newest_per_uav(entries: np.ndarray, best: np.ndarray) -> np.ndarray:
+def _newest_per_uav(entries: np.ndarray, scratch: np.ndarray) -> np.ndarray:
     """One entry per UAV: the newest GPS time, LOST-marked among equals (batch form of Algorithm 1).
 
     Entries with the same UAV, time and LOST bit are relayed copies of one original, so any
-    of them will do. Linear time: a scatter-max of (time, LOST) per UAV, no sort.
+    of them will do. Linear time and no sort: a scatter-max of (time, LOST) per UAV finds
+    the winners, and a scatter of their positions keeps one winner per UAV. ``scratch``
+    (one word per ID) serves both and is left zeroed.
     """
     ids = entries["uav"].astype(np.intp)
     key = entries["gps_us"] * np.uint64(2) + (entries["status"] & _LOST).astype(np.uint64)
-    np.maximum.at(best, ids, key)
-    win = np.nonzero(key == best[ids])[0]
-    best[ids] = 0
-    _, first = np.unique(ids[win], return_index=True)
-    return entries.view(_VOID)[win[first]].view(ENTRY_DTYPE)
+    np.maximum.at(scratch, ids, key)
+    win = np.nonzero(key == scratch[ids])[0]
+    win_ids = ids[win]
+    pick = scratch.view(np.intp)
+    pick[win_ids] = win  # positions now, where the maxima were: the scratch is zeroed below
+    keep = win[pick[win_ids] == win]
+    scratch[ids] = 0
+    return entries.view(_VOID)[keep].view(ENTRY_DTYPE)

@@ -197,20 +197,35 @@ def decode(data: bytes, budget_bytes: int = 1400) -> Datagram:
 
 
 class Batch(NamedTuple):
-    """What ``decode_many`` makes of a batch: the good datagrams, all their entries, the refusals."""
+    """What ``decode_many`` makes of a batch: who sent the good datagrams, all their entries,
+    the refusals. Datagram objects, which only a tag check needs, are made on demand."""
 
-    datagrams: list[Datagram]
+    senders: list[int]  # one per good datagram, in order
+    counts: list[int]  # its number of entries
     entries: np.ndarray  # the good datagrams' entries end to end, in order
     refused: list[str]  # one reason per refused datagram
+    framed: list[tuple[bytes, int]]  # the good datagrams and where their entries end
+
+    def datagrams(self) -> list[Datagram]:
+        out, at = [], 0
+        for (data, end), count in zip(self.framed, self.counts):
+            header, _ = _header(data, len(data))
+            out.append(_datagram(header, end, data, self.entries[at : at + count]))
+            at += count
+        return out
 
 
 def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> Batch:
     """Decode a batch: the same verdicts as ``decode`` on each, with the entry checks run once.
 
     The entry checks run over the whole batch; only when they find a fault are the
-    datagrams checked one by one, to refuse just the faulty ones.
+    datagrams checked one by one, to refuse just the faulty ones. Nothing is made per
+    datagram but its sender and count: a batch of a hundred peers' tables is the daemon's
+    every tick.
     """
-    heads: list[tuple[Header, int, bytes]] = []
+    senders: list[int] = []
+    counts: list[int] = []
+    framed: list[tuple[bytes, int]] = []
     reasons: list[str] = []
     unpack, least = HEADER.unpack_from, HEADER_LEN + ENTRY_LEN
     for data in datas:
@@ -218,52 +233,53 @@ def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> Batch:
         # else goes through _header itself, which names the reason
         n = len(data)
         if least <= n <= budget_bytes:
-            magic, version, flags, key_id, _res, sender, count, seq, sent_us = unpack(data)
+            magic, version, flags, _key, _res, sender, count, _seq, _sent = unpack(data)
             end = HEADER_LEN + count * ENTRY_LEN
             if (magic == MAGIC and version == VERSION and count and sender != NONE_ID
                     and end + (TAG_LEN if flags == FLAG_TAG else 0 if flags == 0 else n) == n):
-                heads.append((Header(version, flags, key_id, sender, count, seq, sent_us), end, data))
+                senders.append(sender)
+                counts.append(count)
+                framed.append((data, end))
                 continue
         try:
             header, end = _header(data, budget_bytes)
         except HeartbeatDecodeError as err:
             reasons.append(err.reason)
             continue
-        heads.append((header, end, data))
-    if not heads:
-        return Batch([], empty_entries(), reasons)
-    big = np.frombuffer(b"".join([memoryview(d)[HEADER_LEN:end] for _, end, d in heads]), ENTRY_DTYPE)
-    counts = [h.count for h, _, _ in heads]
-    if not _batch_clean(big, counts, heads):
-        good = _decode_each(heads, reasons)
-        return Batch(good, np.frombuffer(b"".join([dg.body for dg in good]), ENTRY_DTYPE), reasons)
-    out = []
-    at = 0
-    for header, end, data in heads:
-        out.append(_datagram(header, end, data, big[at : at + header.count]))
-        at += header.count
-    return Batch(out, big, reasons)
+        senders.append(header.sender)
+        counts.append(header.count)
+        framed.append((data, end))
+    if not framed:
+        return Batch([], [], empty_entries(), reasons, [])
+    big = np.frombuffer(b"".join([memoryview(d)[HEADER_LEN:end] for d, end in framed]), ENTRY_DTYPE)
+    if _batch_clean(big, counts, senders):
+        return Batch(senders, counts, big, reasons, framed)
+    good = _decode_each(framed, reasons)
+    return Batch([dg.header.sender for dg in good], [dg.header.count for dg in good],
+                 np.frombuffer(b"".join([dg.body for dg in good]), ENTRY_DTYPE), reasons,
+                 [(dg.data, dg.end) for dg in good])
 
 
-def _batch_clean(big: np.ndarray, counts: list[int], heads: list) -> bool:
+def _batch_clean(big: np.ndarray, counts: list[int], senders: list[int]) -> bool:
     """All entries finite, each datagram led by its sender, no reserved or repeated ID in one."""
     if not np.isfinite(big["f"]).all():
         return False
     ids = big["uav"]
     firsts = np.zeros(len(counts), np.intp)
     np.cumsum(counts[:-1], out=firsts[1:])
-    if ids[firsts].tolist() != [h.sender for h, _, _ in heads] or (ids == NONE_ID).any():
+    if ids[firsts].tolist() != senders or (ids == NONE_ID).any():
         return False
     # a repeat inside one datagram: (datagram, ID) pairs must all differ
-    key = np.repeat(np.arange(len(heads), dtype=np.uint32) << np.uint32(16), counts) | ids
+    key = np.repeat(np.arange(len(counts), dtype=np.uint32) << np.uint32(16), counts) | ids
     key.sort()
     return not (key[1:] == key[:-1]).any()
 
 
-def _decode_each(heads: list, reasons: list[str]) -> list[Datagram]:
+def _decode_each(framed: list[tuple[bytes, int]], reasons: list[str]) -> list[Datagram]:
     out = []
-    for header, end, data in heads:
+    for data, end in framed:
         try:
+            header, _ = _header(data, len(data))
             out.append(_datagram(header, end, data))
         except HeartbeatDecodeError as err:
             reasons.append(err.reason)

@@ -140,7 +140,9 @@ def test_a_batch_decodes_like_each_datagram_alone(plan):
         d = _GOOD[k]
         batch.append({"ok": d, "flip": _flip(d, pos, bit), "nan": bytes(_BAD_NAN), "repeat": _repeat_id(d), "cut": d[: pos % len(d)]}[how])
     alone = [_verdict(d) for d in batch]
-    good, joined, refused = hb.decode_many(batch)
+    out = hb.decode_many(batch)
+    good = out.datagrams()
     assert [(dg.header, dg.entries.tobytes(), bytes(dg.signed), dg.tag) for dg in good] == [v for v in alone if not isinstance(v, str)]
-    assert joined.tobytes() == b"".join(dg.entries.tobytes() for dg in good)
-    assert sorted(refused) == sorted(v for v in alone if isinstance(v, str))
+    assert out.senders == [dg.header.sender for dg in good] and out.counts == [dg.header.count for dg in good]
+    assert out.entries.tobytes() == b"".join(dg.entries.tobytes() for dg in good)
+    assert sorted(out.refused) == sorted(v for v in alone if isinstance(v, str))
