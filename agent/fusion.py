@@ -37,7 +37,10 @@ class HeartbeatTable:
         self.uav = self.rows["uav"]
         self.gps = self._gps
         self.status = self._status
-        self._scratch = np.zeros(0x10000, dtype=np.uint64)  # per-ID maxima of a batch, kept zeroed between uses
+        # per-UAV maxima of a batch, kept zeroed between uses: one word per row, or per ID
+        # (made when first needed) for a batch that names UAVs the table has not seen
+        self._row_scratch = np.zeros(capacity + 2, dtype=np.uint64)
+        self._id_scratch: np.ndarray | None = None
         self._raw = self.rows.view(_VOID)  # whole-entry copies through a void view skip per-field work
         self._echo = capacity
         self._unseen = capacity + 1
@@ -93,7 +96,7 @@ class HeartbeatTable:
             ids = entries["uav"]
             # a big batch is relayed tables, full of repeats: reduce it without looking
             if len(ids) > 256 or len(set(ids.tolist())) != len(ids):
-                entries = _newest_per_uav(entries, self._scratch)
+                entries = self._newest_per_uav(entries)
         # on these short arrays the calls, not the data, are the cost: the common case
         # (a fresh datagram, no LOST bit anywhere) is kept to the fewest numpy calls
         slots = self._slot.take(entries["uav"])
@@ -153,6 +156,15 @@ class HeartbeatTable:
             return _NO_SLOTS, _NO_FLAGS
         return slots[flip], status_in[flip] != 0
 
+    def _newest_per_uav(self, entries: np.ndarray) -> np.ndarray:
+        """The batch reduction, keyed by row where every UAV has one, else by ID."""
+        slots = self._slot.take(entries["uav"])
+        if not _count(np.equal(slots, self._unseen)):
+            return _newest_per_uav(entries, slots, self._row_scratch)
+        if self._id_scratch is None:
+            self._id_scratch = np.zeros(0x10000, dtype=np.uint64)
+        return _newest_per_uav(entries, entries["uav"].astype(np.intp), self._id_scratch)
+
     def mark_lost(self, slots: np.ndarray) -> None:
         self._status[slots] |= _LOST
         self.any_lost = True
@@ -169,21 +181,21 @@ class HeartbeatTable:
         return (self.view["status"] & _LOST) != 0
 
 
-def _newest_per_uav(entries: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+def _newest_per_uav(entries: np.ndarray, index: np.ndarray, scratch: np.ndarray) -> np.ndarray:
     """One entry per UAV: the newest GPS time, LOST-marked among equals (batch form of Algorithm 1).
 
-    Entries with the same UAV, time and LOST bit are relayed copies of one original, so any
-    of them will do. Linear time and no sort: a scatter-max of (time, LOST) per UAV finds
-    the winners, and a scatter of their positions keeps one winner per UAV. ``scratch``
-    (one word per ID) serves both and is left zeroed.
+    ``index`` names each entry's UAV (one value per UAV, below ``len(scratch)``). Entries
+    with the same UAV, time and LOST bit are relayed copies of one original, so any of them
+    will do. Linear time and no sort: a scatter-max of (time, LOST) per UAV finds the
+    winners, and a scatter of their positions keeps one winner per UAV. ``scratch`` serves
+    both and is left zeroed.
     """
-    ids = entries["uav"].astype(np.intp)
     key = entries["gps_us"] * np.uint64(2) + (entries["status"] & _LOST).astype(np.uint64)
-    np.maximum.at(scratch, ids, key)
-    win = np.nonzero(key == scratch[ids])[0]
-    win_ids = ids[win]
+    np.maximum.at(scratch, index, key)
+    win = np.nonzero(key == scratch[index])[0]
+    win_index = index[win]
     pick = scratch.view(np.intp)
-    pick[win_ids] = win  # positions now, where the maxima were: the scratch is zeroed below
-    keep = win[pick[win_ids] == win]
-    scratch[ids] = 0
+    pick[win_index] = win  # positions now, where the maxima were: the scratch is zeroed below
+    keep = win[pick[win_index] == win]
+    scratch[index] = 0
     return entries.view(_VOID)[keep].view(ENTRY_DTYPE)
