@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 
 from agent.transport import DEFAULT_PEERS, EndpointError, parse_hostport, parse_peers
-from agent.vehicle import ConnectionError_, parse_connection
 
 EXIT_USAGE = 2
 
@@ -74,6 +73,8 @@ def parse_options(argv: list[str] | None):
         raise UsageError(f"--id: {args.id!r} is not an integer") from None
     if not 0 <= uav_id < 0xFFFF:
         raise UsageError(f"--id: {uav_id} out of range 0..65534")
+    from agent.vehicle import ConnectionError_, parse_connection  # here, after entry() chose the imports
+
     try:
         conn = parse_connection(args.mavlink)
     except ConnectionError_ as exc:
@@ -147,15 +148,19 @@ def _log_stream(path: str | None):
         raise UsageError(f"--log-file {path}: cannot open: {exc.strerror or exc}") from None
 
 
-def _without_rich() -> None:
-    """Keep the terminal-UI library out of the agent process.
+def _lean_imports() -> None:
+    """Keep two optional accelerators of other parts out of the agent process.
 
     structlog imports rich for pretty tracebacks whenever it is installed (the launcher's
     tables need it): about 5 MB resident that a daemon on a companion computer, logging
-    JSON lines, never uses. structlog falls back to plain tracebacks without it.
+    JSON lines, never uses; structlog falls back to plain tracebacks without it. pymavlink
+    computes the MAVLink CRC with fastcrc when it is installed (the simulated autopilot,
+    streaming for many vehicles, gains from it): 0.8 MB resident for an agent whose couple
+    of dozen frames a second cost it a few hundredths of a percent of a core in plain Python.
     """
-    if "rich" not in sys.modules and "structlog" not in sys.modules:
-        sys.modules["rich"] = None  # type: ignore[assignment]
+    for name, user in (("rich", "structlog"), ("fastcrc", "pymavlink")):
+        if name not in sys.modules and user not in sys.modules:
+            sys.modules[name] = None  # type: ignore[assignment]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -195,8 +200,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> int:
-    """The ``uav-agent`` console script: a process of its own, so it may leave rich out."""
-    _without_rich()
+    """The ``uav-agent`` console script: a process of its own, so it may leave rich and fastcrc out."""
+    _lean_imports()
     return main()
 
 

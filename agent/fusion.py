@@ -37,10 +37,7 @@ class HeartbeatTable:
         self.uav = self.rows["uav"]
         self.gps = self._gps
         self.status = self._status
-        # per-UAV maxima of a batch, kept zeroed between uses: one word per row, or per ID
-        # (made when first needed) for a batch that names UAVs the table has not seen
-        self._row_scratch = np.zeros(capacity + 2, dtype=np.uint64)
-        self._id_scratch: np.ndarray | None = None
+        self._row_scratch = np.zeros(capacity + 2, dtype=np.uint64)  # per-row maxima of a batch, kept zeroed
         self._raw = self.rows.view(_VOID)  # whole-entry copies through a void view skip per-field work
         self._echo = capacity
         self._unseen = capacity + 1
@@ -161,9 +158,8 @@ class HeartbeatTable:
         slots = self._slot.take(entries["uav"])
         if not _count(np.equal(slots, self._unseen)):
             return _newest_per_uav(entries, slots, self._row_scratch)
-        if self._id_scratch is None:
-            self._id_scratch = np.zeros(0x10000, dtype=np.uint64)
-        return _newest_per_uav(entries, entries["uav"].astype(np.intp), self._id_scratch)
+        # rare (UAVs joining): a scratch per call, given back at once, rather than half a MB kept
+        return _newest_per_uav(entries, entries["uav"].astype(np.intp), np.zeros(0x10000, dtype=np.uint64))
 
     def mark_lost(self, slots: np.ndarray) -> None:
         self._status[slots] |= _LOST

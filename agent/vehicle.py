@@ -530,13 +530,16 @@ class VehicleDriver:
         self._tasks: list[asyncio.Task] = []
         self._fly_wake = asyncio.Event()  # set_setpoint wants another mode: the fly loop acts now
         self._setpoint_sent_at = -math.inf  # monotonic s
+        self._sent_setpoint: Any = None  # the setpoint last sent, as the core gave it
 
     # -- public ------------------------------------------------------------------------
 
     def set_setpoint(self, setpoint: Any) -> None:
         """The core's latest setpoint: sent at once when flying in GUIDED, else it wakes the mode change.
 
-        Sending here rather than from a timer of its own saves the agent a wake-up per setpoint.
+        Sending here rather than from a timer of its own saves the agent a wake-up per
+        setpoint. A setpoint equal to the last one sent is not sent again until the fly
+        loop's keep-alive: a hovering UAV's target does not change for minutes.
         """
         if setpoint is not None and getattr(setpoint, "kind", None) == "hold":
             if self.setpoint is None or getattr(self.setpoint, "kind", None) != "hold":
@@ -546,7 +549,8 @@ class VehicleDriver:
             return
         want = self._desired_mode()
         if want == GUIDED and self.custom_mode == GUIDED:
-            self._send_setpoint()
+            if setpoint != self._sent_setpoint:
+                self._send_setpoint()
         elif want is not None and want != self.custom_mode:
             self._fly_wake.set()
 
@@ -655,6 +659,7 @@ class VehicleDriver:
         self.log.info("vehicle_link_open", connection=str(self.conn))
 
     def _drop_link(self) -> None:
+        self._sent_setpoint = None
         if self._link is not None:
             self._link.close()
             self._link = None
@@ -760,6 +765,8 @@ class VehicleDriver:
                 return
             self._last_hb_mono = time.monotonic()
             self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            if m.custom_mode != self.custom_mode:
+                self._sent_setpoint = None  # a mode change drops the vehicle's target: the next setpoint goes out
             self.custom_mode = m.custom_mode
             self.system_status = m.system_status
             self._set_link(True)
@@ -1038,6 +1045,7 @@ class VehicleDriver:
             return
         self.counters.setpoints_sent += 1
         self._setpoint_sent_at = time.monotonic()
+        self._sent_setpoint = sp
         self._send(msg)
 
     def _maybe_change_speed(self, speed: float | None) -> None:

@@ -94,3 +94,12 @@ def test_help(tmp_path: Path) -> None:
     assert r.returncode == 0
     for opt in ("--id", "--mavlink", "--mission", "--bind", "--peers", "--key-file", "--log-format", "--log-level", "--status"):
         assert opt in r.stdout
+
+
+def test_agent_process_leaves_rich_and_fastcrc_out():
+    """The console script keeps the launcher's and the simulator's accelerators out of the agent."""
+    code = ("import sys; from agent import cli; cli._lean_imports(); import agent.daemon, structlog; "
+            "from pymavlink.dialects.v20 import ardupilotmega as m; "
+            "print(sys.modules.get('rich') is None, sys.modules.get('fastcrc') is None, m.mcrf4xx is None)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
+    assert out.stdout.split() == ["True", "True", "True"]
