@@ -1,8 +1,10 @@
 """Time one avoidance step: 100 same-layer neighbours and 10 static obstacles.
 
-Run: .venv/bin/python benchmarks/bench_avoidance.py
+Run: .venv/bin/python benchmarks/bench_avoidance.py        (add "few" for the small-scene table)
 Prints the median microseconds per call of agent.avoidance.choose_velocity for a few
 scenes built from a fixed seed, so figures are comparable between runs and machines.
+"few": scenes of k neighbours all within reach, on the plain-float path and forced onto
+the vectorized one, to show where one overtakes the other (agent.avoidance.FEW).
 """
 from __future__ import annotations
 
@@ -77,7 +79,37 @@ def time_scene(name: str, ids, others_pos, others_vel, obstacles) -> float:
     return med
 
 
+def few_versus_vectorized(repeat: int = 300) -> None:
+    """Median µs per call of both paths on random scenes of k near, same-layer neighbours."""
+    from unittest import mock
+
+    from agent import avoidance
+
+    params = AvoidanceParams()
+    for k in (2, 4, 8, 16, 24, 32):
+        rng = np.random.default_rng(k)
+        scenes = []
+        for _ in range(repeat):
+            pos = np.column_stack((rng.uniform(-80.0, 80.0, (k, 2)), np.full(k, 60.0)))
+            vel = np.column_stack((rng.uniform(-5.0, 5.0, (k, 2)), np.zeros(k)))
+            scenes.append((5, np.array([0.0, 0.0, 60.0]), np.array([4.0, 0.0, 0.0]), np.array([5.0, 0.0]),
+                           np.arange(10, 10 + k), pos, vel, np.empty((0, 3)), params))
+        medians = []
+        for few in (True, False):
+            with mock.patch.object(avoidance, "FEW", 10**6 if few else -1):
+                samples = []
+                for args in scenes:
+                    t0 = time.perf_counter_ns()
+                    choose_velocity(*args)
+                    samples.append(time.perf_counter_ns() - t0)
+            medians.append(statistics.median(samples) / 1000.0)
+        print(f"{k:3d} neighbours: plain floats {medians[0]:6.1f} us, vectorized {medians[1]:6.1f} us")
+
+
 def main() -> None:
+    if "few" in sys.argv[1:]:
+        few_versus_vectorized()
+        return
     rng = np.random.default_rng(20240514)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"choose_velocity, {N_NEIGHBOURS} neighbours + {N_OBSTACLES} obstacles "
