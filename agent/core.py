@@ -145,7 +145,7 @@ class Agent:
         """A datagram from the network. Anything malformed or unauthentic is dropped and counted."""
         dg = self._admit(now, data)
         if dg is not None:
-            self._fuse(now, [dg.header.sender], [dg.header.count], dg.entries)
+            self._fuse(now, [dg.header.sender], dg.entries, lambda: [dg.header.count])
 
     def receive_batch(self, now: float, datagrams: Iterable[bytes]) -> None:
         """Several datagrams read in one pass: each is checked alone, then all fuse at once."""
@@ -155,7 +155,7 @@ class Agent:
         for reason in batch.refused:
             self.counters[f"dropped_{reason}"] += 1
         if self.verifier is None:
-            self._fuse(now, batch.senders, batch.counts, batch.entries)
+            self._fuse(now, batch.senders, batch.entries, lambda: batch.counts)
             return
         decoded = batch.datagrams()
         kept = [dg for dg in decoded if self._authentic(dg, now)]
@@ -183,25 +183,23 @@ class Agent:
 
         ``joined``, when given, is all their entries end to end (what ``decode_many`` made).
         """
-        dgs = list(datagrams)
+        dgs = datagrams if isinstance(datagrams, list) else list(datagrams)
         if not dgs:
             return
         if joined is None:
             joined = dgs[0].entries if len(dgs) == 1 else np.frombuffer(b"".join([dg.body for dg in dgs]), hb.ENTRY_DTYPE)
-        self._fuse(now, [dg.header.sender for dg in dgs], [dg.header.count for dg in dgs], joined)
+        self._fuse(now, [dg.header.sender for dg in dgs], joined, lambda: [dg.header.count for dg in dgs])
 
-    def _fuse(self, now: float, senders: list[int], counts: list[int], entries: np.ndarray) -> None:
-        """Fuse the entries of datagrams from ``senders`` (``counts`` entries each, end to end)."""
+    def _fuse(self, now: float, senders: list[int], entries: np.ndarray, counts: Callable[[], list[int]]) -> None:
+        """Fuse the entries of datagrams from ``senders``, end to end (``counts()`` entries each)."""
         if self.id in senders:  # our own, echoed back: counted, not fused
             mine = [s == self.id for s in senders]
             self.counters["dropped_own"] += sum(mine)
-            entries = entries[np.repeat(~np.array(mine), counts)]
+            entries = entries[np.repeat(~np.array(mine), counts())]
             senders = [s for s, m in zip(senders, mine) if not m]
         if not senders:
             return
-        direct = self.direct
-        for sender in senders:
-            direct[sender] = now
+        self.direct.update(dict.fromkeys(senders, now))
         self.counters["datagrams_fused"] += len(senders)
         self.watch.heard(now)
         flipped, lost_now = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US), unique=len(senders) == 1)
