@@ -145,7 +145,7 @@ class Agent:
         """A datagram from the network. Anything malformed or unauthentic is dropped and counted."""
         dg = self._admit(now, data)
         if dg is not None:
-            self._fuse(now, [dg.header.sender], dg.entries, lambda: [dg.header.count])
+            self._fuse(now, [dg.header.sender], dg.entries)
 
     def receive_batch(self, now: float, datagrams: Iterable[bytes]) -> None:
         """Several datagrams read in one pass: each is checked alone, then all fuse at once."""
@@ -190,16 +190,23 @@ class Agent:
             joined = dgs[0].entries if len(dgs) == 1 else np.frombuffer(b"".join([dg.body for dg in dgs]), hb.ENTRY_DTYPE)
         self._fuse(now, [dg.header.sender for dg in dgs], joined, lambda: [dg.header.count for dg in dgs])
 
-    def _fuse(self, now: float, senders: list[int], entries: np.ndarray, counts: Callable[[], list[int]]) -> None:
-        """Fuse the entries of datagrams from ``senders``, end to end (``counts()`` entries each)."""
+    def _fuse(self, now: float, senders: list[int], entries: np.ndarray, counts: Callable[[], list[int]] | None = None) -> None:
+        """Fuse the entries of datagrams from ``senders``, end to end (``counts()`` entries
+        each: asked only to cut out our own echo from a batch of several)."""
         if self.id in senders:  # our own, echoed back: counted, not fused
+            if len(senders) == 1:
+                self.counters["dropped_own"] += 1
+                return
             mine = [s == self.id for s in senders]
             self.counters["dropped_own"] += sum(mine)
-            entries = entries[np.repeat(~np.array(mine), counts())]
+            entries = entries[np.repeat(~np.array(mine), counts())]  # type: ignore[misc]
             senders = [s for s, m in zip(senders, mine) if not m]
         if not senders:
             return
-        self.direct.update(dict.fromkeys(senders, now))
+        if len(senders) == 1:
+            self.direct[senders[0]] = now
+        else:
+            self.direct.update(dict.fromkeys(senders, now))
         self.counters["datagrams_fused"] += len(senders)
         self.watch.heard(now)
         flipped, lost_now = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US), unique=len(senders) == 1)
