@@ -40,3 +40,35 @@ async def test_a_flood_is_read_at_most_one_drain_bound_per_flush() -> None:
         assert d.core.counters["dropped_truncated"] == d.core.counters["datagrams_in"]
     finally:
         d.transport.close()
+
+
+async def test_ticks_lock_onto_position_reports_and_keep_time_without_them() -> None:
+    import asyncio
+
+    from agent.vehicle import VehicleSample as DriverSample
+
+    _, opts = parse_options(["--id", "1", "--mavlink", "tcp:127.0.0.1:5760", "--mission", str(ROOT / "configs" / "quick.toml"),
+                             "--peers", f"127.255.255.255:{free_udp_port()}", "--bind", "127.0.0.1"])
+    d = Daemon(opts)
+    d.clock.use_system_time()
+    loop = asyncio.get_running_loop()
+    period = d.cfg.control_period_s
+    ticks: list[float] = []
+    d._tick = lambda: ticks.append(loop.time())  # the timing alone, not what a tick does
+    task = asyncio.create_task(d._tick_loop())
+    try:
+        await asyncio.sleep(3.6 * daemon_mod.TICK_LATE * period)  # no vehicle: ticks on the timer
+        silent = len(ticks)
+        reports = []
+        for _ in range(8):  # reports at the control rate, at a phase of their own
+            await asyncio.sleep(period)
+            reports.append(loop.time())
+            d._on_sample(DriverSample(0.0, 0.0, 10.0, 0.0, 0.0, 0.0, True))
+            await asyncio.sleep(0)
+    finally:
+        task.cancel()
+    gaps = [b - a for a, b in zip(ticks[:silent], ticks[1:silent])]
+    assert len(gaps) >= 2 and all(abs(g - daemon_mod.TICK_LATE * period) < 0.05 for g in gaps)
+    locked = ticks[silent + 2:]  # after the first report or two the ticks follow them
+    assert len(locked) >= 5
+    assert all(min(abs(t - r) for r in reports) < 0.01 for t in locked)
