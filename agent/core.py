@@ -135,10 +135,8 @@ class Agent:
         self._now = 0.0
         self._quiet = (-1, None)  # (table version, target) for which _worth_a_look found nothing to do
         self._next_stale_us: tuple[int, int | None] = (-1, None)  # (table version, earliest timeout)
-        self._rows: tuple[int, int, list[tuple]] = (-1, 0, [])  # (table version, rows, the rows as tuples)
-        self._peer_cache: tuple[int, int, list[Peer]] = (-1, 0, [])  # (table version, rows, live peers)
+        self._per_table: dict[str, tuple[tuple[int, int], Any]] = {}  # what _of_table keeps, by name
         self._calm: tuple | None = None  # the neighbour query last answered "nobody in the way" in a still table
-        self._still: tuple[int, int, bool] = (-1, 0, False)  # (table version, rows, every live row still)
 
     # -- inputs ----------------------------------------------------------------
     def receive(self, now: float, data: bytes) -> None:
@@ -322,12 +320,24 @@ class Agent:
         me = Peer(self.id, x, y, self.target, self.replacement.want, self._cost(), self.mission.tier_of(self.target), True)
         return me, self._live_peers()
 
+    def _of_table(self, name: str, build: Callable[[], Any]) -> Any:
+        """``build()``, made again only when the table changes (its version or its row count).
+
+        The tick reads these views of the table every control period; the table changes
+        only when heartbeats come, every T.
+        """
+        key = (self.table.version, self.table.n)
+        kept = self._per_table.get(name)
+        if kept is None or kept[0] != key:
+            kept = self._per_table[name] = (key, build())
+        return kept[1]
+
     def _live_peers(self) -> list[Peer]:
-        """The live rows of the table as Peers, rebuilt only when the table changes."""
-        t = self.table
-        if self._peer_cache[0] == t.version and self._peer_cache[1] == t.n:
-            return self._peer_cache[2]
-        view = t.view
+        """The live rows of the table as Peers."""
+        return self._of_table("peers", self._build_live_peers)
+
+    def _build_live_peers(self) -> list[Peer]:
+        view = self.table.view
         rows = view[(view["status"] & _LOST) == 0]
         f = rows["f"]
         tier_of = self.mission.tier_of
@@ -339,7 +349,6 @@ class Agent:
             target = None if target == NONE_ID else target
             active = not (st & _CUT_OFF) and mode != _RTL
             peers.append(Peer(uav, x, y, target, None if want == NONE_ID else want, cost, tier_of(target), active))
-        self._peer_cache = (t.version, t.n, peers)
         return peers
 
     def _cost(self) -> float:
@@ -469,23 +478,20 @@ class Agent:
         return found
 
     def _table_still(self) -> bool:
-        """Every live UAV in the table reports zero velocity (known once per table version)."""
-        t = self.table
-        if self._still[:2] != (t.version, t.n):
-            n = t.n
+        """Every live UAV in the table reports zero velocity."""
+        def still() -> bool:
+            t, n = self.table, self.table.n
             live = (t.status[:n] & _LOST) == 0
-            self._still = (t.version, n, not np.count_nonzero(t.f[:n][live, VX : VZ + 1]))
-        return self._still[2]
+            return not np.count_nonzero(t.f[:n][live, VX : VZ + 1])
+        return self._of_table("still", still)
 
     def _table_rows(self) -> list[tuple]:
-        """The table as tuples (uav, x, y, z, vx, vy, vz, status, gps_us), rebuilt only when it
-        changes: the neighbour filter reads it every control tick, heartbeats come every T."""
-        t = self.table
-        if self._rows[0] != t.version or self._rows[1] != t.n:
-            n = t.n
+        """The table as tuples (uav, x, y, z, vx, vy, vz, status, gps_us), for the neighbour filter."""
+        def rows() -> list[tuple]:
+            t, n = self.table, self.table.n
             cols = t.f[:n, :6].T.tolist()
-            self._rows = (t.version, n, list(zip(t.uav[:n].tolist(), *cols, t.status[:n].tolist(), t.gps[:n].tolist())))
-        return self._rows[2]
+            return list(zip(t.uav[:n].tolist(), *cols, t.status[:n].tolist(), t.gps[:n].tolist()))
+        return self._of_table("rows", rows)
 
     def _neighbours_few(self, s: VehicleSample, desired: tuple[float, float], reach: float, within: float) -> tuple[list, list, list]:
         """The selection for a small table, in plain floats.
