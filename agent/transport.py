@@ -390,14 +390,13 @@ class UdpTransport:
         if len(data) > self.max_datagram_bytes:
             c.dropped_oversize += 1
             return
-        if self._accept_nets or self.peers.mode == "unicast":
-            try:
-                ok = self._accepted_sender(host)
-            except ValueError:
-                ok = False
-            if not ok:
-                c.dropped_unknown_sender += 1
-                return
+        try:
+            ok = self._accepted_sender(host)
+        except ValueError:
+            ok = False
+        if not ok:
+            c.dropped_unknown_sender += 1
+            return
         c.datagrams_in += 1
         c.bytes_in += len(data)
         if len(c.senders) < 4096:
