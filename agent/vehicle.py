@@ -89,9 +89,9 @@ MASK_VELOCITY = _IGN_POS | _IGN_ACC | _IGN_YAW
 # Telemetry on the agent's link, Hz; None turns a default stream off. Like ArduPilot, the
 # rates belong to the link (serial port) the request came in on, so a ground station on
 # another link keeps its own. Every message is a wake-up of the agent: it asks only for
-# what it reads, the rest at 1 Hz; the driver sets the position rate (``position_rate_hz``).
+# what it reads, the rest at 1 Hz. GLOBAL_POSITION_INT comes at the driver's
+# ``position_rate_hz``, the rate the agent uses it at.
 STREAMS: dict[int, float | None] = {
-    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
     mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
     mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 1.0,
@@ -477,7 +477,7 @@ class VehicleDriver:
         self.takeoff_altitude_m = takeoff_altitude_m
         self.setpoint_period_s = setpoint_period_s
         # the position stream at the rate it is used: each report is a wake-up of the agent
-        self.streams = {**STREAMS, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: position_rate_hz}
+        self.streams = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: position_rate_hz, **STREAMS}
         self.on_sample = on_sample or (lambda s: None)
         self.on_link = on_link or (lambda up: None)
         self.on_time = on_time or (lambda gps, mono: None)
