@@ -4,8 +4,8 @@ Every protocol decision is the core's (``agent.core.Agent``). The daemon only
 
 * keeps the clock: GPS time from the vehicle (SYSTEM_TIME / GPS_RAW_INT) carried forward
   on the monotonic clock between reports,
-* feeds the core: heartbeat datagrams from the transport (queued, fused as one batch before
-  each tick), vehicle samples and link state,
+* feeds the core: heartbeat datagrams from the transport (read and fused as one batch
+  before each tick), vehicle samples and link state,
 * ticks the core every ``control_period_s``, locked to the vehicle's position reports
   (which come at that rate), and carries out its Output: datagrams to the transport, the
   setpoint to the vehicle driver (which sends it at once), events to the log (one
@@ -36,7 +36,7 @@ from agent.transport import Address, PeerSpec, UdpTransport
 from agent.vehicle import ConnectionSpec, VehicleDriver
 from agent.vehicle import VehicleSample as DriverSample
 
-MAX_PENDING_DATAGRAMS = 1024  # queued between ticks before a batch is fused early
+MAX_BATCH_DATAGRAMS = 1024  # fused in one batch at most: a flood's temporaries stay bounded
 # The core hands the vehicle a setpoint every control tick and the driver sends it at once;
 # the driver sends the last one again only if the core falls silent this long. Well inside
 # ArduCopter's 3 s GUIDED velocity timeout; position targets do not expire.
@@ -170,7 +170,7 @@ class Daemon:
         self.clock = GpsClock(self.log)
         self.transport = UdpTransport(
             opts.peers,
-            self._on_datagram,
+            None,
             bind=opts.bind,
             max_datagram_bytes=opts.protocol.datagram_budget_bytes,
             accept_from=opts.accept_from or None,
@@ -201,35 +201,26 @@ class Daemon:
         self.last_setpoint: Setpoint | None = None
         self._status_transport: asyncio.DatagramTransport | None = None
         self.status_address: Address | None = None
-        self._pending: list[bytes] = []
 
     # -- inputs to the core ------------------------------------------------------------
 
-    def _on_datagram(self, data: bytes, addr: Address) -> None:
-        """Queue the datagram: what arrived since the last tick fuses as one batch before it.
+    def _flush_datagrams(self) -> None:
+        """Read what the kernel queued and fuse it as one batch (in bounded chunks on a flood).
 
         The core decides only in ticks, so reading and fusing earlier would change nothing
         but the cost: the socket is drained once per tick (no wake-up per datagram) and one
         batch per control period decodes and fuses far cheaper than one call per datagram.
         The received-at time is then the tick's, at most one control period late.
         """
-        if not self.clock.ready:
-            self.dropped_before_clock += 1
+        datas = self.transport.drain()
+        if not datas:
             return
-        self._pending.append(data)
-        if len(self._pending) >= MAX_PENDING_DATAGRAMS:  # a flood: fuse now rather than hoard
-            self._fuse_pending()
-
-    def _flush_datagrams(self) -> None:
-        """Read what the kernel queued, then fuse everything pending."""
-        self.transport.drain()
-        self._fuse_pending()
-
-    def _fuse_pending(self) -> None:
-        # called from inside drain() on a flood, so it must not drain again itself
-        batch, self._pending = self._pending, []
-        if batch:
-            self.core.receive_batch(self.clock.now(), batch)
+        if not self.clock.ready:
+            self.dropped_before_clock += len(datas)
+            return
+        now = self.clock.now()
+        for at in range(0, len(datas), MAX_BATCH_DATAGRAMS):
+            self.core.receive_batch(now, datas[at : at + MAX_BATCH_DATAGRAMS])
 
     def _on_sample(self, s: DriverSample) -> None:
         if not self.clock.ready:
@@ -329,7 +320,7 @@ class Daemon:
             if loop.time() >= deadline:
                 self.clock.use_system_time()
                 return
-            self.transport.drain()  # counted as dropped before the clock, not left to overflow
+            self._flush_datagrams()  # counted as dropped before the clock, not left to overflow
             await asyncio.sleep(0.05)
 
     async def _tick_loop(self) -> None:

@@ -23,7 +23,7 @@ Addressing modes (``--peers``):
 
 Receiving is event-driven (a callback per datagram, from the event loop) or, with
 ``polled=True``, left to the owner: ``drain()`` reads everything queued in the kernel
-since the last call. The daemon polls once per control tick, because the core decides only
+since the last call and returns the accepted datagrams. The daemon polls once per control tick, because the core decides only
 in ticks: one wake-up per tick instead of one per datagram. The receive buffer then holds
 one control period of traffic; it is grown to RECEIVE_BUFFER_BYTES, and overflows are
 counted (``kernel_drops``).
@@ -188,16 +188,17 @@ class _Proto(asyncio.DatagramProtocol):
 
 
 class UdpTransport:
-    """Sends heartbeat datagrams to the peers and delivers accepted ones to ``on_datagram``.
+    """Sends heartbeat datagrams to the peers and hands accepted ones over.
 
-    ``on_datagram(data, (host, port))`` is called synchronously from the event loop. If it
-    raises, the datagram is counted as malformed and the transport keeps running.
+    Event-driven, ``on_datagram(data, (host, port))`` is called synchronously from the event
+    loop; if it raises, the datagram is counted as malformed and the transport keeps running.
+    Polled, ``drain()`` returns them and ``on_datagram`` is not used (it may be None).
     """
 
     def __init__(
         self,
         peers: PeerSpec,
-        on_datagram: Callable[[bytes, Address], None],
+        on_datagram: Callable[[bytes, Address], None] | None,
         *,
         bind: Address | None = None,
         max_datagram_bytes: int = 1400,
@@ -214,6 +215,7 @@ class UdpTransport:
         self.sending = True
         self._accept_nets = [ipaddress.IPv4Network(a, strict=False) for a in (accept_from or [])]
         self._peer_hosts = {h for h, _ in peers.addresses}
+        self._filtered = bool(self._accept_nets) or peers.mode == "unicast"  # else every sender is accepted
         self.polled = polled
         self._rx: asyncio.DatagramTransport | None = None
         self._tx: asyncio.DatagramTransport | None = None
@@ -325,23 +327,32 @@ class UdpTransport:
         self._rx = self._tx = None
         self._rx_sock = self._tx_sock = None
 
-    def drain(self, limit: int = MAX_DRAIN_DATAGRAMS) -> int:
-        """Polled mode: deliver what the kernel has queued (at most ``limit``); return how many."""
+    def drain(self, limit: int = MAX_DRAIN_DATAGRAMS) -> list[bytes]:
+        """Polled mode: read what the kernel has queued (at most ``limit`` datagrams) and
+        return the accepted ones, in order. Rejected ones are counted as they are read.
+
+        A list, not a callback per datagram: the owner fuses them as one batch, and the
+        read loop is the whole per-datagram cost of the receive path.
+        """
         if not self.polled:
-            return 0
-        got = 0
+            return []
+        out: list[bytes] = []
+        admit, keep = self._admit, out.append
+        read = 0
         for sock in self._sockets():
-            while got < limit:
+            recv = sock.recvfrom
+            while read < limit:
                 try:
-                    data, addr = sock.recvfrom(MAX_UDP_PAYLOAD)
+                    data, addr = recv(MAX_UDP_PAYLOAD)
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError:  # e.g. an ICMP error queued on the socket: counted, not fatal
                     self.counters.receive_errors += 1
                     continue
-                got += 1
-                self._on_datagram(data, addr)
-        return got
+                read += 1
+                if admit(data, addr):
+                    keep(data)
+        return out
 
     # -- data path ---------------------------------------------------------------------
 
@@ -380,29 +391,35 @@ class UdpTransport:
             return host in self._peer_hosts
         return True
 
-    def _on_datagram(self, data: bytes, addr) -> None:
-        host = addr[0]
-        addr = (host, addr[1])  # an IPv4 socket address, whatever the event loop handed over
+    def _admit(self, data: bytes, addr) -> bool:
+        """Whether a datagram read from the socket goes to the core; counts it either way."""
         c = self.counters
         if self._is_own(addr):
             c.own_ignored += 1
-            return
-        if len(data) > self.max_datagram_bytes:
+            return False
+        n = len(data)
+        if n > self.max_datagram_bytes:
             c.dropped_oversize += 1
-            return
-        try:
-            ok = self._accepted_sender(host)
-        except ValueError:
-            ok = False
-        if not ok:
-            c.dropped_unknown_sender += 1
-            return
+            return False
+        if self._filtered:
+            try:
+                ok = self._accepted_sender(addr[0])
+            except ValueError:
+                ok = False
+            if not ok:
+                c.dropped_unknown_sender += 1
+                return False
         c.datagrams_in += 1
-        c.bytes_in += len(data)
+        c.bytes_in += n
         if len(c.senders) < 4096:
-            c.senders.add(addr)
+            c.senders.add((addr[0], addr[1]))  # an IPv4 address, whatever the event loop handed over
+        return True
+
+    def _on_datagram(self, data: bytes, addr) -> None:
+        if not self._admit(data, addr):
+            return
         try:
-            self.on_datagram(data, addr)
+            self.on_datagram(data, (addr[0], addr[1]))
         except Exception:  # noqa: BLE001 - a bad datagram must never take the daemon down
             self.counters.dropped_malformed += 1
 

@@ -25,16 +25,19 @@ async def test_a_flood_is_read_at_most_one_drain_bound_per_flush() -> None:
     d = Daemon(opts)
     await d.transport.start()
     d.clock.use_system_time()
-    sent = MAX_DRAIN_DATAGRAMS + 2 * daemon_mod.MAX_PENDING_DATAGRAMS
+    sent = MAX_DRAIN_DATAGRAMS + 2 * daemon_mod.MAX_BATCH_DATAGRAMS
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             for _ in range(sent):
                 s.sendto(b"not a heartbeat", ("127.255.255.255", port))
+        batches = []
+        fuse = d.core.receive_batch
+        d.core.receive_batch = lambda now, datas: (batches.append(len(datas)), fuse(now, datas))
         d._flush_datagrams()
-        # fusing early on a flood must not read the socket again: one drain, one bound
+        # a flood is read up to one drain bound and fused in bounded batches
         assert d.core.counters["datagrams_in"] == MAX_DRAIN_DATAGRAMS
-        assert d._pending == []
+        assert sum(batches) == MAX_DRAIN_DATAGRAMS and max(batches) <= daemon_mod.MAX_BATCH_DATAGRAMS
         d._flush_datagrams()
         assert d.core.counters["datagrams_in"] + d.transport.refresh_kernel_drops() == sent
         assert d.core.counters["dropped_truncated"] == d.core.counters["datagrams_in"]

@@ -249,14 +249,15 @@ async def test_polled_transport_delivers_only_when_drained(peers_of) -> None:
         await wait_for(lambda: len(sender_sink.got) == 1)  # polled sending works as before
         await asyncio.sleep(0.2)
         assert sink.got == []  # nothing is read behind the owner's back
-        assert polled.drain(limit=20) == 20
-        got = polled.drain()
+        first = polled.drain(limit=20)  # at most 20 read, own echoes among them
+        assert len(first) == 20 - polled.counters.own_ignored
+        got = first + polled.drain()
         # own datagrams looping back are read and ignored, the rest arrive in order
-        assert sink.payloads == [f"hb-{i}".encode() for i in range(50)]
-        assert got == 30 + polled.counters.own_ignored
-        assert polled.drain() == 0
+        assert got == [f"hb-{i}".encode() for i in range(50)]
+        assert sink.got == []  # polled: returned, not called back
+        assert polled.drain() == []
         assert polled.counters.datagrams_in == 50
     finally:
         polled.close()
         sender.close()
-    assert polled.drain() == 0  # closed: nothing to read, no error
+    assert polled.drain() == []  # closed: nothing to read, no error
