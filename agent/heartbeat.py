@@ -34,6 +34,7 @@ except ImportError:  # pragma: no cover - numpy 1.x
 
 HEADER = struct.Struct("<2sBBBBHHIQ")
 HEADER_LEN = HEADER.size
+_HEADER_AND_FIRST_ID = struct.Struct("<2sBBBBHHIQH")  # the header and the first entry's UAV ID
 
 ENTRY_DTYPE = np.dtype(
     [
@@ -227,19 +228,21 @@ def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> Batch:
     counts: list[int] = []
     framed: list[tuple[bytes, int]] = []
     reasons: list[str] = []
-    unpack, least = HEADER.unpack_from, HEADER_LEN + ENTRY_LEN
+    led = True  # every datagram's first entry is its sender's
+    unpack, least = _HEADER_AND_FIRST_ID.unpack_from, HEADER_LEN + ENTRY_LEN
     for data in datas:
         # the framing checks of _header, inlined for the common good datagram; anything
         # else goes through _header itself, which names the reason
         n = len(data)
         if least <= n <= budget_bytes:
-            magic, version, flags, _key, _res, sender, count, _seq, _sent = unpack(data)
+            magic, version, flags, _key, _res, sender, count, _seq, _sent, first = unpack(data)
             end = HEADER_LEN + count * ENTRY_LEN
             if (magic == MAGIC and version == VERSION and count and sender != NONE_ID
                     and end + (TAG_LEN if flags == FLAG_TAG else 0 if flags == 0 else n) == n):
                 senders.append(sender)
                 counts.append(count)
                 framed.append((data, end))
+                led = led and first == sender
                 continue
         try:
             header, end = _header(data, budget_bytes)
@@ -249,10 +252,11 @@ def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> Batch:
         senders.append(header.sender)
         counts.append(header.count)
         framed.append((data, end))
+        led = False  # checked one by one below, if at all
     if not framed:
         return Batch([], [], empty_entries(), reasons, [])
     big = np.frombuffer(b"".join([memoryview(d)[HEADER_LEN:end] for d, end in framed]), ENTRY_DTYPE)
-    if _batch_clean(big, counts, senders):
+    if led and _batch_clean(big, counts):
         return Batch(senders, counts, big, reasons, framed)
     good = _decode_each(framed, reasons)
     return Batch([dg.header.sender for dg in good], [dg.header.count for dg in good],
@@ -260,19 +264,29 @@ def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> Batch:
                  [(dg.data, dg.end) for dg in good])
 
 
-def _batch_clean(big: np.ndarray, counts: list[int], senders: list[int]) -> bool:
-    """All entries finite, each datagram led by its sender, no reserved or repeated ID in one."""
+# datagram i's entries carry i << 16 beside their UAV ID, so one sort finds a repeat in any
+_DATAGRAM_KEYS = np.arange(4096, dtype=np.uint32) << np.uint32(16)
+
+
+def _datagram_keys(n: int) -> np.ndarray:
+    if n <= len(_DATAGRAM_KEYS):
+        return _DATAGRAM_KEYS[:n]
+    return np.arange(n, dtype=np.uint64) << np.uint64(16)
+
+
+def _batch_clean(big: np.ndarray, counts: list[int]) -> bool:
+    """All entries finite, no reserved ID, no ID twice in one datagram (each first entry
+    was checked against its sender while framing). Each numpy call here costs more than the
+    data it reads, so there are few: a batch is a hundred peers' tables every tick."""
     if not np.isfinite(big["f"]).all():
         return False
     ids = big["uav"]
-    firsts = np.zeros(len(counts), np.intp)
-    np.cumsum(counts[:-1], out=firsts[1:])
-    if ids[firsts].tolist() != senders or (ids == NONE_ID).any():
+    if ids.max() == NONE_ID:  # the reserved ID is the largest there is
         return False
-    # a repeat inside one datagram: (datagram, ID) pairs must all differ
-    key = np.repeat(np.arange(len(counts), dtype=np.uint32) << np.uint32(16), counts) | ids
+    key = np.repeat(_datagram_keys(len(counts)), counts)
+    key |= ids
     key.sort()
-    return not (key[1:] == key[:-1]).any()
+    return not count_nonzero(key[1:] == key[:-1])
 
 
 def _decode_each(framed: list[tuple[bytes, int]], reasons: list[str]) -> list[Datagram]:

@@ -126,19 +126,32 @@ def _repeat_id(data: bytes) -> bytes:
     return bytes(b)
 
 
+def _not_led_by_sender(data: bytes) -> bytes:
+    b = bytearray(data)
+    struct.pack_into("<H", b, hb.HEADER_LEN, 999)
+    return bytes(b)
+
+
+def _reserved_id(data: bytes, k: int) -> bytes:
+    b = bytearray(data)
+    struct.pack_into("<H", b, hb.HEADER_LEN + (k % 4) * hb.ENTRY_LEN, hb.NONE_ID)
+    return bytes(b)
+
+
 _GOOD = [hb.encode(s, s, 10 * s, entries([s]), entries([s + 100, s + 200, s + 300]))[0] for s in range(1, 9)]
 _BAD_NAN = bytearray(_GOOD[0])
 struct.pack_into("<f", _BAD_NAN, hb.HEADER_LEN + 8, float("nan"))
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 7), st.sampled_from(["ok", "flip", "nan", "repeat", "cut"]),
+@given(st.lists(st.tuples(st.integers(0, 7), st.sampled_from(["ok", "flip", "nan", "repeat", "cut", "reserved", "unled"]),
                           st.integers(0, 300), st.integers(0, 7)), max_size=12))
 def test_a_batch_decodes_like_each_datagram_alone(plan):
     batch = []
     for k, how, pos, bit in plan:
         d = _GOOD[k]
-        batch.append({"ok": d, "flip": _flip(d, pos, bit), "nan": bytes(_BAD_NAN), "repeat": _repeat_id(d), "cut": d[: pos % len(d)]}[how])
+        batch.append({"ok": d, "flip": _flip(d, pos, bit), "nan": bytes(_BAD_NAN), "repeat": _repeat_id(d), "cut": d[: pos % len(d)],
+                      "reserved": _reserved_id(d, pos), "unled": _not_led_by_sender(d)}[how])
     alone = [_verdict(d) for d in batch]
     out = hb.decode_many(batch)
     good = out.datagrams()
