@@ -16,7 +16,7 @@ Bring-up, with every command waiting for its COMMAND_ACK (timeout, retries):
 6. NAV_TAKEOFF to the mission altitude and wait for the climb;
 7. fly: send SET_POSITION_TARGET_GLOBAL_INT as the core gives setpoints (again after
    ``setpoint_period_s`` if it falls silent), re-set GUIDED if the vehicle falls back to
-   another mode, switch to RTL/LAND when asked.
+   another mode (seen in its HEARTBEAT), switch to RTL/LAND when asked.
 
 A refusal (DENIED, TEMPORARILY_REJECTED, FAILED, UNSUPPORTED) or a missing ACK is logged
 with the vehicle's latest STATUSTEXT and the step is retried with back-off; it is never
@@ -103,6 +103,7 @@ STREAMS: dict[int, float | None] = {
 }
 
 _UNIX_US_PLAUSIBLE = 1_000_000_000 * 1_000_000  # µs: after 2001, so not a time-since-boot
+MODE_RETRY_S = 2.0  # a mode change the vehicle refused or did not confirm is tried again after this
 
 
 class ConnectionError_(ValueError):
@@ -528,7 +529,7 @@ class VehicleDriver:
         self._speed_task: asyncio.Task | None = None
         self._stopping = False
         self._tasks: list[asyncio.Task] = []
-        self._fly_wake = asyncio.Event()  # set_setpoint wants another mode: the fly loop acts now
+        self._fly_wake = asyncio.Event()  # another mode is wanted or reported: the fly loop acts now
         self._setpoint_sent_at = -math.inf  # monotonic s
         self._sent_setpoint: Any = None  # the setpoint last sent, as the core gave it
 
@@ -681,11 +682,12 @@ class VehicleDriver:
         self.on_link(up)
 
     async def _housekeeping(self) -> None:
-        """Our HEARTBEAT to the vehicle every second, and the vehicle's HEARTBEAT timeout.
+        """Our HEARTBEAT to the vehicle every second, the vehicle's HEARTBEAT timeout, and
+        the setpoint keep-alive.
 
-        One loop for both: each wake-up of the agent costs more than the work it does.
+        One loop for all three: each wake-up of the agent costs more than the work it does.
         """
-        period = min(1.0, max(0.1, self.link_timeout_s / 3))
+        period = max(0.1, min(1.0, self.link_timeout_s / 3, self.setpoint_period_s))
         beat_at = -math.inf
         while True:
             now = time.monotonic()
@@ -705,6 +707,8 @@ class VehicleDriver:
                     self.log.warning("vehicle_heartbeat_timeout", timeout_s=self.link_timeout_s)
                     self._set_link(False)
                     self._link_closed.set()  # reopen the link and start the bring-up again
+            if self.link_up:
+                self._keep_setpoint_alive(now)
             await asyncio.sleep(period)
 
     def _send(self, msg) -> None:
@@ -764,9 +768,12 @@ class VehicleDriver:
             if m.get_srcComponent() != self.target_component:
                 return
             self._last_hb_mono = time.monotonic()
-            self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             if m.custom_mode != self.custom_mode:
                 self._sent_setpoint = None  # a mode change drops the vehicle's target: the next setpoint goes out
+            if m.custom_mode != self.custom_mode or armed != self.armed:
+                self._fly_wake.set()  # the fly loop checks the mode (a fallback, a disarm)
+            self.armed = armed
             self.custom_mode = m.custom_mode
             self.system_status = m.system_status
             self._set_link(True)
@@ -981,39 +988,54 @@ class VehicleDriver:
         return None
 
     async def _fly(self) -> None:
-        """Keep the vehicle in the mode the setpoint needs, and its setpoint alive.
+        """Keep the vehicle in the mode the setpoint needs.
 
-        Setpoints go out from ``set_setpoint`` as the core makes them; this loop wakes every
-        ``setpoint_period_s`` (or at once when a setpoint needs another mode) to correct a
-        mode fallback and to send the last setpoint again if none went out meanwhile.
+        Setpoints go out from ``set_setpoint`` as the core makes them, and again from the
+        housekeeping loop when none went out for ``setpoint_period_s``. This loop sleeps
+        until something needs a mode: a setpoint of another kind, or a HEARTBEAT with
+        another mode or arming state (a fallback). A refused mode change is tried again
+        every MODE_RETRY_S.
         """
         loop = asyncio.get_running_loop()
         last_mode_try = -math.inf
         while True:
             self._fly_wake.clear()
             want = self._desired_mode()
-            if want is not None and self.custom_mode != want and loop.time() - last_mode_try > 2.0:
-                last_mode_try = loop.time()
-                if want == GUIDED:
-                    if not self.armed:
-                        self.log.warning("vehicle_disarmed_in_flight", mode=MODE_NAMES.get(self.custom_mode, self.custom_mode))
-                        self.phase = "waiting_ready"
-                        await self._wait_until(self._ready, self.ready_timeout_s, self._telemetry_event)
-                        await self._bring_up()
-                        self.phase = "flying"
-                        continue
-                    self.counters.mode_fallbacks += 1
-                    self.log.warning("vehicle_mode_fallback", mode=MODE_NAMES.get(self.custom_mode, self.custom_mode), want="GUIDED")
+            retry_in = None
+            if want is not None and self.custom_mode != want:
+                retry_in = last_mode_try + MODE_RETRY_S - loop.time()
+                if retry_in <= 0:
+                    last_mode_try = loop.time()
+                    if want == GUIDED:
+                        if not self.armed:
+                            self.log.warning("vehicle_disarmed_in_flight", mode=MODE_NAMES.get(self.custom_mode, self.custom_mode))
+                            self.phase = "waiting_ready"
+                            await self._wait_until(self._ready, self.ready_timeout_s, self._telemetry_event)
+                            await self._bring_up()
+                            self.phase = "flying"
+                            continue
+                        self.counters.mode_fallbacks += 1
+                        self.log.warning("vehicle_mode_fallback", mode=MODE_NAMES.get(self.custom_mode, self.custom_mode), want="GUIDED")
+                    try:
+                        await self._set_mode(want)
+                    except CommandFailed as exc:
+                        self._error("command_refused" if isinstance(exc, CommandRefused) else "command_failed", f"flying: {exc}")
+                    continue
+            elif want == GUIDED and self.setpoint != self._sent_setpoint:
+                self._send_setpoint()  # GUIDED is (back) on: its target goes out at once
+            if retry_in is None:
+                await self._fly_wake.wait()
+            else:
                 try:
-                    await self._set_mode(want)
-                except CommandFailed as exc:
-                    self._error("command_refused" if isinstance(exc, CommandRefused) else "command_failed", f"flying: {exc}")
-            if self.custom_mode == GUIDED and want == GUIDED and time.monotonic() - self._setpoint_sent_at >= 0.9 * self.setpoint_period_s:
-                self._send_setpoint()
-            try:
-                await asyncio.wait_for(self._fly_wake.wait(), self.setpoint_period_s)
-            except asyncio.TimeoutError:
-                pass
+                    await asyncio.wait_for(self._fly_wake.wait(), retry_in)
+                except asyncio.TimeoutError:
+                    pass
+
+    def _keep_setpoint_alive(self, now: float) -> None:
+        """Send the last setpoint again if none went out for ``setpoint_period_s`` (monotonic ``now``)."""
+        if (self.phase == "flying" and self.custom_mode == GUIDED and self._desired_mode() == GUIDED
+                and now - self._setpoint_sent_at >= 0.9 * self.setpoint_period_s):
+            self._send_setpoint()
 
     def _send_setpoint(self) -> None:
         sp = self.setpoint

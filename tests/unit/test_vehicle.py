@@ -204,7 +204,7 @@ def make_driver(conn: str, log: RecordingLog, **kw) -> tuple[VehicleDriver, dict
         parse_connection(conn),
         ORIGIN,
         takeoff_altitude_m=30.0,
-        setpoint_period_s=0.05,
+        setpoint_period_s=kw.pop("setpoint_period_s", 0.05),
         on_sample=seen["samples"].append,
         on_link=seen["links"].append,
         on_time=lambda g, m: seen["times"].append(g),
@@ -334,6 +334,22 @@ async def test_mode_fallback_is_corrected() -> None:
         ap.mode = LOITER  # e.g. the pilot or a failsafe switched modes
         await wait_for(lambda: d.counters.mode_fallbacks >= 1 and ap.mode == GUIDED, what="GUIDED restored")
         assert log.events("vehicle_mode_fallback")[0]["mode"] == "LOITER"
+
+
+async def test_a_setpoint_is_kept_alive_while_the_core_is_silent_and_repeats_are_not_resent() -> None:
+    async with tcp_flight(setpoint_period_s=0.5) as (ap, d, _, log, task):
+        await wait_for(lambda: d.phase == "flying")
+        d.set_setpoint(Sp("goto", x=5.0, y=6.0, z=30.0))
+        await wait_for(lambda: ap.setpoints, what="first setpoint")
+        first = len(ap.setpoints)
+        for _ in range(20):  # the core repeating itself every tick
+            d.set_setpoint(Sp("goto", x=5.0, y=6.0, z=30.0))
+        await asyncio.sleep(0.2)
+        assert len(ap.setpoints) == first
+        await asyncio.sleep(1.3)  # silent core: the driver sends it again about every 0.5 s
+        again = ap.setpoints[first:]
+        assert 2 <= len(again) <= 4
+        assert all(m.lat_int == ap.setpoints[0].lat_int and m.lon_int == ap.setpoints[0].lon_int for m in again)
 
 
 async def test_link_loss_reconnects_without_rearming() -> None:
