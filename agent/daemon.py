@@ -196,8 +196,10 @@ class Daemon:
         self.dropped_before_clock = 0
         self.ticks = 0
         self.late_ticks = 0
-        self._tick_wake: asyncio.Future | None = None  # the tick loop's wait, while a sample may end it
-        self._tick_earliest = 0.0  # loop time from which a sample ends that wait
+        self._tick_timer: asyncio.TimerHandle | None = None  # the next tick when no report comes first; None when not ticking
+        self._tick_earliest = 0.0  # loop time from which a position report runs the next tick
+        self._tick_start: float | None = None  # loop time the last tick ended
+        self._tick_failed: asyncio.Future | None = None  # what the tick loop awaits: an error from a tick
         self.last_setpoint: Setpoint | None = None
         self._status_transport: asyncio.DatagramTransport | None = None
         self.status_address: Address | None = None
@@ -226,9 +228,8 @@ class Daemon:
         if not self.clock.ready:
             return
         self.core.update_vehicle(self.clock.now(), VehicleSample(s.x, s.y, s.z, s.vx, s.vy, s.vz, s.airborne))
-        wake = self._tick_wake
-        if wake is not None and not wake.done() and asyncio.get_running_loop().time() >= self._tick_earliest:
-            wake.set_result(None)
+        if self._tick_timer is not None and asyncio.get_running_loop().time() >= self._tick_earliest:
+            self._run_tick()
 
     def _on_vehicle_link(self, up: bool) -> None:
         if self.clock.ready:
@@ -324,29 +325,46 @@ class Daemon:
             await asyncio.sleep(0.05)
 
     async def _tick_loop(self) -> None:
+        """Wait for the clock, then tick until stopped; raise what a tick raised.
+
+        Ticks are plain callbacks, not a task's turns: a position report runs the tick in
+        its own callback (the report's wake-up is the tick's), and a timer runs it when no
+        report comes. A task woken by the report would cost the loop a second turn.
+        """
         await self._wait_for_clock()
         if self.stopping.is_set():
             return
         loop = asyncio.get_running_loop()
-        period = self.cfg.control_period_s
-        while not self.stopping.is_set():
-            self._tick()
-            start = loop.time()
-            await self._until_tick(start + TICK_EARLY * period, start + TICK_LATE * period)
-            if loop.time() - start > (TICK_LATE + 1.0) * period:  # paused (SIGSTOP) or overloaded
-                self.late_ticks += 1
-
-    async def _until_tick(self, earliest: float, latest: float) -> None:
-        """Wait for a position report after ``earliest``, or until ``latest`` (loop times)."""
-        loop = asyncio.get_running_loop()
-        wake = self._tick_wake = loop.create_future()
-        self._tick_earliest = earliest
-        timer = loop.call_at(latest, _resolve, wake)
+        self._tick_failed = loop.create_future()
+        self._run_tick()
         try:
-            await wake
+            await self._tick_failed
         finally:
-            timer.cancel()
-            self._tick_wake = None
+            if self._tick_timer is not None:
+                self._tick_timer.cancel()
+            self._tick_timer = self._tick_failed = None
+
+    def _run_tick(self) -> None:
+        """One tick, then the next one's window: a report from TICK_EARLY on, the timer at TICK_LATE."""
+        loop = asyncio.get_running_loop()
+        if self._tick_timer is not None:
+            self._tick_timer.cancel()
+            self._tick_timer = None
+        if self.stopping.is_set():
+            return
+        now = loop.time()
+        if self._tick_start is not None and now - self._tick_start > (TICK_LATE + 1.0) * self.cfg.control_period_s:
+            self.late_ticks += 1  # paused (SIGSTOP) or overloaded
+        try:
+            self._tick()
+        except Exception as exc:  # noqa: BLE001 - ends the tick loop with the error, like a failed task
+            if self._tick_failed is not None and not self._tick_failed.done():
+                self._tick_failed.set_exception(exc)
+            return
+        start = self._tick_start = loop.time()
+        period = self.cfg.control_period_s
+        self._tick_earliest = start + TICK_EARLY * period
+        self._tick_timer = loop.call_at(start + TICK_LATE * period, self._run_tick)
 
     def _tick(self) -> None:
         """One control tick: fuse what arrived, tick the core, carry out its output."""
@@ -442,7 +460,3 @@ class Daemon:
                       transport=self.transport.counters.as_dict())
         return code
 
-
-def _resolve(fut: asyncio.Future) -> None:
-    if not fut.done():
-        fut.set_result(None)

@@ -75,3 +75,30 @@ async def test_ticks_lock_onto_position_reports_and_keep_time_without_them() -> 
     locked = ticks[silent + 2:]  # after the first report or two the ticks follow them
     assert len(locked) >= 5
     assert all(min(abs(t - r) for r in reports) < 0.01 for t in locked)
+
+
+async def test_a_failing_tick_ends_the_tick_loop_with_its_error_and_ticks_stop() -> None:
+    import asyncio
+
+    import pytest
+
+    from agent.vehicle import VehicleSample as DriverSample
+
+    _, opts = parse_options(["--id", "1", "--mavlink", "tcp:127.0.0.1:5760", "--mission", str(ROOT / "configs" / "quick.toml"),
+                             "--peers", f"127.255.255.255:{free_udp_port()}", "--bind", "127.0.0.1"])
+    d = Daemon(opts)
+    d.clock.use_system_time()
+    calls = []
+
+    def tick() -> None:
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("boom")
+
+    d._tick = tick
+    task = asyncio.create_task(d._tick_loop())
+    with pytest.raises(RuntimeError, match="boom"):
+        await asyncio.wait_for(task, 5 * daemon_mod.TICK_LATE * d.cfg.control_period_s)
+    d._on_sample(DriverSample(0.0, 0.0, 10.0, 0.0, 0.0, 0.0, True))  # a report after the failure runs no tick
+    await asyncio.sleep(2 * daemon_mod.TICK_LATE * d.cfg.control_period_s)
+    assert len(calls) == 2
