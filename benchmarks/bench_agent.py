@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_agent.py                 # N = 10 and 100, both loops
     .venv/bin/python benchmarks/bench_agent.py --n 100 --measure-s 30
+    .venv/bin/python benchmarks/bench_agent.py --n 100 --measure-s 40 --repeat 3   # median of 3, interleaved
 
 For each (N, event loop) one real uav-agent process flies one vehicle of a real uav-sitl
 process (MAVLink over TCP: telemetry in, setpoints out) while a sender process broadcasts
@@ -11,8 +12,10 @@ table, as the protocol does (N entries each, split over datagrams by the budget)
 ``--relay own`` only its own entry (a lower bound).
 
 CPU% is the agent's utime+stime delta (/proc/PID/stat) over the wall-clock window after a
-warm-up; RSS is VmRSS at the end of the window and VmHWM (peak). Loopback only, bounded in
-time, stops by itself.
+warm-up; RSS is VmRSS at the end of the window and VmHWM (peak). With ``--repeat K`` every
+(N, loop) runs K times, the runs interleaved so a slow minute of the machine does not land
+on one configuration, and the table gives the median CPU with its range and the largest
+RSS. Loopback only, bounded in time, stops by itself.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ import os
 import random
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -172,10 +176,11 @@ def main() -> int:
     p.add_argument("--warmup-s", type=float, default=10.0)
     p.add_argument("--measure-s", type=float, default=20.0)
     p.add_argument("--relay", choices=("full", "own"), default="full")
+    p.add_argument("--repeat", type=int, default=1, help="runs per (N, loop), interleaved (default 1)")
     args = p.parse_args()
     ns = [int(v) for v in args.n.split(",")]
     loops = args.loops.split(",")
-    runs = [(n, lp) for n in ns for lp in loops]
+    runs = [(n, lp) for _ in range(max(1, args.repeat)) for n in ns for lp in loops]
     for _ in range(200):
         base = random.randrange(20000, 60000 - 10 * len(runs))
         if all(_free(base + 10 * i) for i in range(len(runs))):
@@ -198,11 +203,18 @@ def main() -> int:
         finally:
             sitl.terminate()
             sitl.wait(10)
-    print(f"uav-agent, T = {PERIOD_S} s, relay = {args.relay}, warm-up {args.warmup_s:g} s, window {args.measure_s:g} s")
-    print(f"{'N':>4} {'loop':<8} {'CPU % core':>10} {'RSS MB':>7} {'peak MB':>8} {'dgram/s':>8} {'peers':>6} {'drops':>6} {'vehicle':<8}")
-    for r in results:
-        print(f"{r['n']:>4} {r['loop']:<8} {r['cpu_pct']:>10.2f} {r['rss_mb']:>7.1f} {r['peak_rss_mb']:>8.1f} "
-              f"{r['datagrams_per_s']:>8.0f} {r['peers']:>6} {r['kernel_drops']:>6} {r['phase'] or '-':<8}")
+    print(f"uav-agent, T = {PERIOD_S} s, relay = {args.relay}, warm-up {args.warmup_s:g} s, window {args.measure_s:g} s"
+          + (f", median of {args.repeat} runs [range]" if args.repeat > 1 else ""))
+    print(f"{'N':>4} {'loop':<8} {'CPU % core':>16} {'RSS MB':>7} {'peak MB':>8} {'dgram/s':>8} {'peers':>6} {'drops':>6} {'vehicle':<8}")
+    for n in ns:
+        for lp in loops:
+            rs = [r for r in results if r["n"] == n and r["loop"] == lp]
+            cpus = sorted(r["cpu_pct"] for r in rs)
+            cpu = f"{statistics.median(cpus):.2f}" + (f" [{cpus[0]:.2f}-{cpus[-1]:.2f}]" if len(cpus) > 1 else "")
+            last = rs[-1]
+            print(f"{n:>4} {lp:<8} {cpu:>16} {max(r['rss_mb'] for r in rs):>7.1f} {max(r['peak_rss_mb'] for r in rs):>8.1f} "
+                  f"{statistics.median(r['datagrams_per_s'] for r in rs):>8.0f} {last['peers']:>6} "
+                  f"{sum(r['kernel_drops'] for r in rs):>6} {last['phase'] or '-':<8}")
     return 0
 
 
