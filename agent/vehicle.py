@@ -245,6 +245,7 @@ class _StreamProto(asyncio.Protocol):
         self.link = link
 
     def connection_made(self, transport) -> None:  # type: ignore[override]
+        self.transport = transport
         self.link._connected(transport)
 
     def data_received(self, data: bytes) -> None:
@@ -252,6 +253,15 @@ class _StreamProto(asyncio.Protocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         self.link._lost(self, "connection closed" if exc is None else str(exc))
+
+
+def connected_to_itself(sock) -> bool:
+    """A TCP connect to a local port nobody listens on can pick that same port as its own
+    and connect to itself (a simultaneous open): it then hears its own bytes."""
+    try:
+        return sock.getsockname() == sock.getpeername()
+    except OSError:
+        return False
 
 
 class _TcpLink(_Link):
@@ -266,7 +276,11 @@ class _TcpLink(_Link):
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         if self.spec.kind == "tcp":
-            await loop.create_connection(lambda: _StreamProto(self), self.spec.host, self.spec.port)
+            transport, _ = await loop.create_connection(lambda: _StreamProto(self), self.spec.host, self.spec.port)
+            if connected_to_itself(transport.get_extra_info("socket")):
+                self.transport = None
+                transport.abort()
+                raise ConnectionRefusedError(f"{self.spec.host}:{self.spec.port}: nothing listens there (the connection reached itself)")
         else:
             if self.server is None:
                 self.server = await loop.create_server(
@@ -287,6 +301,8 @@ class _TcpLink(_Link):
                 pass
 
     def _lost(self, proto: _StreamProto, reason: str) -> None:
+        if getattr(proto, "transport", None) is not self.transport:
+            return  # a connection already replaced (tcpin) or refused: the link is not its
         self.transport = None
         self.on_closed(reason)
 

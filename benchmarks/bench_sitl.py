@@ -51,6 +51,9 @@ def connect_tcp(ports: list[int], deadline: float) -> list[socket.socket]:
         while True:
             try:
                 s = socket.create_connection(("127.0.0.1", port), timeout=1)
+                if s.getsockname() == s.getpeername():  # reached itself before the server was up
+                    s.close()
+                    raise ConnectionRefusedError(port)
                 break
             except OSError:
                 if time.monotonic() > deadline:

@@ -158,3 +158,19 @@ def test_control_rejects_bad_requests(sitl):
         raw.sendall(b"{not json\n")
         assert b'"ok": false' in raw.recv(4096)
     assert sitl.control({"op": "status"})["vehicles"][0]["faults"] == {"latency_s": 0.0, "loss": 0.0, "cut": False}
+
+
+def _self_connected_socket() -> socket.socket:
+    """A TCP socket connected to itself, as a poll of a port nobody listens on can end up."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.connect(s.getsockname())
+    return s
+
+
+def test_a_control_request_that_reaches_itself_is_refused_not_answered(monkeypatch):
+    import sitl.control as control
+
+    monkeypatch.setattr(control.socket, "create_connection", lambda *a, **k: _self_connected_socket())
+    with pytest.raises(ConnectionRefusedError, match="reached itself"):
+        control.request_sync("127.0.0.1", 1, {"op": "ping"})

@@ -478,3 +478,29 @@ def test_gps_clock_follows_earliest_reports_and_ignores_stale_ones() -> None:
     # a jump forward is stepped at once
     c.observe(5000.0, 40.0)
     assert c.offset == 4960.0 and c.steps == 2
+
+
+async def test_a_tcp_link_that_reaches_itself_is_refused_and_reports_nothing(monkeypatch) -> None:
+    """Connecting before the autopilot listens can connect the socket to itself (TCP
+    simultaneous open); the agent would then wait for its own HEARTBEATs forever."""
+    import socket
+
+    from agent.vehicle import _TcpLink
+
+    loop = asyncio.get_running_loop()
+    real = loop.create_connection
+
+    async def reaching_itself(factory, host=None, port=None, **kw):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        s.connect(s.getsockname())
+        s.setblocking(False)
+        return await real(factory, sock=s)
+
+    monkeypatch.setattr(loop, "create_connection", reaching_itself)
+    closed: list[str] = []
+    link = _TcpLink(parse_connection("tcp:127.0.0.1:5760"), lambda data: None, closed.append)
+    with pytest.raises(ConnectionRefusedError, match="reached itself"):
+        await link.open()
+    await asyncio.sleep(0.05)
+    assert closed == [] and link.transport is None
