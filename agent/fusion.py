@@ -93,6 +93,15 @@ class HeartbeatTable:
             ids = entries["uav"]
             # a big batch is relayed tables, full of repeats: reduce it without looking
             if len(ids) > 256 or len(set(ids.tolist())) != len(ids):
+                if not self.any_lost and not _count(entries["status"]):
+                    done = self._merge_quiet_batch(entries, max_gps_us)
+                    if done:
+                        return _NO_SLOTS, _NO_FLAGS
+                # future-stamped entries go first, as one datagram at a time would ignore
+                # them: a forged one must not win the reduction over a UAV's fresh entry
+                timely = entries["gps_us"] <= np.uint64(max_gps_us)
+                if not timely.all():
+                    entries = entries.view(_VOID)[timely].view(ENTRY_DTYPE)
                 entries = self._newest_per_uav(entries)
         # on these short arrays the calls, not the data, are the cost: the common case
         # (a fresh datagram, no LOST bit anywhere) is kept to the fewest numpy calls
@@ -117,6 +126,33 @@ class HeartbeatTable:
             self.version += 1
             return _NO_SLOTS, _NO_FLAGS
         return self._merge_lost(entries, slots, gps, newer)
+
+    def _merge_quiet_batch(self, entries: np.ndarray, max_gps_us: int) -> bool:
+        """The merge of a batch with no LOST bit in it or in the table, when every UAV in it
+        has a row; False (nothing done) otherwise.
+
+        Only strictly newer, timely entries can change a row then, so they are picked out
+        first and the reduction runs on those alone: per row the newest. Fewer numpy calls than reducing the whole batch
+        and merging the winners, which matters more than the data they read: the daemon
+        runs this once per tick, after a sleep, with cold caches.
+        """
+        slots = self._slot.take(entries["uav"])
+        if _count(np.equal(slots, self._unseen)):
+            return False
+        gps = entries["gps_us"]
+        fresh = np.flatnonzero(np.greater(gps, self._gps[slots]) & np.less_equal(gps, np.uint64(max_gps_us)))
+        if not len(fresh):
+            return True
+        fresh_slots, fresh_gps = slots[fresh], gps[fresh]
+        best = self._row_scratch
+        np.maximum.at(best, fresh_slots, fresh_gps)
+        win = fresh[np.equal(fresh_gps, best[fresh_slots])]
+        best[fresh_slots] = 0
+        # equal winners of one row are copies of one original: the row takes one of them,
+        # the last, as the reduction's scatter of positions would pick it
+        self._raw[slots[win]] = entries.view(_VOID)[win]
+        self.version += 1
+        return True
 
     def _admit(self, entries: np.ndarray, max_gps_us: int) -> tuple[np.ndarray, np.ndarray]:
         """Give unseen UAVs rows; a future-stamped entry never claims one, and a full table drops them."""

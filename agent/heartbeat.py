@@ -15,6 +15,7 @@ Layout (docs/protocol.md has the byte table)::
 """
 from __future__ import annotations
 
+import math
 import struct
 from enum import IntEnum, IntFlag
 from typing import NamedTuple
@@ -278,7 +279,9 @@ def _batch_clean(big: np.ndarray, counts: list[int]) -> bool:
     """All entries finite, no reserved ID, no ID twice in one datagram (each first entry
     was checked against its sender while framing). Each numpy call here costs more than the
     data it reads, so there are few: a batch is a hundred peers' tables every tick."""
-    if not np.isfinite(big["f"]).all():
+    # one reduction instead of a test per number: a float64 sum of float32s cannot
+    # overflow, so it is finite exactly when every number is
+    if not math.isfinite(np.add.reduce(big["f"], axis=None, dtype=np.float64)):
         return False
     ids = big["uav"]
     if ids.max() == NONE_ID:  # the reserved ID is the largest there is

@@ -134,7 +134,9 @@ def test_merge_matches_algorithm_1_written_plainly(datagrams, capacity, max_gps)
         unique = len({u for u, _, _ in dg}) == len(dg)
         rows = cat(*[e(u, g, x=float(g), status=Status.LOST if lost else 0) for u, g, lost in dg])
         slots, _ = table.merge(rows, max_gps, unique=unique)
-        want = reference_merge(model, 1, capacity, dg if unique else _newest(dg), max_gps)
+        # a batch (repeats allowed) fuses like its entries one at a time: future ones are
+        # ignored before the newest per UAV is taken
+        want = reference_merge(model, 1, capacity, dg if unique else _newest([x for x in dg if x[1] <= max_gps]), max_gps)
         assert set(table.rows["uav"][slots].tolist()) == want
     for uav in range(2, 10):
         row = table.get(uav)
