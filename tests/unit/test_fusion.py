@@ -1,5 +1,6 @@
 """Algorithm 1: the newest GPS time wins per UAV; own entry stays own; LOST marks travel and clear."""
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from agent.fusion import HeartbeatTable
@@ -18,6 +19,15 @@ def e(uav, gps, x=0.0, status=0):
 
 def cat(*rows):
     return np.concatenate(rows)
+
+
+@pytest.mark.parametrize("lost_elsewhere", [False, True])
+def test_a_forged_future_entry_in_a_batch_does_not_hide_a_fresh_one(lost_elsewhere):
+    t = HeartbeatTable(1, 16)
+    t.merge(cat(e(5, 10), e(6, 10, status=Status.LOST if lost_elsewhere else 0)), FAR, unique=True)
+    # one tick's batch: a relay stamped far in the future, and UAV 5's own fresh entry
+    t.merge(cat(e(5, 10**9, x=9.0), e(5, 50, x=5.0), e(6, 10)), max_gps_us=100)
+    assert int(t.get(5)["gps_us"]) == 50 and t.get(5)["f"][0] == 5.0
 
 
 def test_newest_gps_time_wins_whatever_the_order():
