@@ -481,6 +481,8 @@ class Agent:
         """Every live UAV in the table reports zero velocity."""
         def still() -> bool:
             t, n = self.table, self.table.n
+            if not t.any_lost:  # every row is live
+                return not np.count_nonzero(t.f[:n, VX : VZ + 1])
             live = (t.status[:n] & _LOST) == 0
             return not np.count_nonzero(t.f[:n][live, VX : VZ + 1])
         return self._of_table("still", still)

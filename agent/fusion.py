@@ -204,6 +204,8 @@ class HeartbeatTable:
 
     def oldest_alive_gps_us(self) -> int | None:
         """GPS time of the stalest entry not yet lost: nothing can time out before it + Δ."""
+        if not self.any_lost:  # nobody is lost: every row is alive (the common tick)
+            return int(self._gps[: self.n].min()) if self.n else None
         alive = (self._status[: self.n] & _LOST) == 0
         # recomputed here, where the mask is at hand anyway; the echo row counts too
         self.any_lost = not alive.all() or bool(self._status[self._echo] & _LOST)
