@@ -93,16 +93,17 @@ class HeartbeatTable:
             ids = entries["uav"]
             # a big batch is relayed tables, full of repeats: reduce it without looking
             if len(ids) > 256 or len(set(ids.tolist())) != len(ids):
-                if not self.any_lost and not _count(entries["status"]):
-                    done = self._merge_quiet_batch(entries, max_gps_us)
-                    if done:
-                        return _NO_SLOTS, _NO_FLAGS
+                slots = self._slot.take(ids)
+                known = not _count(np.equal(slots, self._unseen))
+                if known and not self.any_lost and not _count(entries["status"]):
+                    self._merge_quiet_batch(entries, slots, max_gps_us)
+                    return _NO_SLOTS, _NO_FLAGS
                 # future-stamped entries go first, as one datagram at a time would ignore
                 # them: a forged one must not win the reduction over a UAV's fresh entry
                 timely = entries["gps_us"] <= np.uint64(max_gps_us)
                 if not timely.all():
-                    entries = entries.view(_VOID)[timely].view(ENTRY_DTYPE)
-                entries = self._newest_per_uav(entries)
+                    entries, slots = entries.view(_VOID)[timely].view(ENTRY_DTYPE), slots[timely]
+                entries = self._newest_per_uav(entries, slots if known else None)
         # on these short arrays the calls, not the data, are the cost: the common case
         # (a fresh datagram, no LOST bit anywhere) is kept to the fewest numpy calls
         slots = self._slot.take(entries["uav"])
@@ -127,32 +128,22 @@ class HeartbeatTable:
             return _NO_SLOTS, _NO_FLAGS
         return self._merge_lost(entries, slots, gps, newer)
 
-    def _merge_quiet_batch(self, entries: np.ndarray, max_gps_us: int) -> bool:
-        """The merge of a batch with no LOST bit in it or in the table, when every UAV in it
-        has a row; False (nothing done) otherwise.
+    def _merge_quiet_batch(self, entries: np.ndarray, slots: np.ndarray, max_gps_us: int) -> None:
+        """The merge of a batch with no LOST bit in it or in the table, every UAV in it with
+        a row (``slots``).
 
         Only strictly newer, timely entries can change a row then, so they are picked out
-        first and the reduction runs on those alone: per row the newest. Fewer numpy calls than reducing the whole batch
-        and merging the winners, which matters more than the data they read: the daemon
-        runs this once per tick, after a sleep, with cold caches.
+        first and the reduction runs on those alone. Fewer numpy calls than reducing the
+        whole batch and merging the winners, which matters more than the data they read:
+        the daemon runs this once per tick, after a sleep, with cold caches.
         """
-        slots = self._slot.take(entries["uav"])
-        if _count(np.equal(slots, self._unseen)):
-            return False
         gps = entries["gps_us"]
         fresh = np.flatnonzero(np.greater(gps, self._gps[slots]) & np.less_equal(gps, np.uint64(max_gps_us)))
         if not len(fresh):
-            return True
-        fresh_slots, fresh_gps = slots[fresh], gps[fresh]
-        best = self._row_scratch
-        np.maximum.at(best, fresh_slots, fresh_gps)
-        win = fresh[np.equal(fresh_gps, best[fresh_slots])]
-        best[fresh_slots] = 0
-        # equal winners of one row are copies of one original: the row takes one of them,
-        # the last, as the reduction's scatter of positions would pick it
-        self._raw[slots[win]] = entries.view(_VOID)[win]
+            return
+        keep = fresh[_newest_positions(gps[fresh], entries["status"][fresh], slots[fresh], self._row_scratch)]
+        self._raw[slots[keep]] = entries.view(_VOID)[keep]
         self.version += 1
-        return True
 
     def _admit(self, entries: np.ndarray, max_gps_us: int) -> tuple[np.ndarray, np.ndarray]:
         """Give unseen UAVs rows; a future-stamped entry never claims one, and a full table drops them."""
@@ -189,13 +180,14 @@ class HeartbeatTable:
             return _NO_SLOTS, _NO_FLAGS
         return slots[flip], status_in[flip] != 0
 
-    def _newest_per_uav(self, entries: np.ndarray) -> np.ndarray:
-        """The batch reduction, keyed by row where every UAV has one, else by ID."""
-        slots = self._slot.take(entries["uav"])
-        if not _count(np.equal(slots, self._unseen)):
-            return _newest_per_uav(entries, slots, self._row_scratch)
-        # rare (UAVs joining): a scratch per call, given back at once, rather than half a MB kept
-        return _newest_per_uav(entries, entries["uav"].astype(np.intp), np.zeros(0x10000, dtype=np.uint64))
+    def _newest_per_uav(self, entries: np.ndarray, slots: np.ndarray | None) -> np.ndarray:
+        """The batch reduction, keyed by row (``slots``) where every UAV has one, else by ID."""
+        if slots is not None:
+            keep = _newest_positions(entries["gps_us"], entries["status"], slots, self._row_scratch)
+        else:  # rare (UAVs joining): a scratch per call, given back at once, rather than half a MB kept
+            keep = _newest_positions(entries["gps_us"], entries["status"], entries["uav"].astype(np.intp),
+                                     np.zeros(0x10000, dtype=np.uint64))
+        return entries.view(_VOID)[keep].view(ENTRY_DTYPE)
 
     def mark_lost(self, slots: np.ndarray) -> None:
         self._status[slots] |= _LOST
@@ -215,8 +207,9 @@ class HeartbeatTable:
         return (self.view["status"] & _LOST) != 0
 
 
-def _newest_per_uav(entries: np.ndarray, index: np.ndarray, scratch: np.ndarray) -> np.ndarray:
-    """One entry per UAV: the newest GPS time, LOST-marked among equals (batch form of Algorithm 1).
+def _newest_positions(gps: np.ndarray, status: np.ndarray, index: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+    """Positions of one entry per UAV: the newest GPS time, LOST-marked among equals (batch
+    form of Algorithm 1), from the entries' ``gps`` and ``status``.
 
     ``index`` names each entry's UAV (one value per UAV, below ``len(scratch)``). Entries
     with the same UAV, time and LOST bit are relayed copies of one original, so any of them
@@ -224,7 +217,7 @@ def _newest_per_uav(entries: np.ndarray, index: np.ndarray, scratch: np.ndarray)
     winners, and a scatter of their positions keeps one winner per UAV. ``scratch`` serves
     both and is left zeroed.
     """
-    key = entries["gps_us"] * np.uint64(2) + (entries["status"] & _LOST).astype(np.uint64)
+    key = gps * np.uint64(2) + (status & _LOST).astype(np.uint64)
     np.maximum.at(scratch, index, key)
     win = np.nonzero(key == scratch[index])[0]
     win_index = index[win]
@@ -232,4 +225,4 @@ def _newest_per_uav(entries: np.ndarray, index: np.ndarray, scratch: np.ndarray)
     pick[win_index] = win  # positions now, where the maxima were: the scratch is zeroed below
     keep = win[pick[win_index] == win]
     scratch[index] = 0
-    return entries.view(_VOID)[keep].view(ENTRY_DTYPE)
+    return keep
