@@ -481,10 +481,10 @@ class Agent:
         """Every live UAV in the table reports zero velocity."""
         def still() -> bool:
             t, n = self.table, self.table.n
-            if not t.any_lost:  # every row is live
-                return not np.count_nonzero(t.f[:n, VX : VZ + 1])
-            live = (t.status[:n] & _LOST) == 0
-            return not np.count_nonzero(t.f[:n][live, VX : VZ + 1])
+            f = t.f[:n]
+            if t.any_lost:  # only the live rows count; with nobody lost, all are
+                f = f[(t.status[:n] & _LOST) == 0]
+            return not np.count_nonzero(f[:, VX : VZ + 1])
         return self._of_table("still", still)
 
     def _table_rows(self) -> list[tuple]:
