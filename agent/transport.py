@@ -23,8 +23,9 @@ Addressing modes (``--peers``):
 
 Receiving is event-driven (a callback per datagram, from the event loop) or, with
 ``polled=True``, left to the owner: ``drain()`` reads everything queued in the kernel
-since the last call and returns the accepted datagrams. The daemon polls once per control tick, because the core decides only
-in ticks: one wake-up per tick instead of one per datagram. The receive buffer then holds
+since the last call and returns the accepted datagrams. The daemon polls once per control
+tick, because the core decides only in ticks: one wake-up per tick instead of one per
+datagram. The receive buffer then holds
 one control period of traffic; it is grown to RECEIVE_BUFFER_BYTES, and overflows are
 counted (``kernel_drops``).
 """
@@ -215,7 +216,6 @@ class UdpTransport:
         self.sending = True
         self._accept_nets = [ipaddress.IPv4Network(a, strict=False) for a in (accept_from or [])]
         self._peer_hosts = {h for h, _ in peers.addresses}
-        self._filtered = bool(self._accept_nets) or peers.mode == "unicast"  # else every sender is accepted
         self.polled = polled
         self._rx: asyncio.DatagramTransport | None = None
         self._tx: asyncio.DatagramTransport | None = None
@@ -401,14 +401,13 @@ class UdpTransport:
         if n > self.max_datagram_bytes:
             c.dropped_oversize += 1
             return False
-        if self._filtered:
-            try:
-                ok = self._accepted_sender(addr[0])
-            except ValueError:
-                ok = False
-            if not ok:
-                c.dropped_unknown_sender += 1
-                return False
+        try:
+            ok = self._accepted_sender(addr[0])
+        except ValueError:
+            ok = False
+        if not ok:
+            c.dropped_unknown_sender += 1
+            return False
         c.datagrams_in += 1
         c.bytes_in += n
         if len(c.senders) < 4096:
@@ -422,6 +421,19 @@ class UdpTransport:
             self.on_datagram(data, (addr[0], addr[1]))
         except Exception:  # noqa: BLE001 - a bad datagram must never take the daemon down
             self.counters.dropped_malformed += 1
+
+
+def connected_to_itself(sock: socket.socket) -> bool:
+    """Whether a TCP socket is connected to itself.
+
+    Polling a local port before its server listens can end so: when the kernel picks that
+    same port as the ephemeral one, the connect is a simultaneous open with itself, and the
+    socket then hears its own bytes. Callers treat it as a refused connection.
+    """
+    try:
+        return sock.getsockname() == sock.getpeername()
+    except OSError:
+        return False
 
 
 def _distinct(*items):

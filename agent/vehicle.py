@@ -43,6 +43,7 @@ from typing import Any, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agent.transport import connected_to_itself
 from sitl.model import Origin
 
 # ArduCopter custom modes
@@ -243,6 +244,7 @@ class _UdpLink(_Link):
 class _StreamProto(asyncio.Protocol):
     def __init__(self, link: "_TcpLink") -> None:
         self.link = link
+        self.transport: asyncio.Transport | None = None
 
     def connection_made(self, transport) -> None:  # type: ignore[override]
         self.transport = transport
@@ -253,15 +255,6 @@ class _StreamProto(asyncio.Protocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         self.link._lost(self, "connection closed" if exc is None else str(exc))
-
-
-def connected_to_itself(sock) -> bool:
-    """A TCP connect to a local port nobody listens on can pick that same port as its own
-    and connect to itself (a simultaneous open): it then hears its own bytes."""
-    try:
-        return sock.getsockname() == sock.getpeername()
-    except OSError:
-        return False
 
 
 class _TcpLink(_Link):
@@ -301,7 +294,7 @@ class _TcpLink(_Link):
                 pass
 
     def _lost(self, proto: _StreamProto, reason: str) -> None:
-        if getattr(proto, "transport", None) is not self.transport:
+        if proto.transport is not self.transport:
             return  # a connection already replaced (tcpin) or refused: the link is not its
         self.transport = None
         self.on_closed(reason)
@@ -555,8 +548,9 @@ class VehicleDriver:
         """The core's latest setpoint: sent at once when flying in GUIDED, else it wakes the mode change.
 
         Sending here rather than from a timer of its own saves the agent a wake-up per
-        setpoint. A setpoint equal to the last one sent is not sent again until the fly
-        loop's keep-alive: a hovering UAV's target does not change for minutes.
+        setpoint. A setpoint equal to the last one sent is not sent again until the
+        keep-alive in the housekeeping loop: a hovering UAV's target does not change for
+        minutes.
         """
         if setpoint is not None and getattr(setpoint, "kind", None) == "hold":
             if self.setpoint is None or getattr(self.setpoint, "kind", None) != "hold":

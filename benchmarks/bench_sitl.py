@@ -23,6 +23,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agent.transport import connected_to_itself
 from sitl.control import request_sync
 
 REPO = Path(__file__).resolve().parents[1]
@@ -51,7 +52,7 @@ def connect_tcp(ports: list[int], deadline: float) -> list[socket.socket]:
         while True:
             try:
                 s = socket.create_connection(("127.0.0.1", port), timeout=1)
-                if s.getsockname() == s.getpeername():  # reached itself before the server was up
+                if connected_to_itself(s):  # reached itself before the server was up
                     s.close()
                     raise ConnectionRefusedError(port)
                 break

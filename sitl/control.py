@@ -22,6 +22,7 @@ import math
 import socket
 from typing import TYPE_CHECKING, Any, Callable
 
+from agent.transport import connected_to_itself
 from sitl.params import ParamError
 
 if TYPE_CHECKING:
@@ -137,7 +138,7 @@ async def serve_json_lines(handle: Callable[[Any], dict[str, Any]], host: str, p
 async def request(host: str, port: int, msg: dict[str, Any], timeout: float = 5.0) -> dict[str, Any]:
     """Send one request to a running ``uav-sitl`` and return its reply."""
     reader, writer = await asyncio.wait_for(asyncio.open_connection(host, port, limit=16 * MAX_LINE), timeout)
-    if _connected_to_itself(writer.get_extra_info("socket")):
+    if connected_to_itself(writer.get_extra_info("socket")):
         writer.close()
         raise ConnectionRefusedError(f"{host}:{port}: no control server (the connection reached itself)")
     try:
@@ -154,7 +155,7 @@ async def request(host: str, port: int, msg: dict[str, Any], timeout: float = 5.
 def request_sync(host: str, port: int, msg: dict[str, Any], timeout: float = 5.0) -> dict[str, Any]:
     """Blocking ``request`` for scripts and tests that have no event loop."""
     with socket.create_connection((host, port), timeout=timeout) as sock:
-        if _connected_to_itself(sock):
+        if connected_to_itself(sock):
             raise ConnectionRefusedError(f"{host}:{port}: no control server (the connection reached itself)")
         sock.sendall(json.dumps(msg).encode() + b"\n")
         data = b""
@@ -164,13 +165,3 @@ def request_sync(host: str, port: int, msg: dict[str, Any], timeout: float = 5.0
                 raise ConnectionError("control server closed the connection without a reply")
             data += chunk
     return json.loads(data)
-
-
-def _connected_to_itself(sock) -> bool:
-    """Polling a local port before its server is up can connect a socket to itself (TCP
-    simultaneous open, when the kernel picks that port as the ephemeral one): the request
-    would come back as its own reply."""
-    try:
-        return sock.getsockname() == sock.getpeername()
-    except OSError:
-        return False
