@@ -459,4 +459,3 @@ class Daemon:
         self.log.info("agent_stopped", src="daemon", safe_state=self.opts.safe_state, result=result,
                       transport=self.transport.counters.as_dict())
         return code
-
