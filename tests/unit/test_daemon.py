@@ -1,13 +1,17 @@
 """The daemon's receive path over a real loopback socket: queued in the kernel, read per tick."""
 from __future__ import annotations
 
+import asyncio
 import socket
 from pathlib import Path
+
+import pytest
 
 from agent import daemon as daemon_mod
 from agent.cli import parse_options
 from agent.daemon import Daemon
 from agent.transport import MAX_DRAIN_DATAGRAMS
+from agent.vehicle import VehicleSample as DriverSample
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -18,13 +22,19 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-async def test_a_flood_is_read_at_most_one_drain_bound_per_flush() -> None:
-    port = free_udp_port()
+def _daemon(port: int) -> Daemon:
+    """A daemon of UAV 1 on the quick mission, heartbeats on loopback broadcast ``port``, clock set."""
     _, opts = parse_options(["--id", "1", "--mavlink", "tcp:127.0.0.1:5760", "--mission", str(ROOT / "configs" / "quick.toml"),
                              "--peers", f"127.255.255.255:{port}", "--bind", "127.0.0.1"])
     d = Daemon(opts)
-    await d.transport.start()
     d.clock.use_system_time()
+    return d
+
+
+async def test_a_flood_is_read_at_most_one_drain_bound_per_flush() -> None:
+    port = free_udp_port()
+    d = _daemon(port)
+    await d.transport.start()
     sent = MAX_DRAIN_DATAGRAMS + 2 * daemon_mod.MAX_BATCH_DATAGRAMS
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -46,14 +56,7 @@ async def test_a_flood_is_read_at_most_one_drain_bound_per_flush() -> None:
 
 
 async def test_ticks_lock_onto_position_reports_and_keep_time_without_them() -> None:
-    import asyncio
-
-    from agent.vehicle import VehicleSample as DriverSample
-
-    _, opts = parse_options(["--id", "1", "--mavlink", "tcp:127.0.0.1:5760", "--mission", str(ROOT / "configs" / "quick.toml"),
-                             "--peers", f"127.255.255.255:{free_udp_port()}", "--bind", "127.0.0.1"])
-    d = Daemon(opts)
-    d.clock.use_system_time()
+    d = _daemon(free_udp_port())
     loop = asyncio.get_running_loop()
     period = d.cfg.control_period_s
     ticks: list[float] = []
@@ -78,16 +81,7 @@ async def test_ticks_lock_onto_position_reports_and_keep_time_without_them() -> 
 
 
 async def test_a_failing_tick_ends_the_tick_loop_with_its_error_and_ticks_stop() -> None:
-    import asyncio
-
-    import pytest
-
-    from agent.vehicle import VehicleSample as DriverSample
-
-    _, opts = parse_options(["--id", "1", "--mavlink", "tcp:127.0.0.1:5760", "--mission", str(ROOT / "configs" / "quick.toml"),
-                             "--peers", f"127.255.255.255:{free_udp_port()}", "--bind", "127.0.0.1"])
-    d = Daemon(opts)
-    d.clock.use_system_time()
+    d = _daemon(free_udp_port())
     calls = []
 
     def tick() -> None:
