@@ -339,11 +339,14 @@ class UdpTransport:
         out: list[bytes] = []
         admit, keep = self._admit, out.append
         read = 0
+        # one byte over the limit is enough to see a datagram is oversize (the kernel cuts
+        # the rest), and a read buffer of 64 KiB per datagram is most of a read's own cost
+        size = min(self.max_datagram_bytes + 1, MAX_UDP_PAYLOAD)
         for sock in self._sockets():
             recv = sock.recvfrom
             while read < limit:
                 try:
-                    data, addr = recv(MAX_UDP_PAYLOAD)
+                    data, addr = recv(size)
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError:  # e.g. an ICMP error queued on the socket: counted, not fatal

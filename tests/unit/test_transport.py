@@ -99,19 +99,24 @@ async def test_broadcast_shared_port_and_own_datagrams_ignored() -> None:
             t.close()
 
 
-async def test_oversize_dropped_and_counted() -> None:
+@pytest.mark.parametrize("polled", [False, True], ids=["event", "polled"])
+async def test_oversize_dropped_and_counted(polled: bool) -> None:
     port = free_udp_port()
     peers = parse_peers(f"127.255.255.255:{port}")
     sink = Sink()
-    t = UdpTransport(peers, sink, bind=("127.0.0.1", 0), max_datagram_bytes=200)
+    t = UdpTransport(peers, sink, bind=("127.0.0.1", 0), max_datagram_bytes=200, polled=polled)
     await t.start()
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     raw.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
     try:
         raw.sendto(b"x" * 201, ("127.255.255.255", port))
+        raw.sendto(b"w" * 5000, ("127.255.255.255", port))  # the polled read cuts it: still oversize
         raw.sendto(b"y" * 200, ("127.255.255.255", port))
-        await wait_for(lambda: t.counters.dropped_oversize == 1 and len(sink.got) == 1)
-        assert sink.payloads == [b"y" * 200]
+        got: list[bytes] = []
+        await wait_for(lambda: got.extend(t.drain()) or t.counters.dropped_oversize == 2
+                       and len(sink.got) + len(got) == 1)
+        assert (got if polled else sink.payloads) == [b"y" * 200]
+        assert t.counters.bytes_in == 200
         # sending oversize is refused too, not truncated
         t.send(b"z" * 201)
         assert t.counters.datagrams_out == 0 and t.counters.send_errors == 1
