@@ -105,6 +105,9 @@ STREAMS: dict[int, float | None] = {
 
 _UNIX_US_PLAUSIBLE = 1_000_000_000 * 1_000_000  # µs: after 2001, so not a time-since-boot
 MODE_RETRY_S = 2.0  # a mode change the vehicle refused or did not confirm is tried again after this
+# housekeeping's timer fires this many periods after its last run: later than the first
+# position report after it is due, which runs it on a wake-up the agent has anyway
+HOUSEKEEPING_LATE = 1.5
 
 
 class ConnectionError_(ValueError):
@@ -537,7 +540,10 @@ class VehicleDriver:
         self._sent_speed: float | None = None
         self._speed_task: asyncio.Task | None = None
         self._stopping = False
-        self._tasks: list[asyncio.Task] = []
+        self._housekeeping_s = max(0.1, min(1.0, link_timeout_s / 3, setpoint_period_s))
+        self._housekeeping_timer: asyncio.TimerHandle | None = None  # set while run() runs
+        self._housekept_at = -math.inf  # monotonic s
+        self._beat_at = -math.inf  # monotonic s of our last HEARTBEAT to the vehicle
         self._fly_wake = asyncio.Event()  # another mode is wanted or reported: the fly loop acts now
         self._setpoint_sent_at = -math.inf  # monotonic s
         self._sent_setpoint: Any = None  # the setpoint last sent, as the core gave it
@@ -549,7 +555,7 @@ class VehicleDriver:
 
         Sending here rather than from a timer of its own saves the agent a wake-up per
         setpoint. A setpoint equal to the last one sent is not sent again until the
-        keep-alive in the housekeeping loop: a hovering UAV's target does not change for
+        keep-alive in the housekeeping: a hovering UAV's target does not change for
         minutes.
         """
         if setpoint is not None and getattr(setpoint, "kind", None) == "hold":
@@ -585,7 +591,7 @@ class VehicleDriver:
 
     async def run(self) -> None:
         """Run until cancelled: connect, bring up, fly; reconnect on link loss."""
-        self._tasks = [asyncio.create_task(self._housekeeping(), name="vehicle-housekeeping")]
+        self._housekeep()
         backoff = 0.5
         try:
             while not self._stopping:
@@ -619,9 +625,9 @@ class VehicleDriver:
                     self.counters.reconnects += 1
                     await asyncio.sleep(0.2)
         finally:
-            for t in self._tasks:
-                t.cancel()
-            await asyncio.gather(*self._tasks, return_exceptions=True)
+            if self._housekeeping_timer is not None:
+                self._housekeeping_timer.cancel()
+                self._housekeeping_timer = None
             if self._speed_task is not None:
                 self._speed_task.cancel()
             self._drop_link()
@@ -691,35 +697,39 @@ class VehicleDriver:
             self.log.info("vehicle_link_up", target_system=self.target_system)
         self.on_link(up)
 
-    async def _housekeeping(self) -> None:
+    def _housekeep(self) -> None:
         """Our HEARTBEAT to the vehicle every second, the vehicle's HEARTBEAT timeout, and
-        the setpoint keep-alive.
+        the setpoint keep-alive, every ``_housekeeping_s``.
 
-        One loop for all three: each wake-up of the agent costs more than the work it does.
+        It runs on the wake-up of the first position report after it is due, and from a
+        timer only when no report comes in time (the link is down or the stream stopped):
+        each wake-up of the agent costs more than this work. The timer is pushed back on
+        every run, so while reports flow it never fires.
         """
-        period = max(0.1, min(1.0, self.link_timeout_s / 3, self.setpoint_period_s))
-        beat_at = -math.inf
-        while True:
-            now = time.monotonic()
-            if self._link is not None and now - beat_at >= 1.0 - 1e-3:
-                beat_at = now
-                self._send(
-                    self.mav.heartbeat_encode(
-                        mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                        mavlink.MAV_AUTOPILOT_INVALID,
-                        0,
-                        0,
-                        mavlink.MAV_STATE_ACTIVE,
-                    )
+        now = time.monotonic()
+        self._housekept_at = now
+        if self._housekeeping_timer is not None:
+            self._housekeeping_timer.cancel()
+        self._housekeeping_timer = asyncio.get_running_loop().call_later(
+            HOUSEKEEPING_LATE * self._housekeeping_s, self._housekeep)
+        if self._link is not None and now - self._beat_at >= 1.0 - 1e-3:
+            self._beat_at = now
+            self._send(
+                self.mav.heartbeat_encode(
+                    mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                    mavlink.MAV_AUTOPILOT_INVALID,
+                    0,
+                    0,
+                    mavlink.MAV_STATE_ACTIVE,
                 )
-            if self.link_up and self._last_hb_mono is not None:
-                if now - self._last_hb_mono > self.link_timeout_s:
-                    self.log.warning("vehicle_heartbeat_timeout", timeout_s=self.link_timeout_s)
-                    self._set_link(False)
-                    self._link_closed.set()  # reopen the link and start the bring-up again
-            if self.link_up:
-                self._keep_setpoint_alive(now)
-            await asyncio.sleep(period)
+            )
+        if self.link_up and self._last_hb_mono is not None:
+            if now - self._last_hb_mono > self.link_timeout_s:
+                self.log.warning("vehicle_heartbeat_timeout", timeout_s=self.link_timeout_s)
+                self._set_link(False)
+                self._link_closed.set()  # reopen the link and start the bring-up again
+        if self.link_up:
+            self._keep_setpoint_alive(now)
 
     def _send(self, msg) -> None:
         try:
@@ -803,6 +813,8 @@ class VehicleDriver:
             self.sample = VehicleSample(x, y, z, m.vy / 100.0, m.vx / 100.0, -m.vz / 100.0, airborne)
             self._telemetry_event.set()
             self.on_sample(self.sample)
+            if self._housekeeping_timer is not None and time.monotonic() - self._housekept_at >= self._housekeeping_s:
+                self._housekeep()
         elif mtype == "GPS_RAW_INT":
             self.gps_fix = m.fix_type
             if m.fix_type >= 3 and m.time_usec > _UNIX_US_PLAUSIBLE:
@@ -1001,7 +1013,7 @@ class VehicleDriver:
         """Keep the vehicle in the mode the setpoint needs.
 
         Setpoints go out from ``set_setpoint`` as the core makes them, and again from the
-        housekeeping loop when none went out for ``setpoint_period_s``. This loop sleeps
+        housekeeping when none went out for ``setpoint_period_s``. This loop sleeps
         until something needs a mode: a setpoint of another kind, or a HEARTBEAT with
         another mode or arming state (a fallback). A refused mode change is tried again
         every MODE_RETRY_S.

@@ -71,6 +71,7 @@ class Behaviour:
     arm_result: int | None = mavlink.MAV_RESULT_ACCEPTED  # None: never ack
     ack_commands: bool = True
     climb_mps: float = 20.0
+    position_every: int = 1  # GLOBAL_POSITION_INT on every k-th 50 ms step of the stream
 
 
 class FakeAutopilot:
@@ -93,6 +94,9 @@ class FakeAutopilot:
         self._parser = mavlink.MAVLink(None)
         self._parser.robust_parsing = True
         self.arm_attempts = 0
+        self.positions_at: list[float] = []  # monotonic s each GLOBAL_POSITION_INT went out
+        self.beats_at: list[float] = []  # monotonic s each of the driver's HEARTBEATs came in
+        self.silent = False  # hung: sends nothing, the connection stays open
 
     # codec sink
     def write(self, buf: bytes) -> None:
@@ -106,7 +110,9 @@ class FakeAutopilot:
         for m in self._parser.parse_buffer(data) or []:
             self.peer_msgs.append(m)
             t = m.get_type()
-            if t == "COMMAND_LONG":
+            if t == "HEARTBEAT":
+                self.beats_at.append(time.monotonic())
+            elif t == "COMMAND_LONG":
                 self._command(m)
             elif t == "SET_POSITION_TARGET_GLOBAL_INT":
                 self.setpoints.append(m)
@@ -150,6 +156,9 @@ class FakeAutopilot:
         period = 0.05
         n = 0
         while True:
+            if self.silent:
+                await asyncio.sleep(period)
+                continue
             if self.target_z is not None and self.armed:
                 dz = self.target_z - self.z
                 self.z += max(-self.b.climb_mps * period, min(self.b.climb_mps * period, dz))
@@ -160,7 +169,9 @@ class FakeAutopilot:
                 self.mav.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, 4))
                 self.mav.send(self.mav.system_time_encode(int((1_700_000_000 + time.monotonic() - self.t0) * 1e6), 0))
             lat, lon, alt = ORIGIN.to_global(self.x, self.y, self.z)
-            self.mav.send(self.mav.global_position_int_encode(0, round(lat * 1e7), round(lon * 1e7), round(alt * 1000), int(self.z * 1000), 0, 0, 0, 0))
+            if n % self.b.position_every == 0:
+                self.positions_at.append(time.monotonic())
+                self.mav.send(self.mav.global_position_int_encode(0, round(lat * 1e7), round(lon * 1e7), round(alt * 1000), int(self.z * 1000), 0, 0, 0, 0))
             ok = self.ready()
             self.mav.send(self.mav.gps_raw_int_encode(0, 3 if ok else 1, int(lat * 1e7), int(lon * 1e7), 0, 0, 0, 0, 0, 10))
             flags = 0x37F & ~mavlink.EKF_CONST_POS_MODE if ok else mavlink.EKF_ATTITUDE | mavlink.EKF_CONST_POS_MODE
@@ -350,6 +361,35 @@ async def test_a_setpoint_is_kept_alive_while_the_core_is_silent_and_repeats_are
         again = ap.setpoints[first:]
         assert 2 <= len(again) <= 4
         assert all(m.lat_int == ap.setpoints[0].lat_int and m.lon_int == ap.setpoints[0].lon_int for m in again)
+
+
+async def test_housekeeping_rides_on_position_reports_while_they_come() -> None:
+    """Our HEARTBEAT to the vehicle goes out on the wake-up of a position report, not on a
+    timer's of its own: each one follows a report at once (reports here every 0.3 s, while a
+    1 s timer of its own would drift 0.1 s against them each beat)."""
+    async with tcp_flight(Behaviour(position_every=6), setpoint_period_s=1.0) as (ap, d, _, log, task):
+        await wait_for(lambda: d.link_up, what="link up")
+        await asyncio.sleep(1.2)
+        ap.beats_at.clear()
+        await asyncio.sleep(4.2)
+        beats = list(ap.beats_at)
+        assert 3 <= len(beats) <= 5
+        lags = [t - max(p for p in ap.positions_at if p <= t) for t in beats]
+        assert max(lags) < 0.05, lags
+
+
+async def test_a_silent_vehicle_times_out_on_the_housekeeping_timer() -> None:
+    """No reports, so no report wake-ups: the timer alone notices the HEARTBEATs stopped."""
+    async with tcp_flight(link_timeout_s=0.6) as (ap, d, seen, log, task):
+        await wait_for(lambda: d.phase == "flying")
+        ap.silent = True
+        went_silent = time.monotonic()
+        await wait_for(lambda: seen["links"][-1:] == [False], timeout=5.0, what="link down")
+        # the timeout, then at most 1.5 housekeeping periods (0.1 s here) and some slack
+        assert time.monotonic() - went_silent < 0.6 + 0.5
+        assert log.events("vehicle_heartbeat_timeout")
+        ap.silent = False
+        await wait_for(lambda: seen["links"][-1:] == [True] and d.phase == "flying", what="back")
 
 
 async def test_link_loss_reconnects_without_rearming() -> None:
