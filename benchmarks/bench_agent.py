@@ -11,8 +11,9 @@ heartbeats of N peers every T = 0.5 s on loopback, built with the core's own enc
 table, as the protocol does (N entries each, split over datagrams by the budget); with
 ``--relay own`` only its own entry (a lower bound).
 
-CPU% is the agent's utime+stime delta (/proc/PID/stat) over the wall-clock window after a
-warm-up; RSS is VmRSS at the end of the window and VmHWM (peak). With ``--repeat K`` every
+CPU% is the agent's time on a CPU over the wall-clock window (/proc/PID/schedstat, in ns;
+utime+stime from /proc/PID/stat, in 10 ms ticks, where schedstat is missing), after a
+warm-up that starts once the vehicle is flying (take-off is not the steady state); RSS is VmRSS at the end of the window and VmHWM (peak). With ``--repeat K`` every
 (N, loop) runs K times, the runs interleaved so a slow minute of the machine does not land
 on one configuration, and the table gives the median CPU with its range and the largest
 RSS. Loopback only, bounded in time, stops by itself.
@@ -104,6 +105,10 @@ def _free_udp() -> int:
 
 
 def _cpu_s(pid: int) -> float:
+    try:
+        return int(Path(f"/proc/{pid}/schedstat").read_text().split()[0]) / 1e9
+    except (OSError, ValueError, IndexError):
+        pass
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
@@ -138,10 +143,15 @@ def run_one(n: int, loop: str, vehicle_port: int, tmp: Path, args) -> dict:
     )
     send = subprocess.Popen(
         [sys.executable, __file__, "--sender", str(n), str(hb_port), args.relay,
-         str(args.warmup_s + args.measure_s + 10)],
+         str(args.warmup_s + args.measure_s + 130)],  # stopped when the run ends
         stdout=subprocess.DEVNULL,
     )
     try:
+        deadline = time.monotonic() + 120
+        while ((_status(status_port) or {}).get("vehicle") or {}).get("phase") != "flying":
+            if time.monotonic() > deadline or agent.poll() is not None:
+                raise RuntimeError(f"the vehicle is not flying; see {tmp}/agent-{n}-{loop}.log")
+            time.sleep(0.5)
         time.sleep(args.warmup_s)
         st0 = _status(status_port) or {}
         c0, w0 = _cpu_s(agent.pid), time.monotonic()
@@ -173,7 +183,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", default="10,100", help="peer counts (default 10,100)")
     p.add_argument("--loops", default="uvloop,asyncio")
-    p.add_argument("--warmup-s", type=float, default=10.0)
+    p.add_argument("--warmup-s", type=float, default=10.0, help="from when the vehicle is flying")
     p.add_argument("--measure-s", type=float, default=20.0)
     p.add_argument("--relay", choices=("full", "own"), default="full")
     p.add_argument("--repeat", type=int, default=1, help="runs per (N, loop), interleaved (default 1)")
