@@ -248,13 +248,29 @@ class Agent:
         out.events, self._events = self._events, []
         return out
 
-    def _detect(self, now: float) -> None:
-        now_us = int(now * US)
+    def timeout_due(self, now: float) -> bool:
+        """Whether a tick at ``now`` would hold a UAV lost by timeout or find us cut off.
+
+        For a shell that reads its input less often than it ticks: on such a tick it reads
+        first, so a heartbeat waiting unread never makes a UAV lost, or us cut off.
+        """
+        due = self._stale_due_us()
+        if due is not None and int(now * US) - due > 0:
+            return True
+        return self.watch.cut_off(now, False)
+
+    def _stale_due_us(self) -> int | None:
+        """From when a live UAV is stale (its newest information older than Δ): kept per table version."""
         version, due = self._next_stale_us
         if version != self.table.version:
             oldest = self.table.oldest_alive_gps_us()
             due = None if oldest is None else oldest + self._lost_us
             self._next_stale_us = (self.table.version, due)
+        return due
+
+    def _detect(self, now: float) -> None:
+        now_us = int(now * US)
+        due = self._stale_due_us()
         if due is None or now_us - due <= 0:
             return
         for uav in suspect_stale(self.table, now_us, self._lost_us).tolist():

@@ -55,6 +55,42 @@ def test_a_silent_uav_is_suspected_after_delta_not_before():
     assert 1 in agents[2].lost() and 1 in agents[3].lost()
 
 
+def test_timeout_due_foretells_every_tick_that_decides_a_timeout():
+    """A shell that reads its heartbeats less often than it ticks reads first when
+    ``timeout_due``: it must hold on each tick that suspects a UAV or finds us cut off,
+    and never while heartbeats keep coming. UAV 1's clock runs 0.3 s ahead of the
+    others', so the entries it holds go stale before it notices it hears nobody: two
+    timeouts on two different ticks."""
+    agents, cfg = pair()
+    ahead = {1: 0.3, 2: 0.0, 3: 0.0}
+    t, step = T0, cfg.control_period_s
+    due_in_steady, decided, foretold = [], {1: [], 2: []}, {1: [], 2: []}
+    while t < T0 + 10 * cfg.heartbeat_period_s + 3 * cfg.lost_after_s:
+        silent = t >= T0 + 10 * cfg.heartbeat_period_s  # from then on UAV 1 hears nobody and nobody hears it
+        outs = {}
+        for u, a in agents.items():
+            now = t + ahead[u]
+            a.update_vehicle(now, VehicleSample(a.sample.x, a.sample.y, 60.0))
+            due = a.timeout_due(now)
+            outs[u] = out = a.tick(now)
+            if not silent:
+                due_in_steady.append(due)
+            elif u in decided:
+                for e in out.events:
+                    if e.kind in ("suspected", "self_cut_off"):
+                        decided[u].append(e.kind)
+                        foretold[u].append(due)
+        for u, out in outs.items():
+            for d in out.datagrams:
+                for v in agents:
+                    if v != u and not (silent and 1 in (u, v)):
+                        agents[v].receive(t + ahead[v], d)
+        t += step
+    assert not any(due_in_steady)
+    assert set(decided[1]) == {"suspected", "self_cut_off"} and "suspected" in decided[2], decided
+    assert all(foretold[1]) and all(foretold[2])
+
+
 def test_fresh_information_clears_a_suspicion():
     agents, cfg = pair()
     t = T0
