@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import gc
 import json
+import math
 import os
 import signal
 import time
@@ -47,6 +48,10 @@ SETPOINT_KEEPALIVE_S = 1.0
 # with the freshest sample, instead of on a timer of its own.
 TICK_EARLY = 0.7
 TICK_LATE = 1.25
+# Received heartbeats are fused on the first tick at least this many periods T after the
+# last fusion (every other tick at T = 0.5 s and a 0.2 s tick), or at once when a timeout
+# falls due. A fusion costs the agent more than the data in it, after its sleep.
+FUSE_EVERY_PERIODS = 0.5
 
 
 @dataclass
@@ -198,6 +203,9 @@ class Daemon:
         self.late_ticks = 0
         self._tick_timer: asyncio.TimerHandle | None = None  # the next tick when no report comes first; None when not ticking
         self._tick_earliest = 0.0  # loop time from which a position report runs the next tick
+        self._fused_at = -math.inf  # loop time of the last fusion
+        # a tenth of a tick of slack, so the ticks' jitter does not push a fusion a tick late
+        self._fuse_every_s = FUSE_EVERY_PERIODS * self.cfg.heartbeat_period_s - 0.1 * self.cfg.control_period_s
         self._tick_start: float | None = None  # loop time the last tick ended
         self._tick_failed: asyncio.Future | None = None  # what the tick loop awaits: an error from a tick
         self.last_setpoint: Setpoint | None = None
@@ -206,13 +214,28 @@ class Daemon:
 
     # -- inputs to the core ------------------------------------------------------------
 
+    def _fuse_due(self) -> bool:
+        """Whether this tick reads and fuses the heartbeats: twice per period T, or when a
+        timeout falls due (a UAV's loss, our cut-off), so a heartbeat waiting unread never
+        decides one.
+
+        Each peer's heartbeat then reaches the core within T/2 and a tick of its arrival,
+        as if the network were that much slower, which the protocol tolerates: it decides
+        on GPS times, and its timeouts are checked with everything read.
+        """
+        mono = asyncio.get_running_loop().time()
+        if mono - self._fused_at >= self._fuse_every_s or (self.clock.ready and self.core.timeout_due(self.clock.now())):
+            self._fused_at = mono
+            return True
+        return False
+
     def _flush_datagrams(self) -> None:
         """Read what the kernel queued and fuse it as one batch (in bounded chunks on a flood).
 
         The core decides only in ticks, so reading and fusing earlier would change nothing
-        but the cost: the socket is drained once per tick (no wake-up per datagram) and one
-        batch per control period decodes and fuses far cheaper than one call per datagram.
-        The received-at time is then the tick's, at most one control period late.
+        but the cost: the socket is drained on a tick (no wake-up per datagram) and one
+        batch decodes and fuses far cheaper than one call per datagram. The received-at
+        time is then the tick's (see ``_fuse_due`` for which ticks).
         """
         datas = self.transport.drain()
         if not datas:
@@ -368,7 +391,8 @@ class Daemon:
 
     def _tick(self) -> None:
         """One control tick: fuse what arrived, tick the core, carry out its output."""
-        self._flush_datagrams()
+        if self._fuse_due():
+            self._flush_datagrams()
         now = self.clock.now()
         out = self.core.tick(now)
         self.ticks += 1

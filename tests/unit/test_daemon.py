@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from agent import daemon as daemon_mod
+from agent import heartbeat as hb
 from agent.cli import parse_options
 from agent.daemon import Daemon
 from agent.transport import MAX_DRAIN_DATAGRAMS
@@ -51,6 +52,47 @@ async def test_a_flood_is_read_at_most_one_drain_bound_per_flush() -> None:
         d._flush_datagrams()
         assert d.core.counters["datagrams_in"] + d.transport.refresh_kernel_drops() == sent
         assert d.core.counters["dropped_truncated"] == d.core.counters["datagrams_in"]
+    finally:
+        d.transport.close()
+
+
+def _heartbeat_of(uav: int, gps_s: float) -> bytes:
+    e = hb.empty_entries(1)
+    e["uav"], e["gps_us"], e["mode"] = uav, int(gps_s * 1e6), int(hb.Mode.ON_TARGET)
+    e["replacement"] = e["target"] = e["want"] = hb.NONE_ID
+    (data,) = hb.encode(uav, 0, int(gps_s * 1e6), e, e[:0])
+    return data
+
+
+async def test_heartbeats_are_fused_twice_a_period_and_at_once_when_a_timeout_is_due() -> None:
+    port = free_udp_port()
+    d = _daemon(port)
+    await d.transport.start()
+    loop = asyncio.get_running_loop()
+    delta = d.cfg.lost_after_s
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            send = lambda data: s.sendto(data, ("127.255.255.255", port))  # noqa: E731
+            # UAV 2's heartbeat, made 0.05 s before it would be stale, read and fused
+            send(_heartbeat_of(2, d.clock.now() - delta + 0.05))
+            await asyncio.sleep(0.02)
+            assert d._fuse_due()
+            d._flush_datagrams()
+            assert d.core.counters["datagrams_in"] == 1 and not d.core.timeout_due(d.clock.now())
+            # its next heartbeat waits in the socket; the next tick is not due to fuse
+            send(_heartbeat_of(2, d.clock.now()))
+            assert not d._fuse_due()
+            await asyncio.sleep(0.1)  # the fused entry is now older than Δ
+            assert loop.time() - d._fused_at < d._fuse_every_s
+            d._tick()  # the timeout falls due: it reads first, and UAV 2 is not lost
+            assert d.core.counters["datagrams_in"] == 2
+            assert 2 not in d.core.lost()
+            # with nothing due, no fusion until half a period after the last
+            fused_at = d._fused_at
+            while not d._fuse_due():
+                await asyncio.sleep(0.01)
+            assert loop.time() - fused_at >= d.cfg.heartbeat_period_s / 2 - d.cfg.control_period_s / 10
     finally:
         d.transport.close()
 
