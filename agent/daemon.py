@@ -215,9 +215,9 @@ class Daemon:
     # -- inputs to the core ------------------------------------------------------------
 
     def _fuse_due(self) -> bool:
-        """Whether this tick reads and fuses the heartbeats: twice per period T, or when a
-        timeout falls due (a UAV's loss, our cut-off), so a heartbeat waiting unread never
-        decides one.
+        """Whether this tick reads and fuses the heartbeats: the first tick T/2 after the
+        last fusion, or one on which a timeout falls due (a UAV's loss, our cut-off), so a
+        heartbeat waiting unread never decides one.
 
         Each peer's heartbeat then reaches the core within T/2 and a tick of its arrival,
         as if the network were that much slower, which the protocol tolerates: it decides
@@ -390,7 +390,7 @@ class Daemon:
         self._tick_timer = loop.call_at(start + TICK_LATE * period, self._run_tick)
 
     def _tick(self) -> None:
-        """One control tick: fuse what arrived, tick the core, carry out its output."""
+        """One control tick: fuse what arrived (when ``_fuse_due``), tick the core, carry out its output."""
         if self._fuse_due():
             self._flush_datagrams()
         now = self.clock.now()
