@@ -4,8 +4,8 @@ Every protocol decision is the core's (``agent.core.Agent``). The daemon only
 
 * keeps the clock: GPS time from the vehicle (SYSTEM_TIME / GPS_RAW_INT) carried forward
   on the monotonic clock between reports,
-* feeds the core: heartbeat datagrams from the transport (read and fused as one batch
-  before each tick), vehicle samples and link state,
+* feeds the core: heartbeat datagrams from the transport (read and fused in batches
+  before a tick, twice per heartbeat period), vehicle samples and link state,
 * ticks the core every ``control_period_s``, locked to the vehicle's position reports
   (which come at that rate), and carries out its Output: datagrams to the transport, the
   setpoint to the vehicle driver (which sends it at once), events to the log (one
@@ -37,7 +37,10 @@ from agent.transport import Address, PeerSpec, UdpTransport
 from agent.vehicle import ConnectionSpec, VehicleDriver
 from agent.vehicle import VehicleSample as DriverSample
 
-MAX_BATCH_DATAGRAMS = 1024  # fused in one batch at most: a flood's temporaries stay bounded
+# Read and fused in one batch at most, the next batch read only then: the datagrams and
+# their joined copy alive at once stay bounded (≈ 350 KB), whatever queued since the last
+# fusion (≈ 320 datagrams at N = 100, T = 0.5 s; thousands in a flood).
+MAX_BATCH_DATAGRAMS = 128
 # The core hands the vehicle a setpoint every control tick and the driver sends it at once;
 # the driver sends the last one again only if the core falls silent this long. Well inside
 # ArduCopter's 3 s GUIDED velocity timeout; position targets do not expire.
@@ -179,7 +182,7 @@ class Daemon:
             bind=opts.bind,
             max_datagram_bytes=opts.protocol.datagram_budget_bytes,
             accept_from=opts.accept_from or None,
-            polled=True,  # drained before each tick: the core decides only in ticks
+            polled=True,  # drained before the ticks that fuse: the core decides only in ticks
         )
         self.transport.on_error = lambda what, exc: self.log.warning("transport_error", what=what, detail=str(exc))
         self.vehicle = VehicleDriver(
@@ -230,22 +233,19 @@ class Daemon:
         return False
 
     def _flush_datagrams(self) -> None:
-        """Read what the kernel queued and fuse it as one batch (in bounded chunks on a flood).
+        """Read what the kernel queued and fuse it, in batches of at most MAX_BATCH_DATAGRAMS.
 
         The core decides only in ticks, so reading and fusing earlier would change nothing
         but the cost: the socket is drained on a tick (no wake-up per datagram) and one
         batch decodes and fuses far cheaper than one call per datagram. The received-at
         time is then the tick's (see ``_fuse_due`` for which ticks).
         """
-        datas = self.transport.drain()
-        if not datas:
-            return
-        if not self.clock.ready:
-            self.dropped_before_clock += len(datas)
-            return
-        now = self.clock.now()
-        for at in range(0, len(datas), MAX_BATCH_DATAGRAMS):
-            self.core.receive_batch(now, datas[at : at + MAX_BATCH_DATAGRAMS])
+        now = self.clock.now() if self.clock.ready else None
+        for datas in self.transport.drain_batches(MAX_BATCH_DATAGRAMS):
+            if now is None:
+                self.dropped_before_clock += len(datas)
+            else:
+                self.core.receive_batch(now, datas)
 
     def _on_sample(self, s: DriverSample) -> None:
         if not self.clock.ready:

@@ -23,11 +23,10 @@ Addressing modes (``--peers``):
 
 Receiving is event-driven (a callback per datagram, from the event loop) or, with
 ``polled=True``, left to the owner: ``drain()`` reads everything queued in the kernel
-since the last call and returns the accepted datagrams. The daemon polls once per control
-tick, because the core decides only in ticks: one wake-up per tick instead of one per
-datagram. The receive buffer then holds
-one control period of traffic; it is grown to RECEIVE_BUFFER_BYTES, and overflows are
-counted (``kernel_drops``).
+since the last call and returns the accepted datagrams (``drain_batches()`` the same in
+bounded lists). The daemon polls on the ticks that fuse, because the core decides only in
+ticks: no wake-up per datagram. The receive buffer then holds what arrives between two
+fusions; it is grown to RECEIVE_BUFFER_BYTES, and overflows are counted (``kernel_drops``).
 """
 from __future__ import annotations
 
@@ -37,7 +36,7 @@ import os
 import socket
 import struct
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Iterator
 
 Address = tuple[str, int]
 
@@ -334,19 +333,27 @@ class UdpTransport:
         A list, not a callback per datagram: the owner fuses them as one batch, and the
         read loop is the whole per-datagram cost of the receive path.
         """
+        return next(self.drain_batches(limit, limit), [])
+
+    def drain_batches(self, size: int, limit: int = MAX_DRAIN_DATAGRAMS) -> Iterator[list[bytes]]:
+        """``drain``, handed over in lists of what each ``size`` datagrams read accepted.
+
+        The owner fuses each list before the next is read, so only one list of datagrams
+        is alive at a time, whatever queued since the last drain.
+        """
         if not self.polled:
-            return []
+            return
         out: list[bytes] = []
         admit, keep = self._admit, out.append
         read = 0
         # one byte over the limit is enough to see a datagram is oversize (the kernel cuts
         # the rest), and a read buffer of 64 KiB per datagram is most of a read's own cost
-        size = min(self.max_datagram_bytes + 1, MAX_UDP_PAYLOAD)
+        bufsize = min(self.max_datagram_bytes + 1, MAX_UDP_PAYLOAD)
         for sock in self._sockets():
             recv = sock.recvfrom
             while read < limit:
                 try:
-                    data, addr = recv(size)
+                    data, addr = recv(bufsize)
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError:  # e.g. an ICMP error queued on the socket: counted, not fatal
@@ -355,7 +362,12 @@ class UdpTransport:
                 read += 1
                 if admit(data, addr):
                     keep(data)
-        return out
+                if read % size == 0 and out:
+                    yield out
+                    out = []
+                    keep = out.append
+        if out:
+            yield out
 
     # -- data path ---------------------------------------------------------------------
 

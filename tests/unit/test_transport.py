@@ -256,7 +256,13 @@ async def test_polled_transport_delivers_only_when_drained(peers_of) -> None:
         assert sink.got == []  # nothing is read behind the owner's back
         first = polled.drain(limit=20)  # at most 20 read, own echoes among them
         assert len(first) == 20 - polled.counters.own_ignored
-        got = first + polled.drain()
+        read_before = 20
+        batches = []
+        for batch in polled.drain_batches(8, limit=24):  # 24 more read, in lists of what each 8 reads kept
+            batches.append(batch)
+            assert polled.counters.datagrams_in + polled.counters.own_ignored == read_before + 8 * len(batches)
+        assert len(batches) == 3 and all(1 <= len(b) <= 8 for b in batches)
+        got = first + [d for b in batches for d in b] + polled.drain()
         # own datagrams looping back are read and ignored, the rest arrive in order
         assert got == [f"hb-{i}".encode() for i in range(50)]
         assert sink.got == []  # polled: returned, not called back
