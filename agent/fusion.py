@@ -135,7 +135,7 @@ class HeartbeatTable:
         Only strictly newer, timely entries can change a row then, so they are picked out
         first and the reduction runs on those alone. Fewer numpy calls than reducing the
         whole batch and merging the winners, which matters more than the data they read:
-        the daemon runs this once per tick, after a sleep, with cold caches.
+        the daemon runs this twice per heartbeat period, after a sleep, with cold caches.
         """
         gps = entries["gps_us"]
         fresh = np.flatnonzero(np.greater(gps, self._gps[slots]) & np.less_equal(gps, np.uint64(max_gps_us)))

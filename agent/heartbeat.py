@@ -222,8 +222,8 @@ def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> Batch:
 
     The entry checks run over the whole batch; only when they find a fault are the
     datagrams checked one by one, to refuse just the faulty ones. Nothing is made per
-    datagram but its sender and count: a batch of a hundred peers' tables is the daemon's
-    every tick.
+    datagram but its sender and count: batches of a hundred peers' tables are the daemon's
+    every fusion.
     """
     senders: list[int] = []
     counts: list[int] = []
@@ -278,7 +278,7 @@ def _datagram_keys(n: int) -> np.ndarray:
 def _batch_clean(big: np.ndarray, counts: list[int]) -> bool:
     """All entries finite, no reserved ID, no ID twice in one datagram (each first entry
     was checked against its sender while framing). Each numpy call here costs more than the
-    data it reads, so there are few: a batch is a hundred peers' tables every tick."""
+    data it reads, so there are few: a batch is a hundred peers' tables, twice a period."""
     # one reduction instead of a test per number: a float64 sum of float32s cannot
     # overflow, so it is finite exactly when every number is
     if not math.isfinite(np.add.reduce(big["f"], axis=None, dtype=np.float64)):

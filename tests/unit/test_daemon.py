@@ -8,11 +8,11 @@ from pathlib import Path
 import pytest
 
 from agent import daemon as daemon_mod
-from agent import heartbeat as hb
 from agent.cli import parse_options
 from agent.daemon import Daemon
 from agent.transport import MAX_DRAIN_DATAGRAMS
 from agent.vehicle import VehicleSample as DriverSample
+from tests.unit.test_security import signed
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -56,14 +56,6 @@ async def test_a_flood_is_read_at_most_one_drain_bound_per_flush() -> None:
         d.transport.close()
 
 
-def _heartbeat_of(uav: int, gps_s: float) -> bytes:
-    e = hb.empty_entries(1)
-    e["uav"], e["gps_us"], e["mode"] = uav, int(gps_s * 1e6), int(hb.Mode.ON_TARGET)
-    e["replacement"] = e["target"] = e["want"] = hb.NONE_ID
-    (data,) = hb.encode(uav, 0, int(gps_s * 1e6), e, e[:0])
-    return data
-
-
 async def test_heartbeats_are_fused_twice_a_period_and_at_once_when_a_timeout_is_due() -> None:
     port = free_udp_port()
     d = _daemon(port)
@@ -75,13 +67,13 @@ async def test_heartbeats_are_fused_twice_a_period_and_at_once_when_a_timeout_is
             s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             send = lambda data: s.sendto(data, ("127.255.255.255", port))  # noqa: E731
             # UAV 2's heartbeat, made 0.05 s before it would be stale, read and fused
-            send(_heartbeat_of(2, d.clock.now() - delta + 0.05))
+            send(signed(None, sender=2, gps_s=d.clock.now() - delta + 0.05)[0])
             await asyncio.sleep(0.02)
             assert d._fuse_due()
             d._flush_datagrams()
             assert d.core.counters["datagrams_in"] == 1 and not d.core.timeout_due(d.clock.now())
             # its next heartbeat waits in the socket; the next tick is not due to fuse
-            send(_heartbeat_of(2, d.clock.now()))
+            send(signed(None, sender=2, gps_s=d.clock.now())[0])
             assert not d._fuse_due()
             await asyncio.sleep(0.1)  # the fused entry is now older than Δ
             assert loop.time() - d._fused_at < d._fuse_every_s
