@@ -13,7 +13,8 @@ table, as the protocol does (N entries each, split over datagrams by the budget)
 
 CPU% is the agent's time on a CPU over the wall-clock window (/proc/PID/schedstat, in ns;
 utime+stime from /proc/PID/stat, in 10 ms ticks, where schedstat is missing), after a
-warm-up that starts once the vehicle is flying (take-off is not the steady state); RSS is VmRSS at the end of the window and VmHWM (peak). With ``--repeat K`` every
+warm-up that starts once the vehicle is flying (take-off is not the steady state); RSS is
+VmRSS at the end of the window and VmHWM (peak). With ``--repeat K`` every
 (N, loop) runs K times, the runs interleaved so a slow minute of the machine does not land
 on one configuration, and the table gives the median CPU with its range and the largest
 RSS. Loopback only, bounded in time, stops by itself.
