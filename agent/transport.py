@@ -438,19 +438,6 @@ class UdpTransport:
             self.counters.dropped_malformed += 1
 
 
-def connected_to_itself(sock: socket.socket) -> bool:
-    """Whether a TCP socket is connected to itself.
-
-    Polling a local port before its server listens can end so: when the kernel picks that
-    same port as the ephemeral one, the connect is a simultaneous open with itself, and the
-    socket then hears its own bytes. Callers treat it as a refused connection.
-    """
-    try:
-        return sock.getsockname() == sock.getpeername()
-    except OSError:
-        return False
-
-
 def _distinct(*items):
     """The items that are not None, each object once, in order."""
     return list({id(x): x for x in items if x is not None}.values())

@@ -43,7 +43,7 @@ from typing import Any, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.transport import connected_to_itself
+from sitl.net import connected_to_itself
 from sitl.model import Origin
 
 # ArduCopter custom modes

@@ -22,7 +22,7 @@ import math
 import socket
 from typing import TYPE_CHECKING, Any, Callable
 
-from agent.transport import connected_to_itself
+from sitl.net import connected_to_itself
 from sitl.params import ParamError
 
 if TYPE_CHECKING:
