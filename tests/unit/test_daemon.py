@@ -12,7 +12,7 @@ from agent.cli import parse_options
 from agent.daemon import Daemon
 from agent.transport import MAX_DRAIN_DATAGRAMS
 from agent.vehicle import VehicleSample as DriverSample
-from tests.unit.test_security import signed
+from tests.unit.wire import signed
 
 ROOT = Path(__file__).resolve().parents[2]
 

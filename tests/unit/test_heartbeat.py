@@ -6,16 +6,12 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from agent import heartbeat as hb
+from tests.unit import wire
 
 
 def entries(ids, gps=1_000_000):
-    e = hb.empty_entries(len(ids))
-    e["uav"] = ids
-    e["gps_us"] = gps
-    e["target"] = hb.NONE_ID
-    e["want"] = hb.NONE_ID
-    e["f"] = np.arange(7, dtype=np.float32)
-    return e
+    """Entries whose seven numbers all differ, so a field read from the wrong place shows."""
+    return wire.entries(ids, gps, f=np.arange(7))
 
 
 def test_round_trip_keeps_every_field():

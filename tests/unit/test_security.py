@@ -13,30 +13,12 @@ from agent import security as sec
 from agent.core import Agent, VehicleSample
 from agent.mission import Mission
 from tests.unit.swarms import build
+from tests.unit.wire import T0, entries, signed
 
 KEY_A = bytes(range(1, 33))
 KEY_B = bytes(range(101, 133))
 KEY_X = bytes(range(201, 233))  # an outsider's key
-T0 = 1_700_000_000.0
 HYP = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-
-
-def entries(ids, gps_us, status=0, target=hb.NONE_ID):
-    e = hb.empty_entries(len(ids))
-    e["uav"] = ids
-    e["gps_us"] = gps_us
-    e["status"] = status
-    e["target"] = target
-    e["want"] = e["replacement"] = hb.NONE_ID
-    return e
-
-
-def signed(keys, sender=7, seq=0, sent_s=T0, others=(), gps_s=None, **kw):
-    t_us = int(sent_s * 1e6)
-    own = entries([sender], int((gps_s or sent_s) * 1e6), **kw)
-    oth = entries(list(others), int((gps_s or sent_s) * 1e6)) if others else hb.empty_entries(0)
-    tagger = sec.Tagger(keys) if keys is not None else None
-    return hb.encode(sender, seq, t_us, own, oth, tagger=tagger, key_id=tagger.key_id if tagger else 0)
 
 
 def verifier(keys=None, **kw):
