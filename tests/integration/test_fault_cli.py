@@ -137,7 +137,7 @@ def test_live_cut_and_restore_change_the_outcome(swarm) -> None:
     r = fault("--run", str(run), "cut", str(victim))
     assert r.returncode == 0, r.stderr
     assert f"radio cut: {victim}" in r.stdout
-    lost_by_all = lambda: all(victim in ((s := status(run, u)) or {}).get("lost", []) for u in others)  # noqa: E731
+    lost_by_all = lambda: all(victim in (status(run, u) or {}).get("lost", []) for u in others)  # noqa: E731
     poll(lost_by_all, 15, f"{victim} lost by the others", proc)
     taker = poll(lambda: next((u for u in others if (status(run, u) or {}).get("target") == target), None), 60, f"T{target} taken over", proc)
     assert status(run, victim)["mode"] == "SAFE_HOLD" or status(run, victim)["cut_off"]
@@ -147,7 +147,7 @@ def test_live_cut_and_restore_change_the_outcome(swarm) -> None:
 
     r = fault("--run", str(run), "restore", str(victim))
     assert r.returncode == 0, r.stderr
-    poll(lambda: all(victim not in ((s := status(run, u)) or {"lost": [victim]})["lost"] for u in others), 15, f"{victim} back", proc)
+    poll(lambda: all(victim not in (status(run, u) or {"lost": [victim]})["lost"] for u in others), 15, f"{victim} back", proc)
     poll(lambda: (s := status(run, victim)) and s["mode"] != "SAFE_HOLD" and not s["cut_off"], 20, f"{victim} reconnected", proc)
     assert status(run, taker)["target"] == target  # the replacement keeps the target
 
