@@ -145,8 +145,11 @@ class Agent:
         if dg is not None:
             self._fuse(now, [dg.header.sender], dg.entries)
 
-    def receive_batch(self, now: float, datagrams: Iterable[bytes]) -> None:
-        """Several datagrams read in one pass: each is checked alone, then all fuse at once."""
+    def receive_batch(self, now: float, datagrams: Iterable[bytes | memoryview]) -> None:
+        """Several datagrams read in one pass: each is checked alone, then all fuse at once.
+
+        Nothing of them is kept (entries are copied into the table): they may be views into
+        a read buffer that is reused once this returns."""
         datas = list(datagrams)
         self.counters["datagrams_in"] += len(datas)
         batch = hb.decode_many(datas, self.cfg.datagram_budget_bytes)

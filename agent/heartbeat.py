@@ -99,7 +99,7 @@ class Datagram(NamedTuple):
 
     header: Header
     entries: np.ndarray
-    data: bytes  # the datagram as received
+    data: bytes | memoryview  # the datagram as received (a view into its batch's read buffer)
     end: int  # where the entries end and the tag begins
     body: memoryview  # the entries' bytes, for joining batches without copies
 
@@ -206,7 +206,7 @@ class Batch(NamedTuple):
     counts: list[int]  # its number of entries
     entries: np.ndarray  # the good datagrams' entries end to end, in order
     refused: list[str]  # one reason per refused datagram
-    framed: list[tuple[bytes, int]]  # the good datagrams and where their entries end
+    framed: list[tuple[bytes | memoryview, int]]  # the good datagrams and where their entries end
 
     def datagrams(self) -> list[Datagram]:
         out, at = [], 0
@@ -217,7 +217,7 @@ class Batch(NamedTuple):
         return out
 
 
-def decode_many(datas: list[bytes], budget_bytes: int = 1400) -> Batch:
+def decode_many(datas: list[bytes | memoryview], budget_bytes: int = 1400) -> Batch:
     """Decode a batch: the same verdicts as ``decode`` on each, with the entry checks run once.
 
     The entry checks run over the whole batch; only when they find a fault are the

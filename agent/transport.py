@@ -27,6 +27,9 @@ since the last call and returns the accepted datagrams (``drain_batches()`` the 
 bounded lists). The daemon polls on the ticks that fuse, because the core decides only in
 ticks: no wake-up per datagram. The receive buffer then holds what arrives between two
 fusions; it is grown to RECEIVE_BUFFER_BYTES, and overflows are counted (``kernel_drops``).
+On Linux a polled read takes a whole batch with one recvmmsg call (``agent.recvmmsg``),
+elsewhere, or where the system refuses that call, one recvfrom per datagram; the same
+datagrams are dropped and counted either way.
 """
 from __future__ import annotations
 
@@ -38,6 +41,8 @@ import struct
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
+from agent import recvmmsg
+
 Address = tuple[str, int]
 
 DEFAULT_PEERS = "127.255.255.255:47000"
@@ -48,6 +53,9 @@ RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 
 
 MAX_DRAIN_DATAGRAMS = 4096  # read per drain() at most: a flood must not stall the tick
+READ_BATCH = 128  # datagrams per batch of drain()
+MAX_BATCH_READ = 1024  # larger batches are read one recvfrom at a time
+MAX_SENDERS_COUNTED = 4096  # distinct sender addresses kept for the counters
 
 
 def _grow_receive_buffer(sock: socket.socket) -> None:
@@ -154,6 +162,7 @@ class TransportCounters:
     dropped_malformed: int = 0  # raised by the consumer (the core rejected it with an exception)
     send_errors: int = 0
     receive_errors: int = 0
+    receive_calls: int = 0  # polled reads: system calls made (one recvmmsg reads a batch)
     kernel_drops: int = 0  # receive-queue overflows of our sockets (/proc/net/udp), -1 if unknown
     senders: set = field(default_factory=set)
 
@@ -170,6 +179,7 @@ class TransportCounters:
             "dropped": self.dropped_oversize + self.dropped_unknown_sender + self.dropped_malformed,
             "send_errors": self.send_errors,
             "receive_errors": self.receive_errors,
+            "receive_calls": self.receive_calls,
             "kernel_drops": self.kernel_drops,
             "sender_addresses": len(self.senders),
         }
@@ -220,9 +230,12 @@ class UdpTransport:
         self._tx: asyncio.DatagramTransport | None = None
         self._rx_sock: socket.socket | None = None
         self._tx_sock: socket.socket | None = None
-        self._own: set[Address] = set()
         self._own_port: int | None = None
         self._own_hosts: set[str] = set()
+        self._own_names: set[bytes] = set()  # our send address as the kernel writes a sender's
+        self._batch_reads = recvmmsg.available()
+        self._reader: recvmmsg.BatchReader | None = None
+        self._senders_seen: set[tuple[bytes]] = set()
         self.on_error: Callable[[str, Exception], None] | None = None
 
     # -- set-up ------------------------------------------------------------------------
@@ -279,6 +292,7 @@ class UdpTransport:
         host, port = self._tx_sock.getsockname()[:2]
         self._own_port = port
         self._own_hosts = {host} if host != "0.0.0.0" else _local_ipv4_addresses()
+        self._own_names = {recvmmsg.sockaddr_in(h, port) for h in self._own_hosts}
 
     @property
     def local_address(self) -> Address | None:
@@ -328,46 +342,119 @@ class UdpTransport:
 
     def drain(self, limit: int = MAX_DRAIN_DATAGRAMS) -> list[bytes]:
         """Polled mode: read what the kernel has queued (at most ``limit`` datagrams) and
-        return the accepted ones, in order. Rejected ones are counted as they are read.
+        return the accepted ones, in order. Rejected ones are counted as they are read."""
+        return [bytes(d) for batch in self.drain_batches(READ_BATCH, limit) for d in batch]
 
-        A list, not a callback per datagram: the owner fuses them as one batch, and the
-        read loop is the whole per-datagram cost of the receive path.
-        """
-        return next(self.drain_batches(limit, limit), [])
-
-    def drain_batches(self, size: int, limit: int = MAX_DRAIN_DATAGRAMS) -> Iterator[list[bytes]]:
+    def drain_batches(self, size: int, limit: int = MAX_DRAIN_DATAGRAMS) -> Iterator[list[bytes | memoryview]]:
         """``drain``, handed over in lists of what each ``size`` datagrams read accepted.
 
-        The owner fuses each list before the next is read, so only one list of datagrams
-        is alive at a time, whatever queued since the last drain.
+        Each list is read only when the owner asks for the next, and its datagrams may be
+        views into a buffer that the next read reuses: the owner fuses (or copies) a list
+        before it asks for the next. So only one list of datagrams is alive at a time,
+        whatever queued since the last drain.
         """
         if not self.polled:
             return
-        out: list[bytes] = []
-        admit, keep = self._admit, out.append
-        read = 0
         # one byte over the limit is enough to see a datagram is oversize (the kernel cuts
         # the rest), and a read buffer of 64 KiB per datagram is most of a read's own cost
         bufsize = min(self.max_datagram_bytes + 1, MAX_UDP_PAYLOAD)
+        left = limit
         for sock in self._sockets():
-            recv = sock.recvfrom
-            while read < limit:
-                try:
-                    data, addr = recv(bufsize)
-                except (BlockingIOError, InterruptedError):
-                    break
-                except OSError:  # e.g. an ICMP error queued on the socket: counted, not fatal
-                    self.counters.receive_errors += 1
-                    continue
-                read += 1
-                if admit(data, addr):
-                    keep(data)
-                if read % size == 0 and out:
-                    yield out
-                    out = []
-                    keep = out.append
-        if out:
-            yield out
+            while left > 0:
+                most = min(size, left)
+                read, kept = self._read_batch(sock, most, bufsize)
+                left -= read
+                if kept:
+                    yield kept
+                if read < most:
+                    break  # the socket is empty
+
+    def _read_batch(self, sock: socket.socket, most: int, bufsize: int) -> tuple[int, list]:
+        """Read up to ``most`` datagrams: how many were read and the accepted ones."""
+        if self._batch_reads and most <= MAX_BATCH_READ:
+            try:
+                return self._read_many(sock, most, bufsize)
+            except recvmmsg.Unsupported:
+                self._batch_reads = False  # from now on one recvfrom per datagram
+        return self._read_each(sock, most, bufsize)
+
+    def _read_each(self, sock: socket.socket, most: int, bufsize: int) -> tuple[int, list[bytes]]:
+        kept: list[bytes] = []
+        read, errors = 0, 0
+        while read < most and errors < most:
+            self.counters.receive_calls += 1
+            try:
+                data, addr = sock.recvfrom(bufsize)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. an ICMP error queued on the socket: counted, not fatal
+                self.counters.receive_errors += 1
+                errors += 1
+                continue
+            read += 1
+            if self._admit(data, addr):
+                kept.append(data)
+        return read, kept
+
+    def _read_many(self, sock: socket.socket, most: int, bufsize: int) -> tuple[int, list[memoryview]]:
+        """One recvmmsg call, ``_admit``'s rules applied to the whole batch at once."""
+        reader = self._reader
+        if reader is None or reader.capacity < most or reader.size != bufsize:
+            reader = self._reader = recvmmsg.BatchReader(max(most, READ_BATCH), bufsize)
+        got = 0
+        for _ in range(most):  # each call reports and clears one queued socket error
+            self.counters.receive_calls += 1
+            try:
+                got = reader.read(sock, most)
+                break
+            except recvmmsg.Unsupported:
+                raise
+            except OSError:
+                self.counters.receive_errors += 1
+        if not got:
+            return 0, []
+        lengths, names = reader.lengths(got), reader.names(got)
+        refused = self._refused(lengths, names)
+        kept = reader.datagrams(lengths)
+        if refused:
+            keep = [i for i in range(got) if i not in refused]
+            kept, lengths = [kept[i] for i in keep], [lengths[i] for i in keep]
+            names = b"".join([names[i * recvmmsg.SOCKADDR_IN_LEN : (i + 1) * recvmmsg.SOCKADDR_IN_LEN] for i in keep])
+        self.counters.datagrams_in += len(kept)
+        self.counters.bytes_in += sum(lengths)
+        self._count_senders(names)
+        return got, kept
+
+    def _refused(self, lengths: list[int], names: bytes) -> set[int]:
+        """Which datagrams of a batch ``_admit`` would refuse, counted: searched for in the
+        batch's bytes, as they are rare (our own echoes: one in N)."""
+        c, refused = self.counters, set()
+        for own in self._own_names:
+            at = names.find(own)
+            while at >= 0:
+                if at % recvmmsg.SOCKADDR_IN_LEN == 0:
+                    refused.add(at // recvmmsg.SOCKADDR_IN_LEN)
+                    c.own_ignored += 1
+                at = names.find(own, at + 1)
+        if max(lengths) > self.max_datagram_bytes:
+            for i, n in enumerate(lengths):
+                if n > self.max_datagram_bytes and i not in refused:
+                    refused.add(i)
+                    c.dropped_oversize += 1
+        if self._accept_nets or self.peers.mode == "unicast":
+            for i in range(len(lengths)):
+                if i not in refused and not self._accepted_sender(recvmmsg.sender(names, i)[0]):
+                    refused.add(i)
+                    c.dropped_unknown_sender += 1
+        return refused
+
+    def _count_senders(self, names: bytes) -> None:
+        if len(self.counters.senders) >= MAX_SENDERS_COUNTED:
+            return
+        for key in recvmmsg.distinct_senders(names) - self._senders_seen:
+            self._senders_seen.add(key)
+            if len(self.counters.senders) < MAX_SENDERS_COUNTED:
+                self.counters.senders.add(recvmmsg.sender(key[0], 0))
 
     # -- data path ---------------------------------------------------------------------
 
@@ -425,7 +512,7 @@ class UdpTransport:
             return False
         c.datagrams_in += 1
         c.bytes_in += n
-        if len(c.senders) < 4096:
+        if len(c.senders) < MAX_SENDERS_COUNTED:
             c.senders.add((addr[0], addr[1]))  # an IPv4 address, whatever the event loop handed over
         return True
 

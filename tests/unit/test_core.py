@@ -139,6 +139,27 @@ def test_batch_receive_fuses_like_one_at_a_time():
     assert one.counters == many.counters
 
 
+@pytest.mark.parametrize("extra", [[], [b"garbage"]], ids=["clean", "with-garbage"])
+@pytest.mark.parametrize("senders", [(2,), (2, 3)], ids=["one", "two"])
+def test_a_batch_of_views_is_not_kept_once_fused(senders, extra):
+    """The daemon hands the core views into a read buffer that its next read overwrites:
+    whatever path a batch takes (one datagram, a clean batch, one checked datagram by
+    datagram), the table must hold copies."""
+    agents, _ = pair()
+    datas = [d for u in senders for d in agents[u].tick(T0).datagrams] + extra
+    stride = 2048
+    buf = bytearray(stride * len(datas))
+    for i, d in enumerate(datas):
+        buf[i * stride : i * stride + len(d)] = d
+    views = [memoryview(buf)[i * stride : i * stride + len(d)] for i, d in enumerate(datas)]
+    a = agents[1]
+    a.receive_batch(T0, views)
+    fused = a.table.view.tobytes()
+    assert fused != pair()[0][1].table.view.tobytes()  # something was fused
+    buf[:] = bytes(range(256)) * (len(buf) // 256)  # the next read
+    assert a.table.view.tobytes() == fused
+
+
 @pytest.mark.parametrize("bad", [b"", b"UH", bytes(2000)])
 def test_garbage_is_counted_and_changes_nothing(bad):
     agents, _ = pair()

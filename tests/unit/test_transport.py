@@ -7,6 +7,7 @@ import socket
 
 import pytest
 
+from agent import recvmmsg
 from agent.transport import EndpointError, UdpTransport, parse_hostport, parse_peers
 
 WAIT_S = 10.0
@@ -37,6 +38,26 @@ class Sink:
     @property
     def payloads(self) -> list[bytes]:
         return [d for d, _ in self.got]
+
+
+@pytest.fixture(params=["recvmmsg", "recvfrom"])
+def reads(request, monkeypatch) -> str:
+    """How a polled transport reads: batches with recvmmsg (Linux), or one recvfrom per
+    datagram, as where recvmmsg is missing. Both must apply the same rules."""
+    if request.param == "recvfrom":
+        monkeypatch.setattr(recvmmsg, "available", lambda: False)
+    elif not recvmmsg.available():
+        pytest.skip("no recvmmsg here")
+    return request.param
+
+
+def received(t: UdpTransport, sink: Sink) -> list[bytes]:
+    """What a transport handed over since the last call: drained (polled) or called back."""
+    if t.polled:
+        return t.drain()
+    out = sink.payloads
+    sink.got.clear()
+    return out
 
 
 # -- parsing ------------------------------------------------------------------------------
@@ -100,7 +121,7 @@ async def test_broadcast_shared_port_and_own_datagrams_ignored() -> None:
 
 
 @pytest.mark.parametrize("polled", [False, True], ids=["event", "polled"])
-async def test_oversize_dropped_and_counted(polled: bool) -> None:
+async def test_oversize_dropped_and_counted(polled: bool, reads: str) -> None:
     port = free_udp_port()
     peers = parse_peers(f"127.255.255.255:{port}")
     sink = Sink()
@@ -175,17 +196,19 @@ async def test_multicast_on_loopback() -> None:
 # -- unicast ------------------------------------------------------------------------------
 
 
-async def test_unicast_list_skips_self_and_rejects_unknown_senders() -> None:
+@pytest.mark.parametrize("polled", [False, True], ids=["event", "polled"])
+async def test_unicast_list_skips_self_and_rejects_unknown_senders(polled: bool, reads: str) -> None:
     pa, pb = free_udp_port(), free_udp_port()
     peers = parse_peers(f"127.0.0.1:{pa},127.0.0.1:{pb}")
     a, b = Sink(), Sink()
     ta = UdpTransport(peers, a, bind=("127.0.0.1", pa))
-    tb = UdpTransport(peers, b, bind=("127.0.0.1", pb))
+    tb = UdpTransport(peers, b, bind=("127.0.0.1", pb), polled=polled)
     await ta.start()
     await tb.start()
+    got: list[bytes] = []
     try:
         ta.send(b"hello-b")
-        await wait_for(lambda: b.payloads == [b"hello-b"])
+        await wait_for(lambda: got.extend(received(tb, b)) or b"hello-b" in got)
         assert ta.counters.datagrams_out == 1  # not sent to itself
         assert a.got == []
         # a sender on a host outside the peer list is dropped
@@ -193,8 +216,10 @@ async def test_unicast_list_skips_self_and_rejects_unknown_senders() -> None:
         stranger.bind(("127.0.0.2", 0))
         try:
             stranger.sendto(b"who", ("127.0.0.1", pb))
-            await wait_for(lambda: tb.counters.dropped_unknown_sender == 1)
-            assert b.payloads == [b"hello-b"]
+            ta.send(b"again")
+            await wait_for(lambda: got.extend(received(tb, b)) or b"again" in got)
+            assert tb.counters.dropped_unknown_sender == 1
+            assert got == [b"hello-b", b"again"]
         finally:
             stranger.close()
     finally:
@@ -202,11 +227,12 @@ async def test_unicast_list_skips_self_and_rejects_unknown_senders() -> None:
         tb.close()
 
 
-async def test_accept_from_networks() -> None:
+@pytest.mark.parametrize("polled", [False, True], ids=["event", "polled"])
+async def test_accept_from_networks(polled: bool, reads: str) -> None:
     port = free_udp_port()
     peers = parse_peers(f"127.255.255.255:{port}")
     sink = Sink()
-    t = UdpTransport(peers, sink, bind=("127.0.0.1", 0), accept_from=["127.0.0.3/32"])
+    t = UdpTransport(peers, sink, bind=("127.0.0.1", 0), accept_from=["127.0.0.3/32"], polled=polled)
     await t.start()
     s1 = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s1.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
@@ -214,10 +240,11 @@ async def test_accept_from_networks() -> None:
     s2 = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s2.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
     s2.bind(("127.0.0.4", 0))
+    got: list[bytes] = []
     try:
         s2.sendto(b"no", ("127.255.255.255", port))
         s1.sendto(b"yes", ("127.255.255.255", port))
-        await wait_for(lambda: sink.payloads == [b"yes"] and t.counters.dropped_unknown_sender == 1)
+        await wait_for(lambda: got.extend(received(t, sink)) or got == [b"yes"] and t.counters.dropped_unknown_sender == 1)
     finally:
         s1.close()
         s2.close()
@@ -238,7 +265,7 @@ async def test_close_stops_sending() -> None:
     lambda port, other: f"239.77.1.{random.randint(1, 250)}:{port}",
     lambda port, other: f"127.0.0.1:{port},127.0.0.1:{other}",
 ])
-async def test_polled_transport_delivers_only_when_drained(peers_of) -> None:
+async def test_polled_transport_delivers_only_when_drained(peers_of, reads: str) -> None:
     port, other = free_udp_port(), free_udp_port()
     peers = parse_peers(peers_of(port, other))
     unicast = peers.mode == "unicast"
@@ -259,7 +286,7 @@ async def test_polled_transport_delivers_only_when_drained(peers_of) -> None:
         read_before = 20
         batches = []
         for batch in polled.drain_batches(8, limit=24):  # 24 more read, in lists of what each 8 reads kept
-            batches.append(batch)
+            batches.append([bytes(d) for d in batch])  # a list is valid until the next is read
             assert polled.counters.datagrams_in + polled.counters.own_ignored == read_before + 8 * len(batches)
         assert len(batches) == 3 and all(1 <= len(b) <= 8 for b in batches)
         got = first + [d for b in batches for d in b] + polled.drain()
@@ -268,7 +295,38 @@ async def test_polled_transport_delivers_only_when_drained(peers_of) -> None:
         assert sink.got == []  # polled: returned, not called back
         assert polled.drain() == []
         assert polled.counters.datagrams_in == 50
+        assert polled.counters.senders == {sender.local_address}  # not our own address
+        calls = polled.counters.receive_calls  # 50 heartbeats and our echo, read in batches or one by one
+        assert calls < 15 if reads == "recvmmsg" else calls >= 50
     finally:
         polled.close()
         sender.close()
     assert polled.drain() == []  # closed: nothing to read, no error
+
+
+async def test_polled_transport_reads_one_at_a_time_where_recvmmsg_is_refused(monkeypatch) -> None:
+    """A seccomp filter or an old kernel can refuse recvmmsg itself: nothing is lost."""
+    if not recvmmsg.available():
+        pytest.skip("no recvmmsg here")
+    refusals = []
+
+    def refuse(self, sock, most):
+        refusals.append(most)
+        raise recvmmsg.Unsupported(1, "recvmmsg: EPERM")
+
+    monkeypatch.setattr(recvmmsg.BatchReader, "read", refuse)
+    port = free_udp_port()
+    t = UdpTransport(parse_peers(f"127.255.255.255:{port}"), Sink(), bind=("127.0.0.1", 0), polled=True)
+    await t.start()
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    got: list[bytes] = []
+    try:
+        for i in range(5):
+            raw.sendto(b"hb-%d" % i, ("127.255.255.255", port))
+        await wait_for(lambda: got.extend(t.drain()) or len(got) == 5)
+        assert got == [b"hb-%d" % i for i in range(5)]
+        assert len(refusals) == 1  # asked once, then not again
+    finally:
+        raw.close()
+        t.close()
