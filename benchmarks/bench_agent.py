@@ -14,7 +14,8 @@ table, as the protocol does (N entries each, split over datagrams by the budget)
 CPU% is the agent's time on a CPU over the wall-clock window (/proc/PID/schedstat, in ns;
 utime+stime from /proc/PID/stat, in 10 ms ticks, where schedstat is missing), after a
 warm-up that starts once the vehicle is flying (take-off is not the steady state); RSS is
-VmRSS at the end of the window and VmHWM (peak). With ``--repeat K`` every
+VmRSS at the end of the window and VmHWM (peak); wake/s the agent's voluntary context
+switches a second (each costs it more than the work it wakes for). With ``--repeat K`` every
 (N, loop) runs K times, the runs interleaved so a slow minute of the machine does not land
 on one configuration, and the table gives the median CPU with its range and the largest
 RSS. Loopback only, bounded in time, stops by itself.
@@ -114,6 +115,14 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _sleeps(pid: int) -> int:
+    """How many times the process has gone to sleep and woken (voluntary context switches)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("voluntary_ctxt_switches:"):
+            return int(line.split()[1])
+    return 0
+
+
 def _mem_mb(pid: int) -> tuple[float, float]:
     kv = {}
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -155,11 +164,11 @@ def run_one(n: int, loop: str, vehicle_port: int, tmp: Path, args) -> dict:
             time.sleep(0.5)
         time.sleep(args.warmup_s)
         st0 = _status(status_port) or {}
-        c0, w0 = _cpu_s(agent.pid), time.monotonic()
+        c0, v0, w0 = _cpu_s(agent.pid), _sleeps(agent.pid), time.monotonic()
         time.sleep(args.measure_s)
         if agent.poll() is not None:
             raise RuntimeError(f"uav-agent exited with {agent.returncode}; see {tmp}/agent-{n}-{loop}.log")
-        c1, w1 = _cpu_s(agent.pid), time.monotonic()
+        c1, v1, w1 = _cpu_s(agent.pid), _sleeps(agent.pid), time.monotonic()
         rss, hwm = _mem_mb(agent.pid)
         st1 = _status(status_port) or {}
     finally:
@@ -171,6 +180,7 @@ def run_one(n: int, loop: str, vehicle_port: int, tmp: Path, args) -> dict:
     tin1 = (st1.get("transport") or {}).get("datagrams_in", 0)
     return {
         "n": n, "loop": loop, "cpu_pct": 100.0 * (c1 - c0) / (w1 - w0), "rss_mb": rss, "peak_rss_mb": hwm,
+        "wakeups_per_s": (v1 - v0) / (w1 - w0),
         "datagrams_per_s": (tin1 - tin0) / (w1 - w0), "peers": len(st1.get("peers", [])),
         "phase": (st1.get("vehicle") or {}).get("phase"),
         "kernel_drops": (st1.get("transport") or {}).get("kernel_drops", 0) - (st0.get("transport") or {}).get("kernel_drops", 0),
@@ -216,7 +226,7 @@ def main() -> int:
             sitl.wait(10)
     print(f"uav-agent, T = {PERIOD_S} s, relay = {args.relay}, warm-up {args.warmup_s:g} s, window {args.measure_s:g} s"
           + (f", median of {args.repeat} runs [range]" if args.repeat > 1 else ""))
-    print(f"{'N':>4} {'loop':<8} {'CPU % core':>16} {'RSS MB':>7} {'peak MB':>8} {'dgram/s':>8} {'peers':>6} {'drops':>6} {'vehicle':<8}")
+    print(f"{'N':>4} {'loop':<8} {'CPU % core':>16} {'RSS MB':>7} {'peak MB':>8} {'wake/s':>7} {'dgram/s':>8} {'peers':>6} {'drops':>6} {'vehicle':<8}")
     for n in ns:
         for lp in loops:
             rs = [r for r in results if r["n"] == n and r["loop"] == lp]
@@ -224,7 +234,7 @@ def main() -> int:
             cpu = f"{statistics.median(cpus):.2f}" + (f" [{cpus[0]:.2f}-{cpus[-1]:.2f}]" if len(cpus) > 1 else "")
             last = rs[-1]
             print(f"{n:>4} {lp:<8} {cpu:>16} {max(r['rss_mb'] for r in rs):>7.1f} {max(r['peak_rss_mb'] for r in rs):>8.1f} "
-                  f"{statistics.median(r['datagrams_per_s'] for r in rs):>8.0f} {last['peers']:>6} "
+                  f"{statistics.median(r['wakeups_per_s'] for r in rs):>7.2f} {statistics.median(r['datagrams_per_s'] for r in rs):>8.0f} {last['peers']:>6} "
                   f"{sum(r['kernel_drops'] for r in rs):>6} {last['phase'] or '-':<8}")
     return 0
 
