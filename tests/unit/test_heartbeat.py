@@ -155,3 +155,12 @@ def test_a_batch_decodes_like_each_datagram_alone(plan):
     assert out.senders == [dg.header.sender for dg in good] and out.counts == [dg.header.count for dg in good]
     assert out.entries.tobytes() == b"".join(dg.entries.tobytes() for dg in good)
     assert sorted(out.refused) == sorted(v for v in alone if isinstance(v, str))
+    # the same batch as the transport's batched read hands it over: views into one buffer
+    stride = 1500
+    buf = bytearray(stride * len(batch))
+    for i, d in enumerate(batch):
+        buf[i * stride : i * stride + len(d)] = d
+    viewed = hb.decode_many([memoryview(buf)[i * stride : i * stride + len(d)] for i, d in enumerate(batch)])
+    assert (viewed.senders, viewed.counts, viewed.refused) == (out.senders, out.counts, out.refused)
+    assert viewed.entries.tobytes() == out.entries.tobytes()
+    assert [(dg.header, bytes(dg.signed), dg.tag) for dg in viewed.datagrams()] == [(dg.header, bytes(dg.signed), dg.tag) for dg in good]
