@@ -225,6 +225,8 @@ class UdpTransport:
         self.sending = True
         self._accept_nets = [ipaddress.IPv4Network(a, strict=False) for a in (accept_from or [])]
         self._peer_hosts = {h for h, _ in peers.addresses}
+        # whether a sender's host is checked: against --accept-from, or the unicast peers
+        self._vets_senders = bool(self._accept_nets) or peers.mode == "unicast"
         self.polled = polled
         self._rx: asyncio.DatagramTransport | None = None
         self._tx: asyncio.DatagramTransport | None = None
@@ -441,7 +443,7 @@ class UdpTransport:
                 if n > self.max_datagram_bytes and i not in refused:
                     refused.add(i)
                     c.dropped_oversize += 1
-        if self._accept_nets or self.peers.mode == "unicast":
+        if self._vets_senders:
             for i in range(len(lengths)):
                 if i not in refused and not self._accepted_sender(recvmmsg.sender(names, i)[0]):
                     refused.add(i)
@@ -486,12 +488,12 @@ class UdpTransport:
         return addr[1] == self._own_port and addr[0] in self._own_hosts
 
     def _accepted_sender(self, host: str) -> bool:
+        if not self._vets_senders:
+            return True
         if self._accept_nets:
             ip = ipaddress.IPv4Address(host)
             return any(ip in n for n in self._accept_nets)
-        if self.peers.mode == "unicast":
-            return host in self._peer_hosts
-        return True
+        return host in self._peer_hosts
 
     def _admit(self, data: bytes, addr) -> bool:
         """Whether a datagram read from the socket goes to the core; counts it either way."""

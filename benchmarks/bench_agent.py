@@ -115,19 +115,22 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _sleeps(pid: int) -> int:
-    """How many times the process has gone to sleep and woken (voluntary context switches)."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("voluntary_ctxt_switches:"):
-            return int(line.split()[1])
-    return 0
-
-
-def _mem_mb(pid: int) -> tuple[float, float]:
+def _proc_status(pid: int) -> dict[str, str]:
+    """/proc/PID/status as field: value."""
     kv = {}
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         k, _, v = line.partition(":")
         kv[k] = v.strip()
+    return kv
+
+
+def _sleeps(pid: int) -> int:
+    """How many times the process has gone to sleep and woken (voluntary context switches)."""
+    return int(_proc_status(pid).get("voluntary_ctxt_switches", 0))
+
+
+def _mem_mb(pid: int) -> tuple[float, float]:
+    kv = _proc_status(pid)
     return int(kv["VmRSS"].split()[0]) / 1024, int(kv["VmHWM"].split()[0]) / 1024
 
 
