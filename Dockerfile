@@ -12,6 +12,7 @@ COPY pyproject.toml README.md ./
 COPY agent ./agent
 COPY sitl ./sitl
 COPY launcher ./launcher
+COPY mavkit ./mavkit
 COPY configs ./configs
 RUN pip install . \
     && useradd --create-home --uid 10001 --user-group uav \

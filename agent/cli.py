@@ -14,7 +14,7 @@ import asyncio
 import sys
 from pathlib import Path
 
-from agent.transport import DEFAULT_PEERS, EndpointError, parse_hostport, parse_peers
+from agent.transport.udp import DEFAULT_PEERS, EndpointError, parse_hostport, parse_peers
 
 EXIT_USAGE = 2
 
@@ -64,8 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_options(argv: list[str] | None):
     """Parse and validate everything; raise UsageError with a one-line message."""
     from agent.daemon import DaemonOptions
-    from agent.mission import MissionFileError, load_mission
-
+    from agent.missionfile import load_mission
+    from agent.protocol.mission import MissionFileError
     args = build_parser().parse_args(argv)
     try:
         uav_id = int(args.id)
@@ -73,7 +73,7 @@ def parse_options(argv: list[str] | None):
         raise UsageError(f"--id: {args.id!r} is not an integer") from None
     if not 0 <= uav_id < 0xFFFF:
         raise UsageError(f"--id: {uav_id} out of range 0..65534")
-    from agent.vehicle import ConnectionError_, parse_connection  # here, after entry() chose the imports
+    from agent.vehicle.driver import ConnectionError_, parse_connection  # here, after entry() chose the imports
 
     try:
         conn = parse_connection(args.mavlink)
@@ -101,8 +101,7 @@ def parse_options(argv: list[str] | None):
             ipaddress.IPv4Network(net, strict=False)
         except ValueError as exc:
             raise UsageError(f"--accept-from: {exc}") from None
-    from agent.security import KeyFileError, load_key_file, load_single_key
-
+    from agent.keys import KeyFileError, load_key_file, load_single_key
     key_file = Path(args.key_file) if args.key_file else None
     swarm_keys = vehicle_key = None
     try:
@@ -171,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"uav-agent: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
-    from agent import logging as agent_logging
+    from agent import log as agent_logging
     from agent.daemon import Daemon
 
     agent_logging.configure(args.log_format, args.log_level, stream)

@@ -28,14 +28,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agent import security
-from agent.core import Agent, Setpoint, VehicleSample
-from agent.logging import get_logger, log_event
-from agent.mission import Mission
-from agent.config import ProtocolConfig
-from agent.transport import Address, PeerSpec, UdpTransport
-from agent.vehicle import ConnectionSpec, VehicleDriver
-from agent.vehicle import VehicleSample as DriverSample
+from agent.keys import load_key_file
+from agent.log import get_logger, log_event
+from agent.protocol.auth import SwarmKeys, Tagger, Verifier
+from agent.protocol.config import ProtocolConfig
+from agent.protocol.core import Agent, Setpoint, VehicleSample
+from agent.protocol.mission import Mission
+from agent.transport.udp import Address, PeerSpec, UdpTransport
+from agent.vehicle.driver import ConnectionSpec, VehicleDriver
+from agent.vehicle.driver import VehicleSample as DriverSample
+from mavkit.signing import mavlink_signing_status
 
 # Read and fused in one batch at most, the next batch read only then: the datagrams and
 # their joined copy alive at once stay bounded (≈ 350 KB), whatever queued since the last
@@ -73,7 +75,7 @@ class DaemonOptions:
     accept_from: list[str] = field(default_factory=list)
     key_file: Path | None = None
     loop_name: str = "asyncio"
-    swarm_keys: security.SwarmKeys | None = None  # loaded from key_file when not given
+    swarm_keys: SwarmKeys | None = None  # loaded from key_file when not given
     vehicle_key: bytes | None = None  # MAVLink 2 signing key of the vehicle link
 
 
@@ -171,9 +173,9 @@ class Daemon:
         self.log = get_logger(uav=opts.uav_id)
         keys = opts.swarm_keys
         if keys is None and opts.key_file is not None:
-            keys = security.load_key_file(opts.key_file)
-        self.verifier = security.Verifier.for_config(keys, opts.protocol, opts.uav_id) if keys is not None else None
-        tagger = security.Tagger(keys) if keys is not None else None
+            keys = load_key_file(opts.key_file)
+        self.verifier = Verifier.for_config(keys, opts.protocol, opts.uav_id) if keys is not None else None
+        tagger = Tagger(keys) if keys is not None else None
         self.core = Agent(opts.uav_id, opts.mission, opts.protocol, tagger=tagger, verifier=self.verifier)
         self.clock = GpsClock(self.log)
         self.transport = UdpTransport(
@@ -276,7 +278,7 @@ class Daemon:
             "vehicle": self.vehicle.status(),
             "security": {
                 "heartbeats": None if self.verifier is None else self.verifier.status(),
-                "vehicle_signing": security.mavlink_signing_status(self.vehicle.mav),
+                "vehicle_signing": mavlink_signing_status(self.vehicle.mav),
             },
             "clock": {
                 "source": self.clock.source,

@@ -58,7 +58,7 @@ target = 0
 
 def sender(n: int, port: int, period: float, relay: str, seconds: float) -> None:
     """Broadcast heartbeats of n peers (IDs 1000..) every period, for at most ``seconds``."""
-    from agent import heartbeat as hb
+    from agent.protocol import heartbeat as hb
 
     entries = hb.empty_entries(n)
     entries["uav"] = [1000 + i for i in range(n)]

@@ -18,7 +18,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agent.avoidance import AvoidanceParams, choose_velocity  # noqa: E402
+from agent.protocol.avoidance import AvoidanceParams, choose_velocity  # noqa: E402
 
 N_NEIGHBOURS = 100
 N_OBSTACLES = 10
@@ -52,7 +52,7 @@ def scene(rng: np.random.Generator, spacing_m: float, patrol: bool) -> tuple:
 
 def _active(args: tuple) -> int:
     """How many half-planes survived the cheap filters: what the solver had to consider."""
-    from agent import avoidance
+    from agent.protocol import avoidance
 
     own_id, pos, vel, _, ids, op, ov, obs, params = args
     normal, _ = avoidance._constraints(own_id, complex(pos[0], pos[1]), float(pos[2]), complex(vel[0], vel[1]),
@@ -83,7 +83,7 @@ def few_versus_vectorized(repeat: int = 300) -> None:
     """Median µs per call of both paths on random scenes of k near, same-layer neighbours."""
     from unittest import mock
 
-    from agent import avoidance
+    from agent.protocol import avoidance
 
     params = AvoidanceParams()
     for k in (2, 4, 8, 16, 24, 32):

@@ -20,9 +20,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from agent import heartbeat as hb  # noqa: E402
-from agent.core import Agent  # noqa: E402
-from agent.mission import Mission  # noqa: E402
+from agent.protocol import heartbeat as hb  # noqa: E402
+from agent.protocol.core import Agent  # noqa: E402
+from agent.protocol.mission import Mission  # noqa: E402
 from launcher.scenario import load_scenario, scenario_from_dict  # noqa: E402
 from launcher.virtual import VirtualSwarm  # noqa: E402
 

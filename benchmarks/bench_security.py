@@ -24,19 +24,20 @@ sys.path.insert(0, str(ROOT))
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from agent import heartbeat as hb  # noqa: E402
-from agent import security as sec  # noqa: E402
-from agent.core import Agent  # noqa: E402
-from agent.mission import Mission  # noqa: E402
+from agent.protocol import heartbeat as hb  # noqa: E402
+from agent.protocol.auth import SwarmKeys, Tagger, Verifier  # noqa: E402
+from agent.protocol.core import Agent  # noqa: E402
+from agent.protocol.mission import Mission  # noqa: E402
 from launcher.scenario import load_scenario  # noqa: E402
+from mavkit.signing import enable_mavlink_signing  # noqa: E402
 
-KEYS = sec.SwarmKeys.single(bytes(range(1, 33)), key_id=1)
+KEYS = SwarmKeys.single(bytes(range(1, 33)), key_id=1)
 NOW_S = 1_700_000_000.0
 
 
 def stream(n_entries: int, count: int, sender: int = 7) -> list[bytes]:
     """``count`` authentic datagrams of one sender, consecutive seq, distinct UAVs known after the first."""
-    tagger = sec.Tagger(KEYS)
+    tagger = Tagger(KEYS)
     out = []
     for k in range(count):
         e = hb.empty_entries(n_entries)
@@ -67,8 +68,8 @@ def bench_size(n_entries: int, repeat: int) -> dict[str, float]:
     def tag_check(dg):
         return hmac.compare_digest(hmac.digest(key, dg.signed, "sha256")[: hb.TAG_LEN], dg.tag)
 
-    v = sec.Verifier(KEYS, per_sender=64, max_age_s=10.0)
-    tagger = sec.Tagger(KEYS)
+    v = Verifier(KEYS, per_sender=64, max_age_s=10.0)
+    tagger = Tagger(KEYS)
     out = {
         "bytes": len(datas[0]),
         "tag_check_us": per_item_us(tag_check, decoded),
@@ -77,7 +78,7 @@ def bench_size(n_entries: int, repeat: int) -> dict[str, float]:
     }
     scn = load_scenario(ROOT / "configs" / "paper-case1.toml")
     mission, cfg = Mission.from_file(scn.mission_file), scn.mission_file.protocol
-    for name, verifier in (("receive_plain_us", None), ("receive_verified_us", sec.Verifier.for_config(KEYS, cfg))):
+    for name, verifier in (("receive_plain_us", None), ("receive_verified_us", Verifier.for_config(KEYS, cfg))):
         a = Agent(9999, mission, cfg, verifier=verifier)
         a.receive(NOW_S, datas[0])
         out[name] = per_item_us(lambda d: a.receive(NOW_S, d), datas[1:])
@@ -89,10 +90,10 @@ def bench_size(n_entries: int, repeat: int) -> dict[str, float]:
 def bench_mavlink(repeat: int) -> float:
     key = bytes(range(1, 33))
     tx = mavlink.MAVLink(None, srcSystem=200, srcComponent=191)
-    sec.enable_mavlink_signing(tx, key)
+    enable_mavlink_signing(tx, key)
     frames = [tx.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(tx) for _ in range(repeat)]
     rx = mavlink.MAVLink(None)
-    sec.enable_mavlink_signing(rx, key, sign_outgoing=False)
+    enable_mavlink_signing(rx, key, sign_outgoing=False)
     plain = mavlink.MAVLink(None)
     unsigned = [bytes(f) for f in frames]
     t_signed = per_item_us(lambda f: rx.parse_buffer(f), frames)

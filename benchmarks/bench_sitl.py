@@ -23,7 +23,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl.net import connected_to_itself
+from mavkit.net import connected_to_itself
 from sitl.control import request_sync
 
 REPO = Path(__file__).resolve().parents[1]

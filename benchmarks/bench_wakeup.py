@@ -25,8 +25,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from agent import heartbeat as hb  # noqa: E402
 from bench_core import paper_agent  # noqa: E402
+
+from agent.protocol import heartbeat as hb  # noqa: E402
 
 SLEEPS_S = (0.0, 0.001, 0.01, 0.05, 0.2)
 REPEAT = 25

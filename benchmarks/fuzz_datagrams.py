@@ -35,10 +35,11 @@ T0 = 1_700_000_000.0
 
 def keyed_swarm():
     """(victim agent, now, fresh datagrams, heard datagrams, snapshot function)."""
-    from agent import security as sec
-    from agent.core import Agent, VehicleSample
-    from agent.mission import Mission
+    from agent.protocol.auth import SwarmKeys, Tagger, Verifier
+    from agent.protocol.core import Agent, VehicleSample
+    from agent.protocol.mission import Mission
     from launcher.scenario import scenario_from_dict
+    from mavkit.signing import enable_mavlink_signing
 
     scn = scenario_from_dict({
         "name": "fuzz", "duration_s": 60, "seed": 0,
@@ -47,8 +48,8 @@ def keyed_swarm():
         "uavs": [{"id": u, "home": [40.0 * (u - 1), 0.0], "target": u} for u in (1, 2, 3)],
     })
     cfg, mission = scn.mission_file.protocol, Mission.from_file(scn.mission_file)
-    keys = sec.SwarmKeys.single(KEY, key_id=1)
-    agents = {u: Agent(u, mission, cfg, sec.Tagger(keys), sec.Verifier.for_config(keys, cfg, u)) for u in (1, 2, 3)}
+    keys = SwarmKeys.single(KEY, key_id=1)
+    agents = {u: Agent(u, mission, cfg, Tagger(keys), Verifier.for_config(keys, cfg, u)) for u in (1, 2, 3)}
     for u, a in agents.items():
         a.update_vehicle(T0, VehicleSample(40.0 * (u - 1), 0.0, 30.0))
     now, heard, fresh = T0, [], []
@@ -79,12 +80,12 @@ def keyed_swarm():
 
 class Mutator:
     def __init__(self, seed: int, fresh: list[bytes], heard: list[bytes]) -> None:
-        from agent import heartbeat as hb
-        from agent import security as sec
+        from agent.protocol import heartbeat as hb
+        from agent.protocol.auth import SwarmKeys, Tagger
 
         self.hb, self.rng, self.fresh, self.heard = hb, random.Random(seed), fresh, heard
         self.fresh_set = set(fresh)
-        self.outsider = [sec.Tagger(sec.SwarmKeys.single(OUTSIDER, k)) for k in (0, 1, 2)]
+        self.outsider = [Tagger(SwarmKeys.single(OUTSIDER, k)) for k in (0, 1, 2)]
         self.kinds = [self.flip, self.flip, self.set_byte, self.truncate, self.extend, self.splice,
                       self.header, self.entry, self.resign, self.unsigned, self.replay, self.noise]
 
@@ -217,15 +218,15 @@ def run_atheris(runs: int) -> int:
         print("fuzz_datagrams: error: atheris is not installed", file=sys.stderr)
         return 2
     with atheris.instrument_imports():
-        from agent import heartbeat as hb
-        from agent import security as sec
+        from agent.protocol import heartbeat as hb
+        from mavkit.signing import enable_mavlink_signing
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     victim, now, fresh, heard, snapshot = keyed_swarm()
     before = snapshot()
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
-    sec.enable_mavlink_signing(parser, KEY, sign_outgoing=False)
+    enable_mavlink_signing(parser, KEY, sign_outgoing=False)
 
     def one(data: bytes) -> None:
         try:

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from agent.mission import MissionFileError
+from agent.protocol.mission import MissionFileError
 from launcher.scenario import load_scenario
 
 

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from agent import heartbeat as hb
+from agent.protocol import heartbeat as hb
 from launcher.radio import LinkConditions, RadioModel
 from sitl.control import serve_json_lines
 

@@ -14,8 +14,8 @@ import random
 import signal
 import socket
 import subprocess
-import time
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO

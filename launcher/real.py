@@ -33,10 +33,10 @@ from launcher.fault import event_record, event_request
 from launcher.live import LiveView
 from launcher.medium import DEFAULT_CONTROL as MEDIUM_CONTROL
 from launcher.medium import sysid_map
+from launcher.procs import Child, ChildCrashed, Supervisor, free_port, free_port_block, prefer_port
 from launcher.rundir import write_run
-from launcher.summary import summarize
-from launcher.procs import ChildCrashed, Child, Supervisor, free_port, free_port_block, prefer_port
 from launcher.scenario import EndEvent, InsertEvent, Scenario, load_scenario
+from launcher.summary import summarize
 from sitl.control import request_sync
 
 HOST = "127.0.0.1"

@@ -10,7 +10,8 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from agent.mission import MissionFile, MissionFileError, _format_validation, parse_mission, read_mission_file
+from agent.missionfile import read_mission_file
+from agent.protocol.mission import MissionFile, MissionFileError, _format_validation, parse_mission
 
 
 class _Strict(BaseModel):

@@ -12,9 +12,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from agent import heartbeat as hb
-from agent.core import Agent, Setpoint, VehicleSample
-from agent.mission import Mission
+from agent.protocol import heartbeat as hb
+from agent.protocol.core import Agent, Setpoint, VehicleSample
+from agent.protocol.mission import Mission
 from launcher.radio import LinkConditions, RadioModel
 from launcher.scenario import (
     CutEvent,

@@ -13,8 +13,8 @@ import signal
 import sys
 from pathlib import Path
 
+from mavkit.geo import Origin
 from sitl import control
-from sitl.model import Origin
 from sitl.params import ParamError, parse_param_assignment
 from sitl.server import ServerConfig, Swarm
 from sitl.vehicle import VehicleConfig
@@ -120,8 +120,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
 def _signing_key(path: Path | None) -> bytes | None:
     if path is None:
         return None
-    from agent.security import KeyFileError, load_single_key
-
+    from agent.keys import KeyFileError, load_single_key
     try:
         return load_single_key(path)
     except KeyFileError as exc:

@@ -22,7 +22,7 @@ import math
 import socket
 from typing import TYPE_CHECKING, Any, Callable
 
-from sitl.net import connected_to_itself
+from mavkit.net import connected_to_itself
 from sitl.params import ParamError
 
 if TYPE_CHECKING:

@@ -265,8 +265,7 @@ def _parser(signing_key: bytes | None = None, streams: dict | None = None) -> ma
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True  # bad bytes come back as BAD_DATA, which we count
     if signing_key is not None:
-        from agent.security import enable_mavlink_signing
-
+        from mavkit.signing import enable_mavlink_signing
         enable_mavlink_signing(parser, signing_key, sign_outgoing=False)
         if streams is not None:  # a replay over a new connection meets the same timestamps
             parser.signing.stream_timestamps = streams

@@ -10,8 +10,6 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
-EARTH_RADIUS_M = 6_378_137.0
-
 
 @dataclass(frozen=True)
 class Limits:
@@ -127,26 +125,6 @@ def step(state: State, cmd: Command, dt: float, limits: Limits = Limits()) -> St
         if vz == 0.0:
             vx = vy = 0.0
     return State(x, y, z, vx, vy, vz)
-
-
-@dataclass(frozen=True)
-class Origin:
-    """Geodetic origin of the local frame (degrees, metres AMSL)."""
-
-    lat: float = 1.2966  # near Singapore, where the paper's experiment flew
-    lon: float = 103.7764
-    alt: float = 0.0
-
-    def to_global(self, x: float, y: float, z: float) -> tuple[float, float, float]:
-        """Local ENU metres to (lat°, lon°, alt m AMSL), flat-earth about the origin."""
-        lat = self.lat + math.degrees(y / EARTH_RADIUS_M)
-        lon = self.lon + math.degrees(x / (EARTH_RADIUS_M * math.cos(math.radians(self.lat))))
-        return lat, lon, self.alt + z
-
-    def to_local(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
-        y = math.radians(lat - self.lat) * EARTH_RADIUS_M
-        x = math.radians(lon - self.lon) * EARTH_RADIUS_M * math.cos(math.radians(self.lat))
-        return x, y, alt - self.alt
 
 
 GPS_EPOCH_UNIX_S = 1_700_000_000.0  # simulated clocks start here (2023-11-14), a fixed, reproducible UTC instant

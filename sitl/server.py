@@ -15,8 +15,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mavkit.geo import Origin
 from sitl.link import TcpClient, TlogWriter, UdpEndpoint, VehicleLink
-from sitl.model import Origin
 from sitl.vehicle import Vehicle, VehicleConfig
 
 log = logging.getLogger("sitl.server")
@@ -76,8 +76,7 @@ class Swarm:
                 tlog = TlogWriter(self.config.tlog_dir / f"vehicle-{vcfg.sysid}.tlog")
             link = VehicleLink(vehicle, loop, random.Random(rng.random()), self.gps_us, lambda: self.sim_time, tlog)
             if self.config.signing_key is not None:
-                from agent.security import enable_mavlink_signing
-
+                from mavkit.signing import enable_mavlink_signing
                 enable_mavlink_signing(vehicle.mav, self.config.signing_key)
                 link.signing_key = self.config.signing_key
             self.links.append(link)

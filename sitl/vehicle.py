@@ -18,14 +18,17 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavkit.geo import Origin
+from mavkit.modes import CopterMode
 from sitl import model
-from sitl.model import Command, Origin, State
+from sitl.model import Command, State
 from sitl.params import FS_GCS_ACTIONS, PARAM_NAMES, ParamError, Params
 
-# ArduCopter custom_mode numbers.
-MODES: dict[str, int] = {
-    "STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "POSHOLD": 16, "BRAKE": 17,
-}
+# The ArduCopter modes this simulator flies, by name.
+MODES: dict[str, int] = {m.name: int(m) for m in (
+    CopterMode.STABILIZE, CopterMode.ALT_HOLD, CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL,
+    CopterMode.LAND, CopterMode.POSHOLD, CopterMode.BRAKE,
+)}
 MODE_NAMES: dict[int, str] = {number: name for name, number in MODES.items()}
 HOLD_MODES = {"STABILIZE", "ALT_HOLD", "LOITER", "POSHOLD", "BRAKE"}
 NOT_ARMABLE = {"LAND", "BRAKE", "RTL"}

@@ -17,11 +17,10 @@ import time
 from pathlib import Path
 
 import pytest
-
-from tests.integration import swarmkit
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl.model import Origin
+from mavkit.geo import Origin
+from tests.integration import swarmkit
 
 pytestmark = pytest.mark.integration
 

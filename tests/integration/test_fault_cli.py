@@ -8,13 +8,13 @@ exit 2 with a message; the vehicle-link fault reaches the sitl and the agent see
 from __future__ import annotations
 
 import json
+import re
 import signal
 import socket
 import subprocess
 import sys
 import time
 import tomllib
-import re
 from pathlib import Path
 
 import pytest

@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from agent import heartbeat as hb
+from agent.protocol import heartbeat as hb
 from launcher.procs import free_port
 from sitl.control import request_sync
 

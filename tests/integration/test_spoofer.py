@@ -22,9 +22,11 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from agent.keys import load_single_key
+from agent.protocol import heartbeat as hb
+from agent.protocol.auth import SwarmKeys, Tagger
+from mavkit.signing import enable_mavlink_signing
 from tests.integration.swarmkit import poll, protocol_events, query, run_swarm
-from agent import heartbeat as hb
-from agent import security as sec
 
 pytestmark = pytest.mark.integration
 
@@ -79,7 +81,7 @@ class Spoofer(threading.Thread):
         self.sent = 0
         self.heard: list[bytes] = []
         self.rng = random.Random(1)
-        self.outsider = sec.Tagger(sec.SwarmKeys.single(os.urandom(32), key_id))
+        self.outsider = Tagger(SwarmKeys.single(os.urandom(32), key_id))
         self.rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
@@ -150,7 +152,7 @@ def mavlink_attack(port: int, key: bytes) -> None:
     for signing_key in (None, key):
         mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         if signing_key is not None:
-            sec.enable_mavlink_signing(mav, signing_key)
+            enable_mavlink_signing(mav, signing_key)
         frames = [
             mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0).pack(mav),
             mav.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 9, 0, 0, 0, 0, 0).pack(mav),
@@ -196,7 +198,7 @@ def test_spoofer_changes_nothing(keyed_swarm) -> None:
     spoofer = Spoofer(keyed_swarm["hb_port"], key_id=3)
     spoofer.start()
     try:
-        mavlink_attack(keyed_swarm["base"], sec.load_single_key(keyed_swarm["vehicle_key"])[::-1])
+        mavlink_attack(keyed_swarm["base"], load_single_key(keyed_swarm["vehicle_key"])[::-1])
         time.sleep(ATTACK_S)
     finally:
         spoofer.stop.set()

@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from mavkit.modes import CopterMode
+
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
@@ -20,7 +22,7 @@ from tests.integration.swarmkit import port_is_free  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 mavlink = mavutil.mavlink
 # ArduCopter's custom_mode numbers, as the issue lists them.
-MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
+MODES = {m.name: int(m) for m in (CopterMode.STABILIZE, CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL, CopterMode.LAND, CopterMode.BRAKE)}
 
 # Short flights: fast climbs and descents, no RTL loiter, quick boot.
 FAST_PARAMS = {

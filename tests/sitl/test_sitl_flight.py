@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 from sitl_helpers import MODES, Client, ground_distance_m, mavlink, mavutil, start_sitl
 
-from sitl.model import Origin
+from mavkit.geo import Origin
 
 pytestmark = pytest.mark.integration
 

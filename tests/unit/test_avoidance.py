@@ -18,8 +18,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent import avoidance
-from agent.avoidance import AvoidanceParams, choose_velocity
+from agent.protocol import avoidance
+from agent.protocol.avoidance import AvoidanceParams, choose_velocity
 from sitl import model
 
 PARAMS = AvoidanceParams()

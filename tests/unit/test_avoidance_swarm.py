@@ -42,8 +42,7 @@ def test_replacement_flight_crossing_a_patrol_route_keeps_separation(cut_at):
 
 def test_flight_around_an_obstacle_to_a_target_behind_it():
     scn = build(uavs=[(1, (0.0, 0.0), 0)], targets=[(0, 1, (0.0, 200.0))], duration_s=120.0, avoidance_enabled=True, cruise_speed_mps=5.0)
-    from agent.mission import ObstacleSpec
-
+    from agent.protocol.mission import ObstacleSpec
     scn.mission_file = scn.mission_file.model_copy(update={"obstacles": [ObstacleSpec(center=(0.0, 100.0), radius_m=20.0)]})
     sw, rec = run(scn)
     last = [r for r in rec.telemetry if r[1] == 1][-1]

@@ -1,9 +1,9 @@
 """The Agent state machine fed by hand: detection timing, clearing, cut-off, link staleness."""
 import pytest
 
-from agent import heartbeat as hb
-from agent.core import Agent, VehicleSample
-from agent.mission import Mission
+from agent.protocol import heartbeat as hb
+from agent.protocol.core import Agent, VehicleSample
+from agent.protocol.mission import Mission
 from tests.unit.swarms import build
 
 T0 = 1_700_000_000.0

@@ -10,8 +10,8 @@ import pytest
 from agent import daemon as daemon_mod
 from agent.cli import parse_options
 from agent.daemon import Daemon
-from agent.transport import MAX_DRAIN_DATAGRAMS
-from agent.vehicle import VehicleSample as DriverSample
+from agent.transport.udp import MAX_DRAIN_DATAGRAMS
+from agent.vehicle.driver import VehicleSample as DriverSample
 from tests.unit.wire import signed
 
 ROOT = Path(__file__).resolve().parents[2]

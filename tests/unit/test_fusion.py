@@ -1,10 +1,11 @@
 """Algorithm 1: the newest GPS time wins per UAV; own entry stays own; LOST marks travel and clear."""
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from agent.fusion import HeartbeatTable
-from agent.heartbeat import NONE_ID, Status, empty_entries
+from agent.protocol.fusion import HeartbeatTable
+from agent.protocol.heartbeat import NONE_ID, Status, empty_entries
 
 FAR = 10**15
 

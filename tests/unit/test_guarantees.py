@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import os
 
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from launcher.virtual import VirtualSwarm
 from tests.unit.swarms import build, holders

@@ -3,9 +3,10 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from agent import heartbeat as hb
+from agent.protocol import heartbeat as hb
 from tests.unit import wire
 
 

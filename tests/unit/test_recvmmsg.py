@@ -5,7 +5,7 @@ import socket
 
 import pytest
 
-from agent import recvmmsg
+from agent.transport import recvmmsg
 
 pytestmark = pytest.mark.skipif(not recvmmsg.available(), reason="no recvmmsg here")
 

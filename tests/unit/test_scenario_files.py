@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from agent.mission import MissionFileError
+from agent.protocol.mission import MissionFileError
 from launcher.cli import main as launch
 from launcher.scenario import load_scenario
 

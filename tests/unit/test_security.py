@@ -5,13 +5,16 @@ import os
 import struct
 
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent import heartbeat as hb
-from agent import security as sec
-from agent.core import Agent, VehicleSample
-from agent.mission import Mission
+from agent.keys import KeyFileError, generate_key_file, load_key_file, load_single_key
+from agent.protocol import heartbeat as hb
+from agent.protocol.auth import SwarmKeys, Tagger, Verifier
+from agent.protocol.core import Agent, VehicleSample
+from agent.protocol.mission import Mission
+from mavkit.signing import MAVLINK_EPOCH_UNIX_S, enable_mavlink_signing, mavlink_signing_status, mavlink_timestamp
 from tests.unit.swarms import build
 from tests.unit.wire import T0, entries, signed
 
@@ -22,7 +25,7 @@ HYP = settings(max_examples=150, deadline=None, suppress_health_check=[HealthChe
 
 
 def verifier(keys=None, **kw):
-    return sec.Verifier(keys or sec.SwarmKeys.single(KEY_A), **kw)
+    return Verifier(keys or SwarmKeys.single(KEY_A), **kw)
 
 
 # -- tags ---------------------------------------------------------------------------------
@@ -32,31 +35,31 @@ def test_tag_is_truncated_hmac_sha256_over_header_and_entries():
     import hashlib
     import hmac
 
-    [data] = signed(sec.SwarmKeys.single(KEY_A))
+    [data] = signed(SwarmKeys.single(KEY_A))
     dg = hb.decode(data)
     assert dg.tag == hmac.new(KEY_A, data[: -hb.TAG_LEN], hashlib.sha256).digest()[:16]
     assert dg.signed == data[: -hb.TAG_LEN]
 
 
 def test_authentic_datagram_is_accepted_and_each_forgery_has_its_reason():
-    keys = sec.SwarmKeys.single(KEY_A, key_id=3)
+    keys = SwarmKeys.single(KEY_A, key_id=3)
     [data] = signed(keys)
     assert hb.decode(data).header.key_id == 3
     assert verifier(keys)(hb.decode(data), T0) is None
     assert verifier(keys)(hb.decode(signed(None)[0]), T0) == "unsigned"
-    assert verifier(keys)(hb.decode(signed(sec.SwarmKeys.single(KEY_A, key_id=4))[0]), T0) == "unknown_key"
-    assert verifier(keys)(hb.decode(signed(sec.SwarmKeys.single(KEY_X, key_id=3))[0]), T0) == "bad_tag"
+    assert verifier(keys)(hb.decode(signed(SwarmKeys.single(KEY_A, key_id=4))[0]), T0) == "unknown_key"
+    assert verifier(keys)(hb.decode(signed(SwarmKeys.single(KEY_X, key_id=3))[0]), T0) == "bad_tag"
     flipped = bytearray(data)
     flipped[30] ^= 1
     assert verifier(keys)(hb.decode(bytes(flipped)), T0) == "bad_tag"
 
 
 def test_rollover_accepts_current_and_previous_key_and_signs_with_the_first():
-    both = sec.SwarmKeys(1, {1: KEY_A, 2: KEY_B})  # phase 1: accept both, sign with the old one
-    new_only = sec.SwarmKeys.single(KEY_B, key_id=2)
-    assert sec.Tagger(both).key_id == 1
+    both = SwarmKeys(1, {1: KEY_A, 2: KEY_B})  # phase 1: accept both, sign with the old one
+    new_only = SwarmKeys.single(KEY_B, key_id=2)
+    assert Tagger(both).key_id == 1
     v = verifier(both)
-    assert v(hb.decode(signed(sec.SwarmKeys.single(KEY_A, 1), sender=1)[0]), T0) is None
+    assert v(hb.decode(signed(SwarmKeys.single(KEY_A, 1), sender=1)[0]), T0) is None
     assert v(hb.decode(signed(new_only, sender=2)[0]), T0) is None
     assert verifier(new_only)(hb.decode(signed(both, sender=3)[0]), T0) == "unknown_key"
 
@@ -65,7 +68,7 @@ def test_rollover_accepts_current_and_previous_key_and_signs_with_the_first():
 
 
 def test_replay_is_refused_and_a_split_table_is_not():
-    keys = sec.SwarmKeys.single(KEY_A)
+    keys = SwarmKeys.single(KEY_A)
     v = verifier(keys)
     dgs = signed(keys, others=range(100, 160))  # 60 relayed entries: several datagrams, one sent_us
     assert len(dgs) > 1
@@ -78,20 +81,20 @@ def test_replay_is_refused_and_a_split_table_is_not():
 
 
 def test_own_datagrams_get_no_window():
-    keys = sec.SwarmKeys.single(KEY_A)
+    keys = SwarmKeys.single(KEY_A)
     v = verifier(keys, own_id=7)
     assert v(hb.decode(signed(keys, sender=7)[0]), T0) == "own" and v.senders == 0
 
 
 def test_sender_restart_resets_seq_and_is_accepted():
-    keys = sec.SwarmKeys.single(KEY_A)
+    keys = SwarmKeys.single(KEY_A)
     v = verifier(keys)
     assert v(hb.decode(signed(keys, seq=500, sent_s=T0)[0]), T0) is None
     assert v(hb.decode(signed(keys, seq=0, sent_s=T0 + 1.0)[0]), T0 + 1.0) is None
 
 
 def test_reordered_beyond_window_far_future_and_stale_are_refused():
-    keys = sec.SwarmKeys.single(KEY_A)
+    keys = SwarmKeys.single(KEY_A)
     v = verifier(keys, reorder_s=1.0, future_s=2.0, max_age_s=4.0)
     assert v(hb.decode(signed(keys, seq=10, sent_s=T0 + 3)[0]), T0 + 3) is None
     assert v(hb.decode(signed(keys, seq=5, sent_s=T0 + 2.5)[0]), T0 + 3) is None  # within the window
@@ -102,18 +105,18 @@ def test_reordered_beyond_window_far_future_and_stale_are_refused():
 
 
 def test_forgeries_never_move_the_window():
-    keys = sec.SwarmKeys.single(KEY_A)
+    keys = SwarmKeys.single(KEY_A)
     v = verifier(keys)
     assert v(hb.decode(signed(keys, seq=1, sent_s=T0)[0]), T0) is None
     # far ahead (inside the future bound), but under the wrong key: must not push the window past T0 + 1
-    assert v(hb.decode(signed(sec.SwarmKeys.single(KEY_X), seq=2, sent_s=T0 + 1.9)[0]), T0) == "bad_tag"
-    assert v(hb.decode(signed(sec.SwarmKeys.single(KEY_X), sender=99, sent_s=T0)[0]), T0) == "bad_tag"
+    assert v(hb.decode(signed(SwarmKeys.single(KEY_X), seq=2, sent_s=T0 + 1.9)[0]), T0) == "bad_tag"
+    assert v(hb.decode(signed(SwarmKeys.single(KEY_X), sender=99, sent_s=T0)[0]), T0) == "bad_tag"
     assert v.senders == 1
     assert v(hb.decode(signed(keys, seq=2, sent_s=T0 + 0.2)[0]), T0 + 0.2) is None
 
 
 def test_window_memory_is_bounded_per_sender_and_in_senders():
-    keys = sec.SwarmKeys.single(KEY_A)
+    keys = SwarmKeys.single(KEY_A)
     v = verifier(keys, max_senders=4, per_sender=8, max_age_s=4.0)
     for k in range(200):
         assert v(hb.decode(signed(keys, seq=k, sent_s=T0)[0]), T0) is None
@@ -130,7 +133,7 @@ def test_window_memory_is_bounded_per_sender_and_in_senders():
 
 def test_for_config_sizes_the_window_from_the_protocol():
     cfg = build([(1, (0, 0), 1)], [(1, 1, (0, 0))]).mission_file.protocol
-    v = sec.Verifier.for_config(sec.SwarmKeys.single(KEY_A), cfg)
+    v = Verifier.for_config(SwarmKeys.single(KEY_A), cfg)
     assert v.max_senders == cfg.max_swarm_size
     assert v.future_us == int(cfg.max_future_skew_s * 1e6)
     assert v.reorder_us == int(cfg.heartbeat_period_s * 1e6)
@@ -147,10 +150,10 @@ def write(tmp_path, data, mode=0o600, name="swarm.key"):
 
 
 def test_key_file_formats(tmp_path):
-    assert sec.load_key_file(write(tmp_path, KEY_A)).signing_key == KEY_A
-    k = sec.load_key_file(write(tmp_path, (KEY_A.hex() + "\n").encode()))
+    assert load_key_file(write(tmp_path, KEY_A)).signing_key == KEY_A
+    k = load_key_file(write(tmp_path, (KEY_A.hex() + "\n").encode()))
     assert (k.signing_id, k.signing_key) == (0, KEY_A)
-    k = sec.load_key_file(write(tmp_path, f"# rollover\n7 {KEY_B.hex()}\n6 {KEY_A.hex()}  # old\n".encode()))
+    k = load_key_file(write(tmp_path, f"# rollover\n7 {KEY_B.hex()}\n6 {KEY_A.hex()}  # old\n".encode()))
     assert k.signing_id == 7 and k.accepted == {7: KEY_B, 6: KEY_A}
     assert KEY_A.hex() not in repr(k) and KEY_A.hex() not in str(k)
 
@@ -175,33 +178,33 @@ def test_key_file_formats(tmp_path):
 )
 def test_bad_key_files_give_a_clear_error_without_the_key(tmp_path, data, mode, message):
     p = write(tmp_path, data, mode)
-    with pytest.raises(sec.KeyFileError) as err:
-        sec.load_key_file(p)
+    with pytest.raises(KeyFileError) as err:
+        load_key_file(p)
     assert message in str(err.value) and str(p) in str(err.value)
     for key in (KEY_A, KEY_B, KEY_X):
         assert key.hex() not in str(err.value) and key[:8].hex() not in str(err.value)
 
 
 def test_missing_and_directory_key_files(tmp_path):
-    with pytest.raises(sec.KeyFileError, match="no such file"):
-        sec.load_key_file(tmp_path / "nope")
-    with pytest.raises(sec.KeyFileError, match="directory"):
-        sec.load_key_file(tmp_path)
+    with pytest.raises(KeyFileError, match="no such file"):
+        load_key_file(tmp_path / "nope")
+    with pytest.raises(KeyFileError, match="directory"):
+        load_key_file(tmp_path)
 
 
 def test_generated_key_file_loads_and_is_private(tmp_path):
     p = tmp_path / "new.key"
-    sec.generate_key_file(p, key_id=5)
+    generate_key_file(p, key_id=5)
     assert os.stat(p).st_mode & 0o777 == 0o600
-    assert sec.load_key_file(p).signing_id == 5
+    assert load_key_file(p).signing_id == 5
     with pytest.raises(FileExistsError):
-        sec.generate_key_file(p)
+        generate_key_file(p)
 
 
 def test_vehicle_key_file_holds_exactly_one_key(tmp_path):
-    assert sec.load_single_key(write(tmp_path, KEY_A)) == KEY_A
-    with pytest.raises(sec.KeyFileError, match="holds 2 keys"):
-        sec.load_single_key(write(tmp_path, f"1 {KEY_A.hex()}\n2 {KEY_B.hex()}\n".encode()))
+    assert load_single_key(write(tmp_path, KEY_A)) == KEY_A
+    with pytest.raises(KeyFileError, match="holds 2 keys"):
+        load_single_key(write(tmp_path, f"1 {KEY_A.hex()}\n2 {KEY_B.hex()}\n".encode()))
 
 
 # -- a keyed swarm and hostile input --------------------------------------------------------
@@ -213,12 +216,12 @@ TARGETS = [(1, 1, (0.0, 0.0)), (2, 2, (40.0, 0.0)), (3, 3, (80.0, 0.0))]
 class KeyedSwarm:
     """Three agents with the swarm key, hovering on their targets, datagrams delivered by hand."""
 
-    def __init__(self, keys: sec.SwarmKeys) -> None:
+    def __init__(self, keys: SwarmKeys) -> None:
         scn = build(UAVS, TARGETS)
         mission = Mission.from_file(scn.mission_file)
         self.cfg = scn.mission_file.protocol
         self.agents = {
-            u: Agent(u, mission, self.cfg, tagger=sec.Tagger(keys), verifier=sec.Verifier.for_config(keys, self.cfg, u))
+            u: Agent(u, mission, self.cfg, tagger=Tagger(keys), verifier=Verifier.for_config(keys, self.cfg, u))
             for u, _, _ in UAVS
         }
         for u, home, _ in UAVS:
@@ -269,7 +272,7 @@ _SWARM: KeyedSwarm | None = None
 def swarm() -> KeyedSwarm:
     global _SWARM
     if _SWARM is None:
-        s = KeyedSwarm(sec.SwarmKeys.single(KEY_A, key_id=1))
+        s = KeyedSwarm(SwarmKeys.single(KEY_A, key_id=1))
         s.run(8.0)
         s.run(1.0, deliver_to_1=False)  # fresh, never-delivered datagrams to mutate
         assert s.agents[1].table.n == 2 and not s.agents[1].lost()
@@ -295,9 +298,9 @@ def assert_refused(data: bytes, now: float | None = None) -> None:
 
 def test_the_fresh_datagrams_would_be_accepted_and_change_state():
     s = swarm()
-    v = sec.Verifier.for_config(sec.SwarmKeys.single(KEY_A, key_id=1), s.cfg)
+    v = Verifier.for_config(SwarmKeys.single(KEY_A, key_id=1), s.cfg)
     assert s.pending and all(v(hb.decode(d), s.now) is None for d in s.pending)
-    control = KeyedSwarm(sec.SwarmKeys.single(KEY_A, key_id=1))  # the check below would see a change
+    control = KeyedSwarm(SwarmKeys.single(KEY_A, key_id=1))  # the check below would see a change
     control.run(3.0)
     control.run(0.4, deliver_to_1=False)
     a = control.agents[1]
@@ -353,7 +356,7 @@ def test_forged_and_cross_key_datagrams_change_nothing(sender, key_id, key, ahea
     if key is None:  # no key at all: a random tag, or none
         tagger = (lambda body: tag) if tag[0] & 1 else None
     else:
-        tagger = sec.Tagger(sec.SwarmKeys.single(key, key_id))
+        tagger = Tagger(SwarmKeys.single(key, key_id))
     for d in hb.encode(sender, 0, t_us, own, others, tagger=tagger, key_id=key_id):
         assert_refused(d)
 
@@ -370,7 +373,7 @@ def test_refusals_are_counted_by_reason():
     before = dict(a.counters)
     a.receive(s.now, s.history[-1])
     a.receive(s.now, signed(None, sender=2)[0])
-    a.receive(s.now, signed(sec.SwarmKeys.single(KEY_X, key_id=1), sender=2)[0])
+    a.receive(s.now, signed(SwarmKeys.single(KEY_X, key_id=1), sender=2)[0])
     a.receive(s.now, b"\0" * 10)
     a.receive(s.now, b"\0" * 2000)
     grew = {k: a.counters[k] - before.get(k, 0) for k in a.counters if a.counters[k] != before.get(k, 0)}
@@ -380,10 +383,10 @@ def test_refusals_are_counted_by_reason():
 
 
 def test_a_valid_datagram_after_a_flood_of_forgeries_is_still_fused():
-    s = KeyedSwarm(sec.SwarmKeys.single(KEY_A))
+    s = KeyedSwarm(SwarmKeys.single(KEY_A))
     s.run(3.0)
     a = s.agents[1]
-    forged = sec.SwarmKeys.single(KEY_X)
+    forged = SwarmKeys.single(KEY_X)
     for k in range(300):  # forged IDs and far-ahead timestamps, none with the key
         a.receive(s.now, signed(forged, sender=1000 + k, sent_s=s.now + 1.5, status=int(hb.Status.LOST))[0])
         a.receive(s.now, signed(forged, sender=2, seq=10**6 + k, sent_s=s.now + 1.5)[0])
@@ -394,7 +397,7 @@ def test_a_valid_datagram_after_a_flood_of_forgeries_is_still_fused():
 
 
 def test_future_stamped_relayed_entries_are_dropped_inside_a_valid_datagram():
-    keys = sec.SwarmKeys.single(KEY_A)
+    keys = SwarmKeys.single(KEY_A)
     s = KeyedSwarm(keys)
     s.run(2.0)
     a = s.agents[1]
@@ -402,17 +405,17 @@ def test_future_stamped_relayed_entries_are_dropped_inside_a_valid_datagram():
     own = entries([3], int(s.now * 1e6))
     relayed = entries([2, 44], int(far * 1e6), status=int(hb.Status.LOST), target=1)
     row2 = a.table.get(2).tobytes()
-    [d] = hb.encode(3, 10**6, int(s.now * 1e6), own, relayed, tagger=sec.Tagger(keys))
+    [d] = hb.encode(3, 10**6, int(s.now * 1e6), own, relayed, tagger=Tagger(keys))
     a.receive(s.now, d)
     assert a.verifier._windows[3].newest_us == int(s.now * 1e6)  # the datagram itself was good
     assert a.table.get(2).tobytes() == row2 and a.table.get(44) is None and not a.lost()
 
 
 def test_a_member_flooding_forged_ids_is_bounded_by_max_swarm_size():
-    keys = sec.SwarmKeys.single(KEY_A)
+    keys = SwarmKeys.single(KEY_A)
     scn = build(UAVS, TARGETS, max_swarm_size=16)
     cfg = scn.mission_file.protocol
-    a = Agent(1, Mission.from_file(scn.mission_file), cfg, sec.Tagger(keys), sec.Verifier.for_config(keys, cfg))
+    a = Agent(1, Mission.from_file(scn.mission_file), cfg, Tagger(keys), Verifier.for_config(keys, cfg))
     for k in range(2000):
         a.receive(T0, signed(keys, sender=100 + k, sent_s=T0, others=[5000 + k])[0])
     assert a.table.n <= 16 and a.verifier.senders <= 16
@@ -452,9 +455,9 @@ def mav_pair(key_tx, key_rx, t=lambda: T0):
     rx = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     rx.robust_parsing = True
     if key_tx is not None:
-        sec.enable_mavlink_signing(tx, key_tx, clock=t)
+        enable_mavlink_signing(tx, key_tx, clock=t)
     if key_rx is not None:
-        sec.enable_mavlink_signing(rx, key_rx, clock=t)
+        enable_mavlink_signing(rx, key_rx, clock=t)
     return tx, rx
 
 
@@ -479,7 +482,7 @@ def test_mavlink_signing_accepts_signed_and_refuses_unsigned_forged_and_replayed
     bad = bytearray(cmd(tx))
     bad[-1] ^= 1
     assert parsed(rx, bytes(bad)) == []
-    st_ = sec.mavlink_signing_status(rx)
+    st_ = mavlink_signing_status(rx)
     assert st_["good"] == 1 and st_["unsigned"] >= 1 and st_["forged"] >= 2 and st_["replayed"] >= 1
 
 
@@ -492,12 +495,12 @@ def test_mavlink_forgery_with_a_far_future_timestamp_does_not_block_the_real_sen
 
 
 def test_mavlink_timestamps_follow_the_clock_in_10us_units_since_2015():
-    assert sec.mavlink_timestamp(sec.MAVLINK_EPOCH_UNIX_S + 1.0) == 100_000
+    assert mavlink_timestamp(MAVLINK_EPOCH_UNIX_S + 1.0) == 100_000
     clock = [T0]
     tx, _ = mav_pair(KEY_A, None, t=lambda: clock[0])
     frame = cmd(tx)
     ts = int.from_bytes(frame[-12:-6], "little")
-    assert ts == sec.mavlink_timestamp(T0)
+    assert ts == mavlink_timestamp(T0)
     clock[0] -= 100  # the clock stepping back never makes timestamps go back
     assert int.from_bytes(cmd(tx)[-12:-6], "little") > ts
 
@@ -518,12 +521,12 @@ def test_mavlink_intake_with_signing_survives_garbage(chunks):
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.binary(max_size=400), max_size=5), st.booleans())
 def test_vehicle_driver_intake_never_raises(chunks, keyed):
-    from agent.vehicle import ConnectionSpec, VehicleDriver
-    from sitl.model import Origin
+    from agent.vehicle.driver import ConnectionSpec, VehicleDriver
+    from mavkit.geo import Origin
 
     d = VehicleDriver(ConnectionSpec("udpin", "127.0.0.1", 0), Origin(), takeoff_altitude_m=20.0)
     if keyed:
-        sec.enable_mavlink_signing(d.mav, KEY_A)
+        enable_mavlink_signing(d.mav, KEY_A)
     autopilot = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     hbeat = autopilot.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0).pack(autopilot)
     for c in chunks:
@@ -547,7 +550,7 @@ def sitl_link(key):
     vehicle = Vehicle(VehicleConfig(5, (0.0, 0.0), boot_delay_s=0.1), lambda t=None: int(T0 * 1e6))
     link = VehicleLink(vehicle, loop, random.Random(0), lambda: int(T0 * 1e6), lambda: 1.0)
     if key is not None:
-        sec.enable_mavlink_signing(vehicle.mav, key)
+        enable_mavlink_signing(vehicle.mav, key)
         link.signing_key = key
     return link, loop
 
@@ -561,9 +564,9 @@ def test_sitl_with_a_key_refuses_unsigned_forged_and_replayed_commands_and_signs
     link, loop = sitl_link(KEY_A)
     try:
         gcs = mavlink.MAVLink(None, srcSystem=200, srcComponent=191)
-        sec.enable_mavlink_signing(gcs, KEY_A)
+        enable_mavlink_signing(gcs, KEY_A)
         outsider = mavlink.MAVLink(None, srcSystem=200, srcComponent=191)
-        sec.enable_mavlink_signing(outsider, KEY_X)
+        enable_mavlink_signing(outsider, KEY_X)
         plain = mavlink.MAVLink(None, srcSystem=200, srcComponent=191)
         good = sitl_cmd(gcs)
         link.receive("a", good)
@@ -580,7 +583,7 @@ def test_sitl_with_a_key_refuses_unsigned_forged_and_replayed_commands_and_signs
         link.vehicle.outbox.append(link.vehicle.mav.heartbeat_encode(2, 3, 0, 0, 0))
         link.flush()
         rx = mavlink.MAVLink(None)
-        sec.enable_mavlink_signing(rx, KEY_A, sign_outgoing=False)
+        enable_mavlink_signing(rx, KEY_A, sign_outgoing=False)
         assert got and all(m.get_signed() for m in rx.parse_buffer(b"".join(got)))
     finally:
         loop.close()
@@ -626,11 +629,11 @@ def test_agent_cli_key_file_errors_exit_2(tmp_path, capsys, option, data, mode, 
 
 
 def test_batch_intake_verifies_each_datagram():
-    s = KeyedSwarm(sec.SwarmKeys.single(KEY_A, key_id=1))
+    s = KeyedSwarm(SwarmKeys.single(KEY_A, key_id=1))
     s.run(3.0)
     s.run(0.4, deliver_to_1=False)
     a = s.agents[1]
-    forged = signed(sec.SwarmKeys.single(KEY_X, key_id=1), sender=2, sent_s=s.now, status=int(hb.Status.LOST))[0]
+    forged = signed(SwarmKeys.single(KEY_X, key_id=1), sender=2, sent_s=s.now, status=int(hb.Status.LOST))[0]
     fused = a.counters["datagrams_fused"]
     a.receive_batch(s.now, [forged, s.history[-1], signed(None, sender=900, sent_s=s.now)[0], s.pending[-1]])
     assert a.counters["datagrams_fused"] == fused + 1

@@ -7,8 +7,8 @@ import socket
 
 import pytest
 
-from agent import recvmmsg
-from agent.transport import EndpointError, UdpTransport, parse_hostport, parse_peers
+from agent.transport import recvmmsg
+from agent.transport.udp import EndpointError, UdpTransport, parse_hostport, parse_peers
 
 WAIT_S = 10.0
 

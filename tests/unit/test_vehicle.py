@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.core import Setpoint as Sp
-from agent.vehicle import (
+from agent.protocol.core import Setpoint as Sp
+from agent.vehicle.driver import (
     GUIDED,
     LOITER,
     MASK_POSITION,
@@ -28,7 +28,7 @@ from agent.vehicle import (
     VehicleDriver,
     parse_connection,
 )
-from sitl.model import Origin
+from mavkit.geo import Origin
 
 WAIT_S = 20.0
 ORIGIN = Origin(1.2966, 103.7764, 10.0)
@@ -525,7 +525,7 @@ async def test_a_tcp_link_that_reaches_itself_is_refused_and_reports_nothing(mon
     simultaneous open); the agent would then wait for its own HEARTBEATs forever."""
     import socket
 
-    from agent.vehicle import _TcpLink
+    from agent.vehicle.driver import _TcpLink
 
     loop = asyncio.get_running_loop()
     real = loop.create_connection

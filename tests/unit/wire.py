@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent import heartbeat as hb
-from agent import security as sec
+from agent.protocol import heartbeat as hb
+from agent.protocol.auth import Tagger
 
 T0 = 1_700_000_000.0  # a GPS time, s
 
@@ -29,5 +29,5 @@ def signed(keys, sender=7, seq=0, sent_s=T0, others=(), gps_s=None, **kw):
     t_us = int(sent_s * 1e6)
     own = entries([sender], int((gps_s or sent_s) * 1e6), **kw)
     oth = entries(list(others), int((gps_s or sent_s) * 1e6)) if others else hb.empty_entries(0)
-    tagger = sec.Tagger(keys) if keys is not None else None
+    tagger = Tagger(keys) if keys is not None else None
     return hb.encode(sender, seq, t_us, own, oth, tagger=tagger, key_id=tagger.key_id if tagger else 0)

@@ -13,16 +13,16 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from agent import heartbeat as hb
-from agent.config import ProtocolConfig
-from agent.detection import SelfWatch, suspect_stale
-from agent.fusion import HeartbeatTable
-from agent.heartbeat import COST, NONE_ID, VX, VZ, X, Y, Z, Mode, Status
-from agent.avoidance import AvoidanceParams, choose_velocity
-from agent.mission import Mission, TargetTracker
-from sitl.model import Command, CommandKind, Limits, State, desired_velocity
-from agent.recovery import Recovery
-from agent.replacement import Peer, Replacement
+from agent.protocol import heartbeat as hb
+from agent.protocol.autopilot import GuidedCopter
+from agent.protocol.avoidance import AvoidanceParams, choose_velocity
+from agent.protocol.config import ProtocolConfig
+from agent.protocol.detection import SelfWatch, suspect_stale
+from agent.protocol.fusion import HeartbeatTable
+from agent.protocol.heartbeat import COST, NONE_ID, VX, VZ, Mode, Status, X, Y, Z
+from agent.protocol.mission import Mission, TargetTracker
+from agent.protocol.recovery import Recovery
+from agent.protocol.replacement import Peer, Replacement
 
 US = 1_000_000
 _LOST = int(Status.LOST)
@@ -127,8 +127,8 @@ class Agent:
             safety_radius_m=config.safety_radius_m, layer_separation_m=config.layer_separation_m,
             max_speed_mps=config.cruise_speed_mps, margin_m=config.avoidance_margin_m,
         )
-        self._limits = Limits(max_speed_mps=config.cruise_speed_mps)
-        self._limits_any = Limits()  # how fast any airframe of the swarm may fly, for reach bounds
+        self._autopilot = GuidedCopter(max_speed_mps=config.cruise_speed_mps)
+        self._fastest = GuidedCopter()  # how fast any airframe of the swarm may fly, for reach bounds
         self._climb_out_s = 2 * config.lost_after_s + config.layer_separation_m / config.climb_rate_mps
         self._obstacles = np.array(mission.obstacles, dtype=float).reshape(-1, 3)
         self._obstacle_list = [tuple(o) for o in self._obstacles.tolist()]
@@ -440,8 +440,7 @@ class Agent:
             return sp
         if s.z - sp.z > self.cfg.layer_separation_m / 2 and self._layer_occupied(s.x, s.y, sp.z):
             sp = replace(sp, z=s.z)  # velocity obstacles are horizontal: enter a layer only where it is clear
-        state = State(s.x, s.y, s.z, s.vx, s.vy, s.vz)
-        want = desired_velocity(state, Command(CommandKind.POSITION, sp.x, sp.y, sp.z, speed=sp.speed), self._limits)
+        want = self._autopilot.approach_velocity((s.x, s.y, s.z), (sp.x, sp.y, sp.z), sp.speed)
         desired = want[:2]
         ids, pos, vel = self._neighbours(s, desired)
         obstacles = self._near_obstacles(s)
@@ -478,7 +477,7 @@ class Agent:
         p = self._avoid
         f = t.f[:n]
         contact = 2 * (p.safety_radius_m + p.margin_m)
-        reach = contact + p.time_horizon_s * (self.cfg.cruise_speed_mps + self._limits_any.max_speed_mps)
+        reach = contact + p.time_horizon_s * (self.cfg.cruise_speed_mps + self._fastest.max_speed_mps)
         layer = p.layer_separation_m
         if n <= 32:  # a handful of rows: plain floats beat a dozen small numpy calls
             return self._neighbours_few(s, desired, reach, contact + p.safety_radius_m)

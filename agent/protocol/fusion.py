@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.heartbeat import ENTRY_DTYPE, NONE_ID, Status, count_nonzero as _count
+from agent.protocol.heartbeat import ENTRY_DTYPE, NONE_ID, Status
+from agent.protocol.heartbeat import count_nonzero as _count
 
 _LOST = np.uint8(int(Status.LOST))
 _VOID = np.dtype(("V", ENTRY_DTYPE.itemsize))

@@ -8,16 +8,14 @@ launcher, so every UAV agrees on target IDs, priorities and waypoints.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from enum import Enum
-from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from agent.config import ProtocolConfig
-from sitl.model import Origin
+from agent.protocol.config import ProtocolConfig
+from mavkit.geo import Origin
 
 UNASSIGNED_TIER = 1_000_000  # tier of a UAV with no target: below every priority
 
@@ -115,7 +113,7 @@ class MissionFile(_Strict):
         return self
 
 
-def _format_validation(path: Path | str, err: ValidationError) -> str:
+def _format_validation(path: str, err: ValidationError) -> str:
     lines = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
@@ -128,20 +126,6 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>") -> MissionFil
         return MissionFile.model_validate(data)
     except ValidationError as err:
         raise MissionFileError(_format_validation(source, err)) from None
-
-
-def read_mission_file(path: str | Path) -> MissionFile:
-    """Load and validate a mission/scenario TOML file."""
-    p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise MissionFileError(f"{p}: file not found") from None
-    except tomllib.TOMLDecodeError as err:
-        raise MissionFileError(f"{p}: not valid TOML: {err}") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise MissionFileError(f"{p}: cannot read: {err}") from None
-    return parse_mission(raw, str(p))
 
 
 @dataclass(frozen=True)
@@ -194,14 +178,6 @@ class Mission:
         """Priority number of a UAV's current target; unassigned UAVs rank below every target."""
         t = self.targets.get(target_id) if target_id is not None else None
         return t.priority if t is not None else UNASSIGNED_TIER
-
-
-def load_mission(path: str | Path, uav_id: int | None = None) -> tuple[Mission, ProtocolConfig, MissionFile]:
-    """Mission, protocol config and raw file for an agent; ``uav_id`` must be in the file if given."""
-    mf = read_mission_file(path)
-    if uav_id is not None and uav_id not in {u.id for u in mf.uavs}:
-        raise MissionFileError(f"{path}: field 'uavs': no entry with id {uav_id}")
-    return Mission.from_file(mf), mf.protocol, mf
 
 
 class TargetTracker:

@@ -41,7 +41,7 @@ import struct
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
-from agent import recvmmsg
+from agent.transport import recvmmsg
 
 Address = tuple[str, int]
 

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent.fusion import HeartbeatTable
-from agent.heartbeat import Status
+from agent.protocol.fusion import HeartbeatTable
+from agent.protocol.heartbeat import Status
 
 _LOST = int(Status.LOST)
 

@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.config import ProtocolConfig
-from agent.mission import Mission, Target
+from agent.protocol.config import ProtocolConfig
+from agent.protocol.mission import Mission, Target
 
 
 def f32(x: float) -> float:

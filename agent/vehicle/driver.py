@@ -29,7 +29,7 @@ Connection strings follow pymavlink: ``udp:HOST:PORT`` / ``udpin:HOST:PORT`` (li
 and serial ``DEVICE,BAUD`` (or ``DEVICE:BAUD``, ``serial:DEVICE,BAUD``).
 
 Positions are exchanged in the shared mission frame (ENU metres about the mission origin),
-converted with :class:`sitl.model.Origin`; altitudes go to the vehicle as AMSL
+converted with :class:`mavkit.geo.Origin`; altitudes go to the vehicle as AMSL
 (MAV_FRAME_GLOBAL_INT), so vehicles with different home points agree.
 """
 from __future__ import annotations
@@ -43,13 +43,11 @@ from typing import Any, Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl.net import connected_to_itself
-from sitl.model import Origin
+from mavkit.geo import Origin
+from mavkit.modes import CopterMode, mode_name
+from mavkit.net import connected_to_itself
 
-# ArduCopter custom modes
-COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
-MODE_NAMES = {v: k for k, v in COPTER_MODES.items()} | {2: "ALT_HOLD", 3: "AUTO", 16: "POSHOLD", 20: "GUIDED_NOGPS", 27: "AUTO_RTL"}
-GUIDED, LOITER, RTL, LAND = 4, 5, 6, 9
+GUIDED, LOITER, RTL, LAND = CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL, CopterMode.LAND
 
 RESULT_NAMES = {
     0: "ACCEPTED",
@@ -507,8 +505,7 @@ class VehicleDriver:
         self.mav = mavlink.MAVLink(self, srcSystem=source_system or 1, srcComponent=source_component)
         self.mav.robust_parsing = True
         if signing_key is not None:  # MAVLink 2 signing: sign every frame, refuse unsigned or badly signed ones
-            from agent.security import enable_mavlink_signing
-
+            from mavkit.signing import enable_mavlink_signing
             enable_mavlink_signing(self.mav, signing_key)
         self._fixed_target = target_system
         self.target_system: int | None = target_system
@@ -578,7 +575,7 @@ class VehicleDriver:
             "connection": str(self.conn),
             "phase": self.phase,
             "target_system": self.target_system,
-            "mode": MODE_NAMES.get(self.custom_mode, self.custom_mode) if self.custom_mode is not None else None,
+            "mode": mode_name(self.custom_mode) if self.custom_mode is not None else None,
             "armed": self.armed,
             "gps_fix": self.gps_fix,
             "ekf_ok": self._ekf_ok(),
@@ -648,7 +645,7 @@ class VehicleDriver:
                 timeout_s=timeout_s,
                 retries=1,
             )
-            return MODE_NAMES[want]
+            return CopterMode(want).name
         except CommandFailed as exc:
             self._error("safe_state_failed", str(exc))
             return f"failed: {exc}"
@@ -895,7 +892,7 @@ class VehicleDriver:
         return True
 
     async def _set_mode(self, mode: int) -> None:
-        name = MODE_NAMES.get(mode, str(mode))
+        name = str(mode_name(mode))
         try:
             await self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
         except CommandRefused as exc:
@@ -904,7 +901,7 @@ class VehicleDriver:
             # older autopilots: the SET_MODE message, confirmed by heartbeat only
             self._send(self.mav.set_mode_encode(self.target_system, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode))
         if not await self._wait_until(lambda: self.custom_mode == mode, 3.0, self._hb_event):
-            raise CommandFailed("DO_SET_MODE", f"accepted but heartbeat still shows {MODE_NAMES.get(self.custom_mode, self.custom_mode)}, not {name}")
+            raise CommandFailed("DO_SET_MODE", f"accepted but heartbeat still shows {mode_name(self.custom_mode)}, not {name}")
         self.log.info("vehicle_mode", mode=name)
 
     # -- bring-up and flight -----------------------------------------------------------
@@ -1030,14 +1027,14 @@ class VehicleDriver:
                     last_mode_try = loop.time()
                     if want == GUIDED:
                         if not self.armed:
-                            self.log.warning("vehicle_disarmed_in_flight", mode=MODE_NAMES.get(self.custom_mode, self.custom_mode))
+                            self.log.warning("vehicle_disarmed_in_flight", mode=mode_name(self.custom_mode))
                             self.phase = "waiting_ready"
                             await self._wait_until(self._ready, self.ready_timeout_s, self._telemetry_event)
                             await self._bring_up()
                             self.phase = "flying"
                             continue
                         self.counters.mode_fallbacks += 1
-                        self.log.warning("vehicle_mode_fallback", mode=MODE_NAMES.get(self.custom_mode, self.custom_mode), want="GUIDED")
+                        self.log.warning("vehicle_mode_fallback", mode=mode_name(self.custom_mode), want="GUIDED")
                     try:
                         await self._set_mode(want)
                     except CommandFailed as exc:

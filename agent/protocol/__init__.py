@@ -1,0 +1,1 @@
+"""The sans-IO protocol core: pure, deterministic, fed with (now, event). No sockets, clocks or files."""

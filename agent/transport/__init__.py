@@ -1,0 +1,1 @@
+"""The heartbeat transport: UDP sockets (broadcast, multicast, unicast) and batched reads."""

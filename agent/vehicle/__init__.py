@@ -1,0 +1,1 @@
+"""The vehicle link: MAVLink over UDP, TCP or serial, through pymavlink's codec."""

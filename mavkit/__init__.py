@@ -1,0 +1,1 @@
+"""MAVLink-side pieces the agent and the simulated autopilot both use; imports neither."""
