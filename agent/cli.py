@@ -14,7 +14,7 @@ import asyncio
 import sys
 from pathlib import Path
 
-from agent.transport.udp import DEFAULT_PEERS, EndpointError, parse_hostport, parse_peers
+from agent.transport.addresses import DEFAULT_PEERS, EndpointError, parse_hostport, parse_peers
 
 EXIT_USAGE = 2
 

@@ -34,7 +34,8 @@ from agent.protocol.auth import SwarmKeys, Tagger, Verifier
 from agent.protocol.config import ProtocolConfig
 from agent.protocol.core import Agent, Setpoint, VehicleSample
 from agent.protocol.mission import Mission
-from agent.transport.udp import Address, PeerSpec, UdpTransport
+from agent.transport.addresses import Address, PeerSpec
+from agent.transport.udp import UdpTransport
 from agent.vehicle.driver import ConnectionSpec, VehicleDriver
 from agent.vehicle.driver import VehicleSample as DriverSample
 from mavkit.signing import mavlink_signing_status

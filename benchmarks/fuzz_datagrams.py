@@ -39,7 +39,6 @@ def keyed_swarm():
     from agent.protocol.core import Agent, VehicleSample
     from agent.protocol.mission import Mission
     from launcher.scenario import scenario_from_dict
-    from mavkit.signing import enable_mavlink_signing
 
     scn = scenario_from_dict({
         "name": "fuzz", "duration_s": 60, "seed": 0,

@@ -8,7 +8,8 @@ import socket
 import pytest
 
 from agent.transport import recvmmsg
-from agent.transport.udp import EndpointError, UdpTransport, parse_hostport, parse_peers
+from agent.transport.addresses import EndpointError, parse_hostport, parse_peers
+from agent.transport.udp import UdpTransport
 
 WAIT_S = 10.0
 

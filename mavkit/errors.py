@@ -1,0 +1,6 @@
+"""Errors every command line of the project shares."""
+from __future__ import annotations
+
+
+class UsageError(ValueError):
+    """A command line that cannot be used: the message says which option and why; the command exits 2."""
