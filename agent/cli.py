@@ -101,7 +101,8 @@ def parse_options(argv: list[str] | None):
             ipaddress.IPv4Network(net, strict=False)
         except ValueError as exc:
             raise UsageError(f"--accept-from: {exc}") from None
-    from agent.keys import KeyFileError, load_key_file, load_single_key
+    from agent.keys import load_key_file
+    from mavkit.keyfile import KeyFileError, load_single_key
     key_file = Path(args.key_file) if args.key_file else None
     swarm_keys = vehicle_key = None
     try:

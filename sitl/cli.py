@@ -120,7 +120,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
 def _signing_key(path: Path | None) -> bytes | None:
     if path is None:
         return None
-    from agent.keys import KeyFileError, load_single_key
+    from mavkit.keyfile import KeyFileError, load_single_key
     try:
         return load_single_key(path)
     except KeyFileError as exc:

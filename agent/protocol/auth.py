@@ -12,7 +12,7 @@ roll over to a new key while the old one is still accepted.
   'unknown_key', 'bad_tag', 'own', 'replay', 'future', 'peers_full'). The tag is checked first;
   only a datagram with a good tag may create or move a sender's replay window.
 
-Key files are read by ``agent.keys``; MAVLink signing of the vehicle link is ``mavkit.signing``.
+Key files are read by ``agent.keys`` (through ``mavkit.keyfile``); MAVLink signing of the vehicle link is ``mavkit.signing``.
 """
 from __future__ import annotations
 

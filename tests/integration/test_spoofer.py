@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.keys import load_single_key
+from mavkit.keyfile import load_single_key
 from agent.protocol import heartbeat as hb
 from agent.protocol.auth import SwarmKeys, Tagger
 from mavkit.signing import enable_mavlink_signing

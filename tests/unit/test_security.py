@@ -9,7 +9,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.keys import KeyFileError, generate_key_file, load_key_file, load_single_key
+from agent.keys import load_key_file
+from mavkit.keyfile import KeyFileError, generate_key_file, load_single_key
 from agent.protocol import heartbeat as hb
 from agent.protocol.auth import SwarmKeys, Tagger, Verifier
 from agent.protocol.core import Agent, VehicleSample
