@@ -15,12 +15,9 @@ import sys
 from pathlib import Path
 
 from agent.transport.addresses import DEFAULT_PEERS, EndpointError, parse_hostport, parse_peers
+from mavkit.errors import UsageError
 
 EXIT_USAGE = 2
-
-
-class UsageError(Exception):
-    pass
 
 
 class _Parser(argparse.ArgumentParser):

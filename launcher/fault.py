@@ -29,15 +29,12 @@ from typing import Any
 
 from launcher.medium import DEFAULT_CONTROL, sysid_map
 from launcher.scenario import CutEvent, HealEvent, InsertEvent, LatencyEvent, LossEvent, PartitionEvent, VehicleLinkEvent
+from mavkit.errors import UsageError
 from sitl.control import request_sync
 
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 SITL_DEFAULT = ("127.0.0.1", 5750)
-
-
-class UsageError(Exception):
-    pass
 
 
 # -- shared with the launcher: one event, one request, one record -----------------------

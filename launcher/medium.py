@@ -39,15 +39,12 @@ import numpy as np
 
 from agent.protocol import heartbeat as hb
 from launcher.radio import LinkConditions, RadioModel
+from mavkit.errors import ControlError
 from sitl.control import serve_json_lines
 
 DEFAULT_CONTROL = ("127.0.0.1", 47900)
 DEFAULT_LISTEN = ("127.0.0.1", 47100)
 EXIT_USAGE = 2
-
-
-class ControlError(ValueError):
-    """A control request that cannot be carried out; its text goes back to the client."""
 
 
 def sysid_map(uavs: list[int]) -> dict[int, int]:

@@ -13,6 +13,7 @@ import signal
 import sys
 from pathlib import Path
 
+from mavkit.errors import UsageError
 from mavkit.geo import Origin
 from sitl import control
 from sitl.params import ParamError, parse_param_assignment
@@ -20,10 +21,6 @@ from sitl.server import ServerConfig, Swarm
 from sitl.vehicle import VehicleConfig
 
 log = logging.getLogger("sitl")
-
-
-class UsageError(ValueError):
-    """Arguments that parse but do not make sense together."""
 
 
 def build_parser() -> argparse.ArgumentParser:

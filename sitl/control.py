@@ -22,6 +22,7 @@ import math
 import socket
 from typing import TYPE_CHECKING, Any, Callable
 
+from mavkit.errors import ControlError
 from mavkit.net import connected_to_itself
 from sitl.params import ParamError
 
@@ -30,10 +31,6 @@ if TYPE_CHECKING:
     from sitl.server import Swarm
 
 MAX_LINE = 64 * 1024
-
-
-class ControlError(ValueError):
-    """A request that cannot be carried out; its text goes back to the client."""
 
 
 def handle_request(swarm: Swarm, request: Any) -> dict[str, Any]:
