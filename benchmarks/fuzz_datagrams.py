@@ -72,7 +72,7 @@ def keyed_swarm():
         r = victim.replacement
         return (victim.table.rows[: victim.table.n].tobytes(), victim.table.version, sorted(victim.lost()),
                 victim.target, r.want, repr(r.contention), dict(victim.direct), victim.watch.last_heard_s,
-                victim.table.echo_gps_us, victim.table.echo_lost, victim.counters["datagrams_fused"])
+                victim.table.echo_gps_us, dict(victim.watch.echoes), victim.counters["datagrams_fused"])
 
     return victim, now, fresh, heard, snapshot
 

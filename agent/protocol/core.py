@@ -17,7 +17,7 @@ from agent.protocol import heartbeat as hb
 from agent.protocol.autopilot import GuidedCopter
 from agent.protocol.avoidance import AvoidanceParams, choose_velocity
 from agent.protocol.config import ProtocolConfig
-from agent.protocol.detection import SelfWatch, suspect_stale
+from agent.protocol.detection import LostClaims, SelfWatch, own_echoes, suspect_stale
 from agent.protocol.fusion import HeartbeatTable
 from agent.protocol.heartbeat import COST, NONE_ID, VX, VZ, Mode, Status, X, Y, Z
 from agent.protocol.mission import Mission, TargetTracker
@@ -108,6 +108,7 @@ class Agent:
         self.sample_t = 0.0
         self.link_up = True
         self.watch = SelfWatch(config.lost_after_s)
+        self.claims = LostClaims(config.heartbeat_period_s / 2)
         self.cut_off = False
         self.rtl = False
         self.landing = False
@@ -200,8 +201,11 @@ class Agent:
                 return
             mine = [s == self.id for s in senders]
             self.counters["dropped_own"] += sum(mine)
-            entries = entries[np.repeat(~np.array(mine), counts())]  # type: ignore[misc]
+            all_counts = counts()  # type: ignore[misc]
+            entries = entries[np.repeat(~np.array(mine), all_counts)]
             senders = [s for s, m in zip(senders, mine) if not m]
+            kept_counts = [c for c, m in zip(all_counts, mine) if not m]
+            counts = lambda: kept_counts  # noqa: E731
         if not senders:
             return
         if len(senders) == 1:
@@ -210,11 +214,20 @@ class Agent:
             self.direct.update(dict.fromkeys(senders, now))
         self.counters["datagrams_fused"] += len(senders)
         self.watch.heard(now)
+        self._echoed(now, own_echoes(entries, self.id, senders, counts))
         flipped, lost_now = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US), unique=len(senders) == 1)
         if len(flipped):
             uavs = self.table.rows["uav"][flipped]
             for uav, lost in zip(uavs.tolist(), lost_now.tolist()):
                 self._emit(now, "lost" if lost else "cleared", subject=uav, via="heartbeat")
+
+    def _echoed(self, now: float, echoes: list[tuple[int, int, bool]]) -> None:
+        """Our own entry as direct senders relayed it: the echo for the cut-off rule, and
+        claims that we are lost, answered by a fresh heartbeat (detection.LostClaims)."""
+        for sender, gps_us, lost in echoes:
+            self.watch.echoed(sender, gps_us / US)
+            if lost:
+                self.counters["lost_claims_answered" if self.claims.claim(now) else "lost_claims_ignored"] += 1
 
     def update_vehicle(self, now: float, sample: VehicleSample) -> None:
         self.sample, self.sample_t = sample, now
@@ -248,6 +261,9 @@ class Agent:
             self.next_hb = (now if self.next_hb is None else self.next_hb) + self.cfg.heartbeat_period_s
             if self.next_hb <= now:  # we fell behind (paused process): do not burst
                 self.next_hb = now + self.cfg.heartbeat_period_s
+            self.claims.due(now)  # a scheduled heartbeat answers a pending claim too
+        elif self.claims.due(now):
+            out.datagrams = self._heartbeat(now)  # a peer holds us lost: tell it at once
         out.events, self._events = self._events, []
         return out
 
@@ -260,7 +276,7 @@ class Agent:
         due = self._stale_due_us()
         if due is not None and int(now * US) - due > 0:
             return True
-        return self.watch.cut_off(now, False)
+        return self.watch.cut_off(now)
 
     def _stale_due_us(self) -> int | None:
         """From when a live UAV is stale (its newest information older than Δ): kept per table version."""
@@ -281,10 +297,11 @@ class Agent:
             self._emit(now, "lost", subject=uav, via="timeout")
 
     def _watch_self(self, now: float) -> None:
-        cut = self.watch.cut_off(now, self.table.echo_lost)
+        why = self.watch.cut_off_reason(now)
+        cut = why is not None
         if cut and not self.cut_off:
             self.cut_off = True
-            self._emit(now, "self_cut_off", target=self.target, echo_lost=self.table.echo_lost)
+            self._emit(now, "self_cut_off", target=self.target, reason=why)
             self._drop_target()
             self.recovery.finish()
             self.hold_xy = self._xy()
@@ -628,6 +645,7 @@ class Agent:
         dgs = hb.encode(self.id, self.seq, int(now * US), own, others, self.cfg.datagram_budget_bytes, self.tagger,
                         getattr(self.tagger, "key_id", 0))
         self.seq = (self.seq + len(dgs)) & 0xFFFFFFFF
+        self.watch.sent(now)
         self.counters["datagrams_out"] += len(dgs)
         return dgs
 

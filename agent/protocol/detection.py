@@ -5,12 +5,17 @@ suspicion is written into q's entry (Status.LOST) and so travels in every heartb
 Task 2: a LOST mark received about the same or a newer state of q joins the lost set.
 Fresh information about q (a newer GPS time) replaces the marked entry and clears it.
 
-A UAV also watches itself: if it has heard nobody for Δ, or the swarm relays its own
-entry back marked LOST (its heartbeats do not get through), it is cut off.
+A UAV also watches itself (``SelfWatch``): it is cut off when it has heard nobody for Δ,
+or when no peer it hears directly has echoed an own entry newer than now − Δ (its
+heartbeats do not get through, though it hears others). Only what direct senders echo
+counts, each sender on its own, and the LOST bits others relay about us never do: one
+observer's false timeout must not ground a healthy holder. A claim that we are lost is
+answered with a fresh heartbeat instead (``LostClaims``), at most one extra per T/2.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -35,24 +40,106 @@ def lost_ids(table: HeartbeatTable) -> set[int]:
     return {int(u) for u in table.view["uav"][table.lost_mask()]}
 
 
+def own_echoes(entries: np.ndarray, own_id: int, senders: list[int],
+               counts: Callable[[], list[int]] | None) -> list[tuple[int, int, bool]]:
+    """(sender, GPS time µs, marked LOST) of every copy of our own entry in datagrams from
+    ``senders`` (``counts()`` entries each, end to end). Empty, after one comparison, when
+    nobody echoed us."""
+    at = np.flatnonzero(entries["uav"] == own_id)
+    if not len(at):
+        return []
+    if len(senders) == 1:
+        owner = [senders[0]] * len(at)
+    else:
+        owner = np.repeat(np.array(senders), counts())[at].tolist()  # type: ignore[misc]
+    gps = entries["gps_us"][at].tolist()
+    lost = ((entries["status"][at] & _LOST) != 0).tolist()
+    return list(zip(owner, gps, lost))
+
+
 @dataclass
 class SelfWatch:
-    """Whether this UAV is connected to the swarm, from what it hears and how it is echoed."""
+    """Whether this UAV is connected to the swarm: it hears peers, and they hear it.
+
+    Times are our own clock (the ``now`` of the core); an echo is the GPS time of our own
+    entry as a directly heard sender relayed it back, and that time is ours too, so no
+    clock disagreement enters the cut-off rule. The echo is kept per sender, as the newest
+    that sender sent: a relay's stale or LOST-marked copy never overrides it.
+    """
 
     lost_after_s: float
-    last_heard_s: float | None = None  # last datagram from any peer (local GPS clock)
+    last_heard_s: float | None = None  # last datagram from any peer
     first_heard_s: float | None = None
+    first_sent_s: float | None = None  # first own heartbeat: no echo can be asked for before
+    echoes: dict[int, float] = field(default_factory=dict)  # sender -> our entry's time it last echoed
+    newest_echo_s: float | None = None
 
     def heard(self, now: float) -> None:
         if self.first_heard_s is None:
             self.first_heard_s = now
         self.last_heard_s = now
 
+    def sent(self, now: float) -> None:
+        if self.first_sent_s is None:
+            self.first_sent_s = now
+
+    def echoed(self, sender: int, own_s: float) -> None:
+        """A datagram from ``sender`` carried our own entry stamped ``own_s``."""
+        if own_s > self.echoes.get(sender, -np.inf):
+            self.echoes[sender] = own_s
+            if self.newest_echo_s is None or own_s > self.newest_echo_s:
+                self.newest_echo_s = own_s
+
     def settled(self, now: float) -> bool:
         """Heard the swarm for Δ: every live UAV has had time to be heard, so an unheld target is truly free."""
         return self.first_heard_s is not None and now - self.first_heard_s >= self.lost_after_s
 
-    def cut_off(self, now: float, echo_lost: bool) -> bool:
+    def cut_off_reason(self, now: float) -> str | None:
+        """"silence" (heard nobody for Δ), "no_echo" (nobody directly heard has echoed an
+        own entry newer than now − Δ), or None when connected.
+
+        The echo rule starts Δ after we both hear and send: until then an echo could not
+        have come back yet. A UAV that never heard anyone is alone, not cut off.
+        """
         if self.last_heard_s is None:
-            return False  # alone since start: nothing to be cut off from
-        return echo_lost or now - self.last_heard_s > self.lost_after_s
+            return None
+        if now - self.last_heard_s > self.lost_after_s:
+            return "silence"
+        if self.first_sent_s is None or now - max(self.first_heard_s or now, self.first_sent_s) <= self.lost_after_s:
+            return None
+        if self.newest_echo_s is None or now - self.newest_echo_s > self.lost_after_s:
+            return "no_echo"
+        return None
+
+    def cut_off(self, now: float) -> bool:
+        return self.cut_off_reason(now) is not None
+
+
+@dataclass
+class LostClaims:
+    """Answers to peers that hold us lost: a fresh heartbeat, at most one extra per ``min_gap_s``.
+
+    A claim (an entry about us marked LOST) means that peer's newest entry of ours is older
+    than Δ; a fresh one clears its suspicion (Table 2, task 2), so it is worth sending at
+    once rather than at the next period. Claims arrive with every heartbeat of every peer
+    that holds us lost; the gap keeps a flood of them from becoming a flood of heartbeats.
+    """
+
+    min_gap_s: float
+    pending: bool = False
+    last_answer_s: float | None = None
+
+    def claim(self, now: float) -> bool:
+        """A claim arrived; True if it will be answered, False if an answer is already due or recent."""
+        if self.pending or (self.last_answer_s is not None and now - self.last_answer_s < self.min_gap_s):
+            return False
+        self.pending = True
+        return True
+
+    def due(self, now: float) -> bool:
+        """Whether to send the answer now (once): the caller sends a heartbeat."""
+        if not self.pending:
+            return False
+        self.pending = False
+        self.last_answer_s = now
+        return True

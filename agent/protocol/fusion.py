@@ -21,9 +21,9 @@ _NO_FLAGS = np.empty(0, bool)
 class HeartbeatTable:
     """Fixed-capacity table of the newest entry per UAV, indexed through a 16-bit ID lookup.
 
-    Row ``capacity`` is a spare that receives the relayed copies of our own entry: the same
-    newest-wins rule then tracks how the swarm last echoed us, with no special case on the
-    hot path, and the spare row is never part of ``view``. Row ``capacity + 1`` is where
+    Row ``capacity`` is a spare that receives the relayed copies of our own entry, so the
+    hot path needs no special case; it is never part of ``view`` and decides nothing (the
+    cut-off rule reads the echo per direct sender, detection.SelfWatch). Row ``capacity + 1`` is where
     every unseen ID points: its GPS time is the largest there is, so no entry is newer than
     it, and "all entries newer" also says "no unseen UAV" without a second test.
     """
@@ -60,11 +60,6 @@ class HeartbeatTable:
     def echo_gps_us(self) -> int:
         """GPS time of the newest copy of our own entry that came back to us."""
         return int(self._gps[self._echo])
-
-    @property
-    def echo_lost(self) -> bool:
-        """That newest echo carries LOST: the swarm does not hear us."""
-        return bool(self._status[self._echo] & _LOST)
 
     def get(self, uav: int) -> np.void | None:
         s = self._slot[uav]

@@ -75,14 +75,6 @@ def test_table_is_bounded():
     assert t.n == 4 and t.rejected_full == 44
 
 
-def test_echo_of_own_entry_marked_lost_is_noticed():
-    t = HeartbeatTable(1, 8)
-    t.merge(cat(e(2, 100), e(1, 50, status=Status.LOST)), FAR)
-    assert t.echo_lost
-    t.merge(cat(e(3, 100), e(1, 60)), FAR)
-    assert not t.echo_lost
-
-
 entry_st = st.tuples(st.integers(2, 8), st.integers(1, 30), st.booleans())
 
 
@@ -155,7 +147,7 @@ def test_merge_matches_algorithm_1_written_plainly(datagrams, capacity, max_gps)
         if row is not None:
             assert (int(row["gps_us"]), bool(row["status"] & Status.LOST)) == model[uav]
             assert row["f"][0] == float(row["gps_us"]) or row["gps_us"] == 0
-    assert (table.echo_gps_us, table.echo_lost) == model[1]
+    assert table.echo_gps_us == model[1][0]
 
 
 def _newest(dg: list) -> list:

@@ -262,7 +262,7 @@ def snapshot(a: Agent):
         dict(a.direct),
         a.watch.last_heard_s,
         a.table.echo_gps_us,
-        a.table.echo_lost,
+        dict(a.watch.echoes),
         a.counters["datagrams_fused"],
     )
 
