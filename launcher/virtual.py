@@ -57,8 +57,10 @@ TELEMETRY_COLUMNS = ("t", "uav", "x", "y", "z", "vx", "vy", "vz", "mode", "targe
 
 
 class VirtualSwarm:
-    def __init__(self, scenario: Scenario, seed: int | None = None, telemetry_period_s: float = 1.0) -> None:
+    def __init__(self, scenario: Scenario, seed: int | None = None, telemetry_period_s: float = 1.0,
+                 clock_offset_s: dict[int, float] | None = None) -> None:
         self.scenario = scenario
+        self.clock_offset_s = dict(clock_offset_s or {})  # per UAV: added to the GPS time its agent sees
         mf = scenario.mission_file
         self.seed = mf.seed if seed is None else seed
         self.rng = np.random.default_rng(self.seed)
@@ -106,11 +108,11 @@ class VirtualSwarm:
             if u:
                 u.vehicle_link = e.state == "restore"
                 if not u.vehicle_link:
-                    u.agent.set_vehicle_link(self._gps(), False)
+                    u.agent.set_vehicle_link(self._gps(e.uav), False)
             rec.update(uav=e.uav, state=e.state)
         elif isinstance(e, EndEvent):
             for u in self.uavs.values():
-                u.agent.command_rtl(self._gps())
+                u.agent.command_rtl(self._gps(u.uav))
         elif isinstance(e, InsertEvent):
             if e.uav not in self.uavs:
                 self._spawn(e.uav)
@@ -118,8 +120,9 @@ class VirtualSwarm:
         self.record.events.append(rec)
 
     # -- the loop --------------------------------------------------------------
-    def _gps(self) -> float:
-        return GPS_START_S + self.t
+    def _gps(self, uav: int | None = None) -> float:
+        """The GPS time UAV ``uav``'s clock reads (its offset added), or the true one."""
+        return GPS_START_S + self.t + (self.clock_offset_s.get(uav, 0.0) if uav is not None else 0.0)
 
     def run(self, on_tick: Callable[["VirtualSwarm"], None] | None = None) -> RunRecord:
         """Run the whole scenario; ``on_tick`` (tests) sees the swarm after every control tick."""
@@ -154,13 +157,13 @@ class VirtualSwarm:
                     u.inbox.append(dg)
 
     def _tick_agents(self) -> None:
-        now = self._gps()
         ids = sorted(self.uavs)
         id_array = np.array(ids, dtype=np.int64)
         tick = self.cfg.control_period_s
         for uav in ids:
             u = self.uavs[uav]
             a = u.agent
+            now = self._gps(uav)
             if u.inbox:
                 a.receive_decoded(now, u.inbox)
                 u.inbox = []
@@ -170,7 +173,7 @@ class VirtualSwarm:
             out = a.tick(now)
             for ev in out.events:
                 d = ev.to_dict()
-                d["t"] = round(ev.t - GPS_START_S, 6)
+                d["t"] = round(ev.t - GPS_START_S - self.clock_offset_s.get(uav, 0.0), 6)  # scenario time
                 self.record.events.append(d)
             if out.setpoint is not None and u.vehicle_link:
                 u.command = self._command(u, out.setpoint)

@@ -138,8 +138,8 @@ class Verifier:
         return cls(
             keys,
             max_senders=cfg.max_swarm_size,
-            future_s=cfg.max_future_skew_s,
-            max_age_s=cfg.lost_after_s + cfg.max_future_skew_s,
+            future_s=cfg.max_clock_skew_s,
+            max_age_s=cfg.lost_after_s + cfg.max_clock_skew_s,
             reorder_s=cfg.heartbeat_period_s,
             per_sender=max(64, 4 * per_burst),
             own_id=own_id,

@@ -24,7 +24,7 @@ class ProtocolConfig(BaseModel):
     control_period_s: float = Field(0.2, gt=0, le=10, description="period of the protocol/control tick")
     datagram_budget_bytes: int = Field(1400, ge=128, le=65000, description="largest heartbeat datagram; bigger tables are split")
     max_swarm_size: int = Field(256, ge=1, le=4096, description="bound on the peer table (memory and CPU bound under floods)")
-    max_future_skew_s: float = Field(2.0, ge=0, le=3600, description="relayed entries stamped further than this in the future are dropped")
+    max_clock_skew_s: float = Field(2.0, ge=0, le=3600, description="bound on how far UAV clocks disagree: entries stamped further than this in our future are refused and counted")
     safety_radius_m: float = Field(15.0, ge=0, le=1000, description="avoidance: each UAV's protected radius (pairs keep 2× this)")
     avoidance_margin_m: float = Field(3.0, ge=0, le=100, description="avoidance: added to the safety radius for lag and heartbeat age (contact = 2 × (radius + margin))")
     layer_separation_m: float = Field(10.0, ge=0, le=1000, description="avoidance: UAVs further apart vertically are on other layers")
@@ -34,6 +34,16 @@ class ProtocolConfig(BaseModel):
     def lost_after_s(self) -> float:
         """Δ, seconds."""
         return self.lost_after_periods * self.heartbeat_period_s
+
+    @model_validator(mode="before")
+    @classmethod
+    def _old_names(cls, data: object) -> object:
+        """Mission files written before max_clock_skew_s replaced max_future_skew_s still load."""
+        if isinstance(data, dict) and "max_future_skew_s" in data:
+            data = dict(data)
+            old = data.pop("max_future_skew_s")
+            data.setdefault("max_clock_skew_s", old)
+        return data
 
     @model_validator(mode="after")
     def _tick_fits_period(self) -> "ProtocolConfig":

@@ -215,7 +215,10 @@ class Agent:
         self.counters["datagrams_fused"] += len(senders)
         self.watch.heard(now)
         self._echoed(now, own_echoes(entries, self.id, senders, counts))
-        flipped, lost_now = self.table.merge(entries, int((now + self.cfg.max_future_skew_s) * US), unique=len(senders) == 1)
+        now_us, refused = int(now * US), self.table.rejected_future
+        flipped, lost_now = self.table.merge(entries, now_us + int(self.cfg.max_clock_skew_s * US), len(senders) == 1, now_us)
+        if self.table.rejected_future != refused:
+            self.counters["refused_future_entries"] += self.table.rejected_future - refused
         if len(flipped):
             uavs = self.table.rows["uav"][flipped]
             for uav, lost in zip(uavs.tolist(), lost_now.tolist()):
@@ -282,7 +285,7 @@ class Agent:
         """From when a live UAV is stale (its newest information older than Δ): kept per table version."""
         version, due = self._next_stale_us
         if version != self.table.version:
-            oldest = self.table.oldest_alive_gps_us()
+            oldest = self.table.oldest_alive_fresh_us()
             due = None if oldest is None else oldest + self._lost_us
             self._next_stale_us = (self.table.version, due)
         return due
@@ -523,11 +526,13 @@ class Agent:
         return self._of_table("still", still)
 
     def _table_rows(self) -> list[tuple]:
-        """The table as tuples (uav, x, y, z, vx, vy, vz, status, gps_us), for the neighbour filter."""
+        """The table as tuples (uav, x, y, z, vx, vy, vz, status, fresh_us), for the neighbour filter.
+
+        Ages come from our clock (when each row last got newer), not from the sender's GPS time."""
         def rows() -> list[tuple]:
             t, n = self.table, self.table.n
             cols = t.f[:n, :6].T.tolist()
-            return list(zip(t.uav[:n].tolist(), *cols, t.status[:n].tolist(), t.gps[:n].tolist()))
+            return list(zip(t.uav[:n].tolist(), *cols, t.status[:n].tolist(), t.fresh_us[:n].tolist()))
         return self._of_table("rows", rows)
 
     def _neighbours_few(self, s: VehicleSample, desired: tuple[float, float], reach: float, within: float) -> tuple[list, list, list]:
@@ -562,7 +567,7 @@ class Agent:
 
     def _neighbours_many(self, t: HeartbeatTable, f: np.ndarray, idx: np.ndarray, s: VehicleSample, desired: tuple[float, float], within: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The same selection as the scalar loop above, vectorized for crowded neighbourhoods."""
-        age = (self._now * US - t.gps[idx].astype(np.float64)) / US
+        age = (self._now * US - t.fresh_us[idx].astype(np.float64)) / US
         lost = (t.status[idx] & _LOST) != 0
         keep = np.where(lost, age <= self._climb_out_s, age <= self._lost_s)
         idx, age, lost = idx[keep], np.maximum(age[keep], 0.0), lost[keep]
@@ -589,7 +594,7 @@ class Agent:
         f = t.f[:n]
         p = self._avoid
         contact = 2 * (p.safety_radius_m + p.margin_m)
-        age = (self._now * US - t.gps[:n].astype(np.float64)) / US
+        age = (self._now * US - t.fresh_us[:n].astype(np.float64)) / US
         near = (np.hypot(f[:, X] - x, f[:, Y] - y) < contact) & (np.abs(f[:, Z] - z) < self.cfg.layer_separation_m)
         return bool((near & ((t.status[:n] & _LOST) == 0) & (age <= self.cfg.lost_after_s)).any())
 

@@ -1,6 +1,7 @@
 """Loss detection (Table 2, §4.2) and self cut-off.
 
-Task 1: a UAV q is suspected when the newest information about q is older than Δ; the
+Task 1: a UAV q is suspected when its row has not got newer for Δ by our own clock
+(fusion.HeartbeatTable.fresh_us; GPS time only orders entries, clocks may disagree); the
 suspicion is written into q's entry (Status.LOST) and so travels in every heartbeat.
 Task 2: a LOST mark received about the same or a newer state of q joins the lost set.
 Fresh information about q (a newer GPS time) replaces the marked entry and clears it.
@@ -26,9 +27,9 @@ _LOST = int(Status.LOST)
 
 
 def suspect_stale(table: HeartbeatTable, now_us: int, lost_after_us: int) -> np.ndarray:
-    """Task 1: mark every not-yet-lost UAV whose newest information is older than Δ; return their IDs."""
+    """Task 1: mark every not-yet-lost UAV whose row has not got newer for Δ (our clock); return their IDs."""
     view = table.view
-    stale = (now_us - view["gps_us"].astype(np.int64) > lost_after_us) & ((view["status"] & _LOST) == 0)
+    stale = (now_us - table.fresh_us[: table.n] > lost_after_us) & ((view["status"] & _LOST) == 0)
     if not stale.any():
         return np.empty(0, np.uint16)
     slots = np.nonzero(stale)[0]

@@ -4,6 +4,12 @@ For every UAV the table keeps the one entry with the newest GPS time among all t
 heard (each row of A_i has a single 1: the freshest source). A UAV's own entry is never
 taken from others. At equal GPS time a LOST mark is merged in, so a suspicion about the
 same last-known state travels (Table 2, task 2) while any fresher entry clears it.
+
+GPS time orders entries and nothing else: clocks of different UAVs disagree (ArduCopter
+SITL instances by up to a second). How long a row has gone without news is timed with the
+receiver's own clock: ``fresh_us`` holds, per row, our local time when its GPS time last
+increased, and detection ages rows by it. Entries stamped more than the allowed clock skew
+in our future are refused and counted (``rejected_future``).
 """
 from __future__ import annotations
 
@@ -51,6 +57,10 @@ class HeartbeatTable:
         self.version = 0  # bumped on every change, so readers can cache what they derive
         self.any_lost = False  # True whenever some row (or the echo) may carry LOST: the merge's fast path is off
         self.rejected_full = 0  # entries about new UAVs dropped because the table is full
+        self.rejected_future = 0  # entries stamped later than the merge's limit (clock skew or forgery)
+        # local time (µs) at which each row's GPS time last increased: detection ages rows by it
+        self.fresh_us = np.zeros(capacity + 2, dtype=np.int64)
+        self._now_us: int | None = None
 
     @property
     def view(self) -> np.ndarray:
@@ -78,13 +88,17 @@ class HeartbeatTable:
             self.n += 1
         return self._slot[ids]
 
-    def merge(self, entries: np.ndarray, max_gps_us: int, unique: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def merge(self, entries: np.ndarray, max_gps_us: int, unique: bool = False,
+              now_us: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Fuse entries in; return (slots whose LOST bit flipped, their LOST bit now).
 
         ``unique`` promises one entry per UAV (a single decoded datagram), which skips the
         batch reduction. Entries stamped later than ``max_gps_us`` (clock skew or forgery)
-        are ignored.
+        are refused and counted. ``now_us`` is the receiver's clock: every row that gets a
+        newer GPS time records it in ``fresh_us`` (without it, the entry's own GPS time is
+        recorded, which ages rows by GPS time as if all clocks agreed).
         """
+        self._now_us = now_us
         if not unique and len(entries) > 1:
             ids = entries["uav"]
             # a big batch is relayed tables, full of repeats: reduce it without looking
@@ -98,6 +112,7 @@ class HeartbeatTable:
                 # them: a forged one must not win the reduction over a UAV's fresh entry
                 timely = entries["gps_us"] <= np.uint64(max_gps_us)
                 if not timely.all():
+                    self.rejected_future += int(len(timely) - _count(timely))
                     entries, slots = entries.view(_VOID)[timely].view(ENTRY_DTYPE), slots[timely]
                 entries = self._newest_per_uav(entries, slots if known else None)
         # on these short arrays the calls, not the data, are the cost: the common case
@@ -107,10 +122,13 @@ class HeartbeatTable:
         newer = np.greater(gps, self._gps[slots])
         quiet = not self.any_lost and not _count(entries["status"])
         limit = np.uint64(max_gps_us)
-        if quiet and _count(newer) == len(slots) and not _count(np.greater(gps, limit)):
+        late = _count(np.greater(gps, limit))
+        if quiet and _count(newer) == len(slots) and not late:
             self._raw[slots] = entries.view(_VOID)
+            self._fresh(slots, gps)
             self.version += 1
             return _NO_SLOTS, _NO_FLAGS
+        self.rejected_future += late
         if _count(np.equal(slots, self._unseen)):
             entries, slots = self._admit(entries, max_gps_us)
             gps = entries["gps_us"]
@@ -120,6 +138,7 @@ class HeartbeatTable:
             if not _count(newer):
                 return _NO_SLOTS, _NO_FLAGS
             self._raw[slots[newer]] = entries.view(_VOID)[newer]
+            self._fresh(slots[newer], gps[newer])
             self.version += 1
             return _NO_SLOTS, _NO_FLAGS
         return self._merge_lost(entries, slots, gps, newer)
@@ -134,15 +153,20 @@ class HeartbeatTable:
         the daemon runs this twice per heartbeat period, after a sleep, with cold caches.
         """
         gps = entries["gps_us"]
-        fresh = np.flatnonzero(np.greater(gps, self._gps[slots]) & np.less_equal(gps, np.uint64(max_gps_us)))
+        timely = np.less_equal(gps, np.uint64(max_gps_us))
+        self.rejected_future += int(len(gps) - _count(timely))
+        fresh = np.flatnonzero(np.greater(gps, self._gps[slots]) & timely)
         if not len(fresh):
             return
         keep = fresh[_newest_positions(gps[fresh], entries["status"][fresh], slots[fresh], self._row_scratch)]
         self._raw[slots[keep]] = entries.view(_VOID)[keep]
+        self._fresh(slots[keep], gps[keep])
         self.version += 1
 
     def _admit(self, entries: np.ndarray, max_gps_us: int) -> tuple[np.ndarray, np.ndarray]:
-        """Give unseen UAVs rows; a future-stamped entry never claims one, and a full table drops them."""
+        """Give unseen UAVs rows; a future-stamped entry never claims one, and a full table drops them.
+
+        The future-stamped entries are left out here and were counted by the caller."""
         entries = entries.view(_VOID)[entries["gps_us"] <= max_gps_us].view(ENTRY_DTYPE)
         ids = entries["uav"]
         slots = self._allocate(ids, self._slot[ids])
@@ -167,6 +191,7 @@ class HeartbeatTable:
             flip = None
         if newer.any():
             self._raw[slots[newer]] = entries.view(_VOID)[newer]
+            self._fresh(slots[newer], gps[newer])
         elif same is None or not same.any():
             return _NO_SLOTS, _NO_FLAGS
         if same is not None:
@@ -185,19 +210,23 @@ class HeartbeatTable:
                                      np.zeros(0x10000, dtype=np.uint64))
         return entries.view(_VOID)[keep].view(ENTRY_DTYPE)
 
+    def _fresh(self, slots: np.ndarray, gps: np.ndarray) -> None:
+        """Rows ``slots`` just got newer GPS times ``gps``: note when, by our clock."""
+        self.fresh_us[slots] = gps.astype(np.int64) if self._now_us is None else self._now_us
+
     def mark_lost(self, slots: np.ndarray) -> None:
         self._status[slots] |= _LOST
         self.any_lost = True
         self.version += 1
 
-    def oldest_alive_gps_us(self) -> int | None:
-        """GPS time of the stalest entry not yet lost: nothing can time out before it + Δ."""
+    def oldest_alive_fresh_us(self) -> int | None:
+        """Local time the stalest live row last got newer: nothing can time out before it + Δ."""
         if not self.any_lost:  # nobody is lost: every row is alive (the common tick)
-            return int(self._gps[: self.n].min()) if self.n else None
+            return int(self.fresh_us[: self.n].min()) if self.n else None
         alive = (self._status[: self.n] & _LOST) == 0
         # recomputed here, where the mask is at hand anyway; the echo row counts too
         self.any_lost = not alive.all() or bool(self._status[self._echo] & _LOST)
-        return int(self._gps[: self.n][alive].min()) if alive.any() else None
+        return int(self.fresh_us[: self.n][alive].min()) if alive.any() else None
 
     def lost_mask(self) -> np.ndarray:
         return (self.view["status"] & _LOST) != 0

@@ -136,7 +136,7 @@ def test_for_config_sizes_the_window_from_the_protocol():
     cfg = build([(1, (0, 0), 1)], [(1, 1, (0, 0))]).mission_file.protocol
     v = Verifier.for_config(SwarmKeys.single(KEY_A), cfg)
     assert v.max_senders == cfg.max_swarm_size
-    assert v.future_us == int(cfg.max_future_skew_s * 1e6)
+    assert v.future_us == int(cfg.max_clock_skew_s * 1e6)
     assert v.reorder_us == int(cfg.heartbeat_period_s * 1e6)
 
 
@@ -402,7 +402,7 @@ def test_future_stamped_relayed_entries_are_dropped_inside_a_valid_datagram():
     s = KeyedSwarm(keys)
     s.run(2.0)
     a = s.agents[1]
-    far = s.now + s.cfg.max_future_skew_s + 5.0
+    far = s.now + s.cfg.max_clock_skew_s + 5.0
     own = entries([3], int(s.now * 1e6))
     relayed = entries([2, 44], int(far * 1e6), status=int(hb.Status.LOST), target=1)
     row2 = a.table.get(2).tobytes()
