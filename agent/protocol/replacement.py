@@ -15,6 +15,20 @@ Latency can still leave two UAVs both sure they won (the paper's case ii of Lemm
 and a healed partition can bring two holders of one target together. Uniqueness rule: of
 two live UAVs holding the same target, the one with the larger (cost, ID) yields and runs
 recovery. Both compare the same wire values, so exactly one yields.
+
+Busy contenders (the paper is silent). A UAV contending for another target is busy: it
+neither gates the tier check nor the distance check for this one, else an unassigned UAV
+flying to a far low-priority target would keep every holder of a priority-3 target from
+replacing a just-lost priority-1 holder until it arrived (starvation). And a contender
+drops its contention (``contention_abandoned``, reason "better_target") when a free target
+of strictly higher priority appears for which it is eligible; it then enters contention
+for that one like anyone else. Lemmas 4.3.1-4.3.4 are untouched: they are about the UAVs
+contending for one target, and both changes only let more UAVs into a contention or take
+one out of another. Uniqueness still holds because every contention is decided by its
+own cost rule: if a busy UAV and a holder of a priority-3 target both enter for the
+vacated target, they are two contenders of one contention, and the lower announced cost
+wins (Lemma 4.3.3, the uniqueness rule for latency's double claims). The target left
+behind stays free, or is contended for by the others, whose costs it no longer undercuts.
 """
 from __future__ import annotations
 
@@ -97,8 +111,11 @@ class Replacement:
         return min(cands, key=lambda t: (t.priority, f32(distance(me, t)), t.id))
 
     def my_turn(self, me: Peer, t: Target, peers: list[Peer]) -> bool:
-        """Fig. 4 gate: only the lowest tier below the target moves, and only its nearest within Δd."""
-        tiers = [p.tier for p in peers if p.active and p.tier > t.priority]
+        """Fig. 4 gate: only the lowest tier below the target moves, and only its nearest within Δd.
+
+        UAVs busy contending for another target count in neither test (see the module
+        docstring: they would starve this target until they arrive elsewhere)."""
+        tiers = [p.tier for p in peers if p.active and p.tier > t.priority and (p.want is None or p.want == t.id)]
         if tiers and max(tiers) > me.tier:
             return False
         mine = distance(me, t)
@@ -123,6 +140,8 @@ class Replacement:
         d = Decision()
         if me.target is not None and self._must_yield(me, peers, d):
             return d
+        if self.contention is not None:
+            self._maybe_abandon(me, peers, d)
         if self.contention is None:
             self._maybe_enter(now, me, peers, d)
         if self.contention is not None:
@@ -148,6 +167,20 @@ class Replacement:
         settle = self.cfg.contention_settle_periods * self.cfg.heartbeat_period_s
         self.contention = Contention(t.id, cost, now, now + settle)
         d.events.append(("contention_entered", {"target": t.id, "cost": cost}))
+
+    def _maybe_abandon(self, me: Peer, peers: list[Peer], d: Decision) -> None:
+        """Drop the contention when a free target of strictly higher priority than the
+        contended one appeared and this UAV may contend for it (Task A would pick it now)."""
+        c = self.contention
+        assert c is not None
+        mine = self.mission.targets[c.target].priority
+        better = [t for t in self.candidates(me, self.free_targets(me, peers))
+                  if t.priority < mine and not self._blocked(t, peers)]
+        t = self.pick(me, better)
+        if t is None or not self.my_turn(me, t, peers):
+            return
+        d.events.append(("contention_abandoned", {"target": c.target, "cost": c.cost, "reason": "better_target", "better": t.id}))
+        self.contention = None
 
     def _contend(self, now: float, me: Peer, peers: list[Peer], d: Decision) -> None:
         c = self.contention
