@@ -107,7 +107,7 @@ class Agent:
         self.sample: VehicleSample | None = None
         self.sample_t = 0.0
         self.link_up = True
-        self.watch = SelfWatch(config.lost_after_s)
+        self.watch = SelfWatch(config.lost_after_s, config.heartbeat_period_s)
         self.claims = LostClaims(config.heartbeat_period_s / 2)
         self.cut_off = False
         self.rtl = False
@@ -228,7 +228,7 @@ class Agent:
         """Our own entry as direct senders relayed it: the echo for the cut-off rule, and
         claims that we are lost, answered by a fresh heartbeat (detection.LostClaims)."""
         for sender, gps_us, lost in echoes:
-            self.watch.echoed(sender, gps_us / US)
+            self.watch.echoed(now, sender, gps_us / US)
             if lost:
                 self.counters["lost_claims_answered" if self.claims.claim(now) else "lost_claims_ignored"] += 1
 

@@ -7,8 +7,8 @@ Task 2: a LOST mark received about the same or a newer state of q joins the lost
 Fresh information about q (a newer GPS time) replaces the marked entry and clears it.
 
 A UAV also watches itself (``SelfWatch``): it is cut off when it has heard nobody for Δ,
-or when no peer it hears directly has echoed an own entry newer than now − Δ (its
-heartbeats do not get through, though it hears others). Only what direct senders echo
+or when the own entries that peers it hears directly echo back have not got newer for Δ
+by its clock (its heartbeats do not get through, though it hears others). Only what direct senders echo
 counts, each sender on its own, and the LOST bits others relay about us never do: one
 observer's false timeout must not ground a healthy holder. A claim that we are lost is
 answered with a fresh heartbeat instead (``LostClaims``), at most one extra per T/2.
@@ -66,14 +66,24 @@ class SelfWatch:
     entry as a directly heard sender relayed it back, and that time is ours too, so no
     clock disagreement enters the cut-off rule. The echo is kept per sender, as the newest
     that sender sent: a relay's stale or LOST-marked copy never overrides it.
+
+    The echo is aged like any row of the table (fusion.fresh_us): by the time it last got
+    newer, not by its stamp. An echo makes a round trip, 2·latency + T old when it comes
+    back; aged by its stamp, a latency above (Δ − T)/2 would cut everyone off although
+    every heartbeat gets through. Aged by arrival, it behaves as the peers' detection of
+    us does, which tolerates latency up to Δ − T. The first echo needs that round trip, so
+    the echo rule starts 2Δ + T after we both hear and send (latency < Δ is what detection
+    assumes anyway).
     """
 
     lost_after_s: float
+    period_s: float = 0.0  # T
     last_heard_s: float | None = None  # last datagram from any peer
     first_heard_s: float | None = None
     first_sent_s: float | None = None  # first own heartbeat: no echo can be asked for before
     echoes: dict[int, float] = field(default_factory=dict)  # sender -> our entry's time it last echoed
     newest_echo_s: float | None = None
+    echo_fresh_s: float | None = None  # when (our clock) the newest echo last got newer
 
     def heard(self, now: float) -> None:
         if self.first_heard_s is None:
@@ -84,33 +94,32 @@ class SelfWatch:
         if self.first_sent_s is None:
             self.first_sent_s = now
 
-    def echoed(self, sender: int, own_s: float) -> None:
+    def echoed(self, now: float, sender: int, own_s: float) -> None:
         """A datagram from ``sender`` carried our own entry stamped ``own_s``."""
         if own_s > self.echoes.get(sender, -np.inf):
             self.echoes[sender] = own_s
             if self.newest_echo_s is None or own_s > self.newest_echo_s:
-                self.newest_echo_s = own_s
+                self.newest_echo_s, self.echo_fresh_s = own_s, now
 
     def settled(self, now: float) -> bool:
         """Heard the swarm for Δ: every live UAV has had time to be heard, so an unheld target is truly free."""
         return self.first_heard_s is not None and now - self.first_heard_s >= self.lost_after_s
 
     def cut_off_reason(self, now: float) -> str | None:
-        """"silence" (heard nobody for Δ), "no_echo" (nobody directly heard has echoed an
-        own entry newer than now − Δ), or None when connected.
-
-        The echo rule starts Δ after we both hear and send: until then an echo could not
-        have come back yet. A UAV that never heard anyone is alone, not cut off.
+        """"silence" (heard nobody for Δ), "no_echo" (the own entries direct senders echo
+        have not got newer for Δ, or none came 2Δ + T after we both heard and sent), or
+        None when connected. A UAV that never heard anyone is alone, not cut off.
         """
         if self.last_heard_s is None:
             return None
         if now - self.last_heard_s > self.lost_after_s:
             return "silence"
-        if self.first_sent_s is None or now - max(self.first_heard_s or now, self.first_sent_s) <= self.lost_after_s:
+        if self.echo_fresh_s is not None:
+            return "no_echo" if now - self.echo_fresh_s > self.lost_after_s else None
+        if self.first_sent_s is None:
             return None
-        if self.newest_echo_s is None or now - self.newest_echo_s > self.lost_after_s:
-            return "no_echo"
-        return None
+        since = max(self.first_heard_s or now, self.first_sent_s)
+        return "no_echo" if now - since > 2 * self.lost_after_s + self.period_s else None
 
     def cut_off(self, now: float) -> bool:
         return self.cut_off_reason(now) is not None

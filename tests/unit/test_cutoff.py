@@ -50,8 +50,25 @@ def test_a_uav_that_receives_but_cannot_send_cuts_itself_off():
     events, t = _run(agents, t, t + 3 * cfg.lost_after_s, cfg.control_period_s, deliver=lambda u, v: u != 1)
     cut = [(at, e) for at, u, e in events if u == 1 and e.kind == "self_cut_off"]
     assert cut and cut[0][1].fields["reason"] == "no_echo"
-    # the last echo came back about one period (plus a tick) before the radio went mute
-    assert mute_at + cfg.lost_after_s - cfg.heartbeat_period_s - cfg.control_period_s < cut[0][0] <= mute_at + cfg.lost_after_s + cfg.control_period_s
+    # the last fresh echo came back at most one period after the radio went mute
+    assert mute_at + cfg.lost_after_s - cfg.control_period_s < cut[0][0] <= mute_at + cfg.lost_after_s + cfg.heartbeat_period_s + cfg.control_period_s
+
+
+def test_latency_beyond_half_delta_does_not_cut_anyone_off():
+    """Latency 1.8 s, T = 1 s, Δ = 4 s: every echo is 2·1.8 + T old when it comes back, yet
+    every heartbeat gets through: nobody is cut off (aged by stamp, all three would be)."""
+    agents, cfg = pair()
+    flight = []  # (due, receiver, datagram)
+    t, step, latency = T0, cfg.control_period_s, 1.8
+    while t < T0 + 8 * cfg.lost_after_s:
+        for due, v, d in [x for x in flight if x[0] <= t + 1e-9]:
+            agents[v].receive(t, d)
+        flight = [x for x in flight if x[0] > t + 1e-9]
+        for u, a in agents.items():
+            out = a.tick(t)
+            assert not kinds(out, "self_cut_off"), (u, t - T0)
+            flight += [(t + latency, v, d) for d in out.datagrams for v in agents if v != u]
+        t += step
 
 
 def test_a_flood_of_lost_claims_answers_at_most_one_extra_heartbeat_per_half_period():
