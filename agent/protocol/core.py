@@ -526,13 +526,11 @@ class Agent:
         return self._of_table("still", still)
 
     def _table_rows(self) -> list[tuple]:
-        """The table as tuples (uav, x, y, z, vx, vy, vz, status, fresh_us), for the neighbour filter.
-
-        Ages come from our clock (when each row last got newer), not from the sender's GPS time."""
+        """The table as tuples (uav, x, y, z, vx, vy, vz, status, gps_us), for the neighbour filter."""
         def rows() -> list[tuple]:
             t, n = self.table, self.table.n
             cols = t.f[:n, :6].T.tolist()
-            return list(zip(t.uav[:n].tolist(), *cols, t.status[:n].tolist(), t.fresh_us[:n].tolist()))
+            return list(zip(t.uav[:n].tolist(), *cols, t.status[:n].tolist(), t.gps[:n].tolist()))
         return self._of_table("rows", rows)
 
     def _neighbours_few(self, s: VehicleSample, desired: tuple[float, float], reach: float, within: float) -> tuple[list, list, list]:
@@ -567,7 +565,7 @@ class Agent:
 
     def _neighbours_many(self, t: HeartbeatTable, f: np.ndarray, idx: np.ndarray, s: VehicleSample, desired: tuple[float, float], within: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The same selection as the scalar loop above, vectorized for crowded neighbourhoods."""
-        age = (self._now * US - t.fresh_us[idx].astype(np.float64)) / US
+        age = (self._now * US - t.gps[idx].astype(np.float64)) / US
         lost = (t.status[idx] & _LOST) != 0
         keep = np.where(lost, age <= self._climb_out_s, age <= self._lost_s)
         idx, age, lost = idx[keep], np.maximum(age[keep], 0.0), lost[keep]
@@ -594,7 +592,7 @@ class Agent:
         f = t.f[:n]
         p = self._avoid
         contact = 2 * (p.safety_radius_m + p.margin_m)
-        age = (self._now * US - t.fresh_us[:n].astype(np.float64)) / US
+        age = (self._now * US - t.gps[:n].astype(np.float64)) / US
         near = (np.hypot(f[:, X] - x, f[:, Y] - y) < contact) & (np.abs(f[:, Z] - z) < self.cfg.layer_separation_m)
         return bool((near & ((t.status[:n] & _LOST) == 0) & (age <= self.cfg.lost_after_s)).any())
 
