@@ -66,11 +66,15 @@ async def test_heartbeats_are_fused_twice_a_period_and_at_once_when_a_timeout_is
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             send = lambda data: s.sendto(data, ("127.255.255.255", port))  # noqa: E731
-            # UAV 2's heartbeat, made 0.05 s before it would be stale, read and fused
+            # UAV 2's heartbeat, read and fused; rows age on the receiver's clock, so it is
+            # made to look fused Δ − 0.05 s ago: 0.05 s before it would be stale
             send(signed(None, sender=2, gps_s=d.clock.now() - delta + 0.05)[0])
             await asyncio.sleep(0.02)
             assert d._fuse_due()
             d._flush_datagrams()
+            t = d.core.table
+            t.fresh_us[t._slot[2]] = int((d.clock.now() - delta + 0.05) * 1e6)
+            t.version += 1
             assert d.core.counters["datagrams_in"] == 1 and not d.core.timeout_due(d.clock.now())
             # its next heartbeat waits in the socket; the next tick is not due to fuse
             send(signed(None, sender=2, gps_s=d.clock.now())[0])
