@@ -21,7 +21,7 @@ from agent.protocol.detection import LostClaims, SelfWatch, own_echoes, suspect_
 from agent.protocol.fusion import HeartbeatTable
 from agent.protocol.heartbeat import COST, NONE_ID, VX, VZ, Mode, Status, X, Y, Z
 from agent.protocol.mission import Mission, TargetTracker
-from agent.protocol.recovery import Recovery
+from agent.protocol.recovery import Recovery, StartGate
 from agent.protocol.replacement import Peer, Replacement
 
 US = 1_000_000
@@ -100,8 +100,9 @@ class Agent:
         self.tagger = tagger
         self.verifier = verifier  # verifier(datagram, now): a rejection reason, or None when authentic and fresh
         self.table = HeartbeatTable(uav_id, config.max_swarm_size)
-        self.target: int | None = mission.initial_targets.get(uav_id)
-        self.tracker = TargetTracker(mission.targets[self.target]) if self.target is not None else None
+        self.start = StartGate(mission.initial_targets.get(uav_id))  # provisional until settled (recovery.StartGate)
+        self.target: int | None = None
+        self.tracker: TargetTracker | None = None
         self.claim_cost = 0.0
         self.replaced: int | None = None
         self.sample: VehicleSample | None = None
@@ -215,10 +216,12 @@ class Agent:
         self.counters["datagrams_fused"] += len(senders)
         self.watch.heard(now)
         self._echoed(now, own_echoes(entries, self.id, senders, counts))
-        now_us, refused = int(now * US), self.table.rejected_future
+        now_us, refused, rows = int(now * US), self.table.rejected_future, self.table.n
         flipped, lost_now = self.table.merge(entries, now_us + int(self.cfg.max_clock_skew_s * US), len(senders) == 1, now_us)
         if self.table.rejected_future != refused:
             self.counters["refused_future_entries"] += self.table.rejected_future - refused
+        if self.start.pending and self.table.n > rows:
+            self.start.first_heard(self.table.rows["mode"][rows : self.table.n].tolist(), int(Mode.GROUND))
         if len(flipped):
             uavs = self.table.rows["uav"][flipped]
             for uav, lost in zip(uavs.tolist(), lost_now.tolist()):
@@ -255,7 +258,9 @@ class Agent:
         self._detect(now)
         self._watch_self(now)
         sp = None
-        if self.sample is not None:
+        if self.sample is not None and not self.cut_off and self.start.pending:
+            self._start_target(now)
+        if self.sample is not None and not (self.start.pending and not self.sample.airborne):  # undecided: stay on the ground
             fly_to, waiting = (None, False) if (self.cut_off or self.rtl) else self._protocol(now)
             sp = self._avoiding(self._setpoint(fly_to, waiting))
         out = Output(setpoint=sp)
@@ -269,6 +274,15 @@ class Agent:
             out.datagrams = self._heartbeat(now)  # a peer holds us lost: tell it at once
         out.events, self._events = self._events, []
         return out
+
+    def _start_target(self, now: float) -> None:
+        """Keep the provisional mission-file target, or start unassigned (recovery.StartGate)."""
+        if not self.start.due(now, self.watch.settled(now), self.watch.first_heard_s is not None, self._lost_s):
+            return
+        target = self.start.decide(self.sample is not None and self.sample.airborne)
+        if target is not None:
+            self.target, self.tracker, self.claim_cost = target, TargetTracker(self.mission.targets[target]), 0.0
+        self._emit(now, "start_target", target=target, provisional=self.start.provisional)
 
     def timeout_due(self, now: float) -> bool:
         """Whether a tick at ``now`` would hold a UAV lost by timeout or find us cut off.
@@ -612,6 +626,8 @@ class Agent:
             return Mode.SAFE_HOLD
         if self.replacement.contention is not None:
             return Mode.CONTENDING
+        if self.start.pending and self.sample is not None and not self.sample.airborne:
+            return Mode.GROUND
         if self.target is None:
             return Mode.UNASSIGNED
         if self.sample is not None and not self.sample.airborne:

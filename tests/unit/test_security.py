@@ -226,7 +226,7 @@ class KeyedSwarm:
             for u, _, _ in UAVS
         }
         for u, home, _ in UAVS:
-            self.agents[u].update_vehicle(T0, VehicleSample(home[0], home[1], 30.0))
+            self.agents[u].update_vehicle(T0, VehicleSample(home[0], home[1], 0.0, airborne=False))  # a swarm starting together keeps its targets
         self.now = T0
         self.history: list[bytes] = []  # every datagram delivered to UAV 1
         self.pending: list[bytes] = []  # fresh datagrams for UAV 1, not yet delivered
