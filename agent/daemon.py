@@ -451,6 +451,9 @@ class Daemon:
             lost_after_s=self.cfg.lost_after_s,
             pid=os.getpid(),
         )
+        slack = self.cfg.slack_warning(self.cfg.expected_latency_s)
+        if slack is not None:
+            self.log.warning("slack_low", src="daemon", detail=slack)
         if self.verifier is None:
             self.log.warning("heartbeats_unauthenticated", src="daemon", detail="no --key-file: anyone on the network can send heartbeats")
         else:

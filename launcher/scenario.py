@@ -5,6 +5,8 @@ action of ``uav-fault`` (or ``end`` / ``insert``) at a scenario time.
 """
 from __future__ import annotations
 
+import logging
+import warnings
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
@@ -12,6 +14,10 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from agent.missionfile import read_mission_file
 from agent.protocol.mission import MissionFile, MissionFileError, _format_validation, parse_mission
+
+
+class SlackWarning(UserWarning):
+    """Radio latency, jitter and the control period leave fewer than 3 heartbeats of slack in Δ."""
 
 
 class _Strict(BaseModel):
@@ -121,7 +127,24 @@ def _validate(mf: MissionFile, path: str) -> Scenario:
                 raise MissionFileError(f"{path}: field 'events.{i}': unknown uav {uav}")
         if e.at_s > mf.duration_s:
             raise MissionFileError(f"{path}: field 'events.{i}.at_s': {e.at_s} is after duration_s {mf.duration_s}")
+    _warn_slack(mf, radio, events, path)
     return Scenario(mf, radio, events, str(path))
+
+
+def _warn_slack(mf: MissionFile, radio: RadioSpec, events: list, path: str) -> None:
+    """Warn loudly (SlackWarning and the log) when a radio setting of the scenario leaves
+    fewer than 3 heartbeats of slack in Δ: false losses there are orders of magnitude
+    more frequent (docs/protocol.md, Slack). A warning, not a refusal: tests and soaks
+    run such settings on purpose."""
+    cfg = mf.protocol
+    settings = [("radio", radio.latency_s, radio.jitter_s)]
+    settings += [(f"events.{i} (latency)", e.latency_s, e.jitter_s) for i, e in enumerate(events) if isinstance(e, LatencyEvent)]
+    for where, latency, jitter in settings:
+        msg = cfg.slack_warning(max(latency, cfg.expected_latency_s), jitter)
+        if msg is not None:
+            text = f"{path}: fields '{where}.latency_s', '{where}.jitter_s', 'protocol': {msg}"
+            logging.getLogger(__name__).warning(text)
+            warnings.warn(text, SlackWarning, stacklevel=3)
 
 
 def _uavs_named(e) -> list[int]:

@@ -6,7 +6,11 @@ of small multicopters elsewhere; docs/protocol.md explains each choice.
 """
 from __future__ import annotations
 
+import math
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+MIN_SLACK_HEARTBEATS = 3  # below this, false losses under radio loss rise by orders of magnitude (docs/protocol.md)
 
 
 class ProtocolConfig(BaseModel):
@@ -25,6 +29,7 @@ class ProtocolConfig(BaseModel):
     datagram_budget_bytes: int = Field(1400, ge=128, le=65000, description="largest heartbeat datagram; bigger tables are split")
     max_swarm_size: int = Field(256, ge=1, le=4096, description="bound on the peer table (memory and CPU bound under floods)")
     max_clock_skew_s: float = Field(2.0, ge=0, le=3600, description="bound on how far UAV clocks disagree: entries stamped further than this in our future are refused and counted")
+    expected_latency_s: float = Field(0.0, ge=0, le=10, description="one-way radio delay plus jitter the deployment expects: only checked against Δ (slack), never used to decide")
     safety_radius_m: float = Field(15.0, ge=0, le=1000, description="avoidance: each UAV's protected radius (pairs keep 2× this)")
     avoidance_margin_m: float = Field(3.0, ge=0, le=100, description="avoidance: added to the safety radius for lag and heartbeat age (contact = 2 × (radius + margin))")
     layer_separation_m: float = Field(10.0, ge=0, le=1000, description="avoidance: UAVs further apart vertically are on other layers")
@@ -50,6 +55,21 @@ class ProtocolConfig(BaseModel):
         if self.control_period_s > self.heartbeat_period_s:
             raise ValueError("control_period_s must not exceed heartbeat_period_s")
         return self
+
+    def slack_heartbeats(self, latency_s: float, jitter_s: float = 0.0) -> int:
+        """n = ⌊(Δ − latency − jitter − control period) / T⌋: heartbeats that may be lost in a
+        row before a live UAV is declared lost."""
+        return math.floor((self.lost_after_s - latency_s - jitter_s - self.control_period_s) / self.heartbeat_period_s + 1e-9)
+
+    def slack_warning(self, latency_s: float, jitter_s: float = 0.0) -> str | None:
+        """A message naming the fields when the slack is below MIN_SLACK_HEARTBEATS, else None."""
+        n = self.slack_heartbeats(latency_s, jitter_s)
+        if n >= MIN_SLACK_HEARTBEATS:
+            return None
+        return (f"only {n} heartbeat(s) of slack in Δ (need {MIN_SLACK_HEARTBEATS}): "
+                f"n = ⌊(Δ {self.lost_after_s:g} s − latency {latency_s:g} s − jitter {jitter_s:g} s − "
+                f"control_period_s {self.control_period_s:g} s) / heartbeat_period_s {self.heartbeat_period_s:g} s⌋ = {n}; "
+                f"expect false losses under radio loss: raise lost_after_periods or lower heartbeat_period_s")
 
     def summary(self) -> dict:
         """Parameters as they appear in a run's summary.json."""

@@ -65,3 +65,30 @@ def test_uav_launch_exits_2_on_a_bad_file(tmp_path, capsys):
     f.write_text(GOOD.replace("priority = 1", "priority = 0"))
     assert launch([str(f), "--virtual", "--out", str(tmp_path / "run")]) == 2
     assert "targets.0.priority" in capsys.readouterr().err
+
+
+def test_too_little_slack_in_delta_is_warned_about_with_the_file_and_fields():
+    import pytest as _pytest
+
+    from launcher.scenario import SlackWarning
+    from tests.unit.swarms import build
+
+    # n = ⌊(4 − 1.5 − 0.2 − 0.2) / 1⌋ = 2
+    with _pytest.warns(SlackWarning, match=r"<scenario>: fields 'radio.latency_s', 'radio.jitter_s', 'protocol': only 2 heartbeat"):
+        build(uavs=[(1, (0.0, 0.0), 0)], targets=[(0, 1, (0.0, 0.0))], latency_s=1.5, jitter_s=0.2)
+    with _pytest.warns(SlackWarning, match=r"events.0 \(latency\)"):
+        build(uavs=[(1, (0.0, 0.0), 0)], targets=[(0, 1, (0.0, 0.0))],
+              events=[{"at_s": 1.0, "action": "latency", "latency_s": 2.0}])
+    import warnings as _warnings
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("error", SlackWarning)  # n = ⌊(4 − 0.5 − 0.2) / 1⌋ = 3: fine
+        build(uavs=[(1, (0.0, 0.0), 0)], targets=[(0, 1, (0.0, 0.0))], latency_s=0.5)
+
+
+def test_expected_latency_enters_the_slack_of_a_deployment():
+    from agent.protocol.config import ProtocolConfig
+
+    assert ProtocolConfig().slack_heartbeats(0.0) == 3
+    cfg = ProtocolConfig(expected_latency_s=1.0)
+    assert cfg.slack_heartbeats(cfg.expected_latency_s) == 2
+    assert "only 2 heartbeat(s)" in cfg.slack_warning(cfg.expected_latency_s)
