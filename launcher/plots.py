@@ -28,7 +28,7 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle, Patch  # noqa: E402
 
-from launcher.rundir import read_run  # noqa: E402
+from launcher.rundir import TelemetryRow, read_run  # noqa: E402
 
 if TYPE_CHECKING:
     from launcher.scenario import Scenario
@@ -94,14 +94,14 @@ class _Run:
 
 def _load(run_dir: Path) -> _Run:
     summary, events, telemetry = read_run(run_dir)
-    rows: dict[int, list[tuple]] = defaultdict(list)
+    rows: dict[int, list[TelemetryRow]] = defaultdict(list)
     for r in telemetry:
-        rows[r[1]].append(r)
+        rows[r.uav].append(r)
     tracks = {}
     for uav, rs in rows.items():
-        rs.sort(key=lambda r: r[0])
-        num = np.array([(r[0], r[2], r[3], r[4], r[9]) for r in rs], dtype=float)
-        tracks[uav] = _Track(num[:, 0], num[:, 1], num[:, 2], num[:, 3], np.array([r[8] for r in rs], dtype=object), num[:, 4].astype(int))
+        rs.sort(key=lambda r: r.t)
+        num = np.array([(r.t, r.x, r.y, r.z, r.target) for r in rs], dtype=float)
+        tracks[uav] = _Track(num[:, 0], num[:, 1], num[:, 2], num[:, 3], np.array([r.mode for r in rs], dtype=object), num[:, 4].astype(int))
     return _Run(summary, events, tracks)
 
 

@@ -34,7 +34,7 @@ from launcher.live import LiveView
 from launcher.medium import DEFAULT_CONTROL as MEDIUM_CONTROL
 from launcher.medium import sysid_map
 from launcher.procs import Child, ChildCrashed, Supervisor, free_port, free_port_block, prefer_port
-from launcher.rundir import write_run
+from launcher.rundir import TelemetryRow, write_run
 from launcher.scenario import EndEvent, InsertEvent, Scenario, load_scenario
 from launcher.summary import summarize
 from sitl.control import request_sync
@@ -387,11 +387,11 @@ class RealRun:
             self.view.log(text)
 
 
-def _row(t: float, uav: int, v: dict, st: dict | None) -> tuple:
+def _row(t: float, uav: int, v: dict, st: dict | None) -> TelemetryRow:
     loc, vel = v["local"], v["velocity"]
     mode = st["mode"] if st else "GROUND"
     target = st.get("target") if st else None
-    return (t, uav, loc["x"], loc["y"], loc["z"], vel["vx"], vel["vy"], vel["vz"], mode, -1 if target is None else int(target))
+    return TelemetryRow(t, uav, loc["x"], loc["y"], loc["z"], vel["vx"], vel["vy"], vel["vz"], mode, -1 if target is None else int(target))
 
 
 LOG_ONLY_KEYS = ("event", "level", "ts", "src")

@@ -4,12 +4,28 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
-from typing import Any
-
-from launcher.virtual import TELEMETRY_COLUMNS
+from typing import Any, NamedTuple
 
 
-def write_run(out: Path, summary: dict[str, Any], events: list[dict], telemetry: list[tuple]) -> None:
+class TelemetryRow(NamedTuple):
+    """One UAV's state at one telemetry instant: a line of telemetry.csv, in scenario seconds."""
+
+    t: float
+    uav: int
+    x: float
+    y: float
+    z: float
+    vx: float
+    vy: float
+    vz: float
+    mode: str  # the heartbeat Mode's name
+    target: int  # -1: none
+
+
+TELEMETRY_COLUMNS = TelemetryRow._fields
+
+
+def write_run(out: Path, summary: dict[str, Any], events: list[dict], telemetry: list[TelemetryRow]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     with (out / "events.jsonl").open("w") as f:
@@ -21,7 +37,7 @@ def write_run(out: Path, summary: dict[str, Any], events: list[dict], telemetry:
         w.writerows(telemetry)
 
 
-def read_run(run: Path) -> tuple[dict[str, Any], list[dict], list[tuple]]:
+def read_run(run: Path) -> tuple[dict[str, Any], list[dict], list[TelemetryRow]]:
     summary = json.loads((run / "summary.json").read_text())
     events = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines() if line]
     telemetry = []
@@ -29,5 +45,7 @@ def read_run(run: Path) -> tuple[dict[str, Any], list[dict], list[tuple]]:
         r = csv.reader(f)
         next(r)
         for row in r:
-            telemetry.append((float(row[0]), int(row[1]), *map(float, row[2:8]), row[8], int(row[9])))
+            t, uav, x, y, z, vx, vy, vz, mode, target = row
+            telemetry.append(TelemetryRow(float(t), int(uav), float(x), float(y), float(z), float(vx), float(vy), float(vz),
+                                          mode, int(target)))
     return summary, events, telemetry

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from launcher.rundir import TelemetryRow
 from launcher.scenario import CutEvent, Scenario
 
 AIRBORNE_M = 10.0  # pairs count for separation once both are this high
@@ -21,17 +22,17 @@ def _first(events: list[dict], pred) -> dict | None:
     return next((e for e in events if pred(e)), None)
 
 
-def _targets_at(telemetry: list[tuple], t: float) -> dict[int, int | None]:
+def _targets_at(telemetry: list[TelemetryRow], t: float) -> dict[int, int | None]:
     """Each UAV's target at the last telemetry sample not after t."""
     out: dict[int, int | None] = {}
     for row in telemetry:
-        if row[0] > t + 1e-9:
+        if row.t > t + 1e-9:
             break
-        out[row[1]] = None if row[9] < 0 else row[9]
+        out[row.uav] = None if row.target < 0 else row.target
     return out
 
 
-def losses(scn: Scenario, events: list[dict], telemetry: list[tuple]) -> list[dict]:
+def losses(scn: Scenario, events: list[dict], telemetry: list[TelemetryRow]) -> list[dict]:
     cuts = [e for e in scn.events if isinstance(e, CutEvent) and e.action == "cut"]
     out = []
     for cut in cuts:
@@ -57,15 +58,15 @@ def losses(scn: Scenario, events: list[dict], telemetry: list[tuple]) -> list[di
     return out
 
 
-def min_separation(telemetry: list[tuple], layer_separation_m: float) -> tuple[float | None, list[dict]]:
+def min_separation(telemetry: list[TelemetryRow], layer_separation_m: float) -> tuple[float | None, list[dict]]:
     """Minimum horizontal distance of same-layer airborne pairs, and where it was."""
-    by_t: dict[float, list[tuple]] = defaultdict(list)
+    by_t: dict[float, list[TelemetryRow]] = defaultdict(list)
     for row in telemetry:
-        by_t[row[0]].append(row)
+        by_t[row.t].append(row)
     best = math.inf
     where: dict | None = None
     for t, rows in by_t.items():
-        a = np.array([(r[2], r[3], r[4]) for r in rows])
+        a = np.array([(r.x, r.y, r.z) for r in rows])
         if len(a) < 2:
             continue
         dx = a[:, None, 0] - a[None, :, 0]
@@ -79,16 +80,16 @@ def min_separation(telemetry: list[tuple], layer_separation_m: float) -> tuple[f
             i, j = np.unravel_index(np.argmin(np.where(ok, hd, np.inf)), hd.shape)
             if hd[i, j] < best:
                 best = float(hd[i, j])
-                where = {"t": t, "uavs": [rows[i][1], rows[j][1]]}
+                where = {"t": t, "uavs": [rows[i].uav, rows[j].uav]}
     return (None if best == math.inf else round(best, 3)), ([where] if where else [])
 
 
-def obstacle_clearance(scn: Scenario, telemetry: list[tuple]) -> float | None:
+def obstacle_clearance(scn: Scenario, telemetry: list[TelemetryRow]) -> float | None:
     """Smallest distance from an airborne UAV's centre to an obstacle's edge (negative: inside)."""
     obs = scn.mission_file.obstacles
     if not obs or not telemetry:
         return None
-    a = np.array([(r[2], r[3], r[4]) for r in telemetry])
+    a = np.array([(r.x, r.y, r.z) for r in telemetry])
     a = a[a[:, 2] >= AIRBORNE_M]
     if len(a) == 0:
         return None
@@ -98,7 +99,7 @@ def obstacle_clearance(scn: Scenario, telemetry: list[tuple]) -> float | None:
     return round(float(gap.min()), 3)
 
 
-def final_assignment(scn: Scenario, telemetry: list[tuple]) -> dict[str, int | None]:
+def final_assignment(scn: Scenario, telemetry: list[TelemetryRow]) -> dict[str, int | None]:
     last = _targets_at(telemetry, math.inf)
     out: dict[str, int | None] = {str(t.id): None for t in scn.mission_file.targets}
     for uav, tgt in sorted(last.items()):
@@ -108,7 +109,7 @@ def final_assignment(scn: Scenario, telemetry: list[tuple]) -> dict[str, int | N
     return out
 
 
-def check_invariants(scn: Scenario, events: list[dict], telemetry: list[tuple], loss_list: list[dict], min_sep: float | None, clearance: float | None = None) -> list[str]:
+def check_invariants(scn: Scenario, events: list[dict], telemetry: list[TelemetryRow], loss_list: list[dict], min_sep: float | None, clearance: float | None = None) -> list[str]:
     cfg = scn.mission_file.protocol
     v = []
     last = _targets_at(telemetry, math.inf)
@@ -140,23 +141,23 @@ def check_invariants(scn: Scenario, events: list[dict], telemetry: list[tuple], 
     return v
 
 
-def _homecoming(scn: Scenario, telemetry: list[tuple]) -> list[str]:
+def _homecoming(scn: Scenario, telemetry: list[TelemetryRow]) -> list[str]:
     """After an ``end`` event every UAV must be landed at its home by the end of the run."""
     if not any(getattr(e, "action", None) == "end" for e in scn.events):
         return []
-    last: dict[int, tuple] = {}
+    last: dict[int, TelemetryRow] = {}
     for row in telemetry:
-        last[row[1]] = row
+        last[row.uav] = row
     homes = {u.id: u.home for u in scn.mission_file.uavs}
     out = []
     for uav, row in sorted(last.items()):
         hx, hy = homes[uav]
-        if math.hypot(row[2] - hx, row[3] - hy) > 5.0 or row[4] > 1.0:
-            out.append(f"UAV {uav} not landed at home at the end (at {row[2]:.1f}, {row[3]:.1f}, {row[4]:.1f})")
+        if math.hypot(row.x - hx, row.y - hy) > 5.0 or row.z > 1.0:
+            out.append(f"UAV {uav} not landed at home at the end (at {row.x:.1f}, {row.y:.1f}, {row.z:.1f})")
     return out
 
 
-def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry: list[tuple], wall_s: float | None = None) -> dict[str, Any]:
+def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry: list[TelemetryRow], wall_s: float | None = None) -> dict[str, Any]:
     mf = scn.mission_file
     loss_list = losses(scn, events, telemetry)
     min_sep, where = min_separation(telemetry, mf.protocol.layer_separation_m)

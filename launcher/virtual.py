@@ -14,8 +14,10 @@ import numpy as np
 
 from agent.protocol import heartbeat as hb
 from agent.protocol.core import Agent, Setpoint, VehicleSample
+from agent.protocol.events import SetpointKind
 from agent.protocol.mission import Mission
 from launcher.radio import LinkConditions, RadioModel
+from launcher.rundir import TelemetryRow
 from launcher.scenario import (
     CutEvent,
     EndEvent,
@@ -50,10 +52,7 @@ class RunRecord:
     """What a run produced, in scenario seconds: protocol events and telemetry rows."""
 
     events: list[dict[str, Any]] = field(default_factory=list)
-    telemetry: list[tuple] = field(default_factory=list)
-
-
-TELEMETRY_COLUMNS = ("t", "uav", "x", "y", "z", "vx", "vy", "vz", "mode", "target")
+    telemetry: list[TelemetryRow] = field(default_factory=list)
 
 
 class VirtualSwarm:
@@ -188,14 +187,14 @@ class VirtualSwarm:
     def _command(self, u: SimUav, sp: Setpoint) -> model.Command:
         """Fly a setpoint as the vehicle driver would: take off vertically, then track; RTL lands at home."""
         s = u.state
-        if sp.kind == "land":
+        if sp.kind is SetpointKind.LAND:
             u.landed = True
             return model.goto(s.x, s.y, 0.0, sp.speed)
         if not u.airborne_once:
             if s.z < 0.95 * sp.z:
                 return model.goto(s.x, s.y, sp.z, sp.speed)
             u.airborne_once = True
-        if sp.kind == "velocity":
+        if sp.kind is SetpointKind.VELOCITY:
             return model.velocity(sp.vx, sp.vy, sp.vz)
         return model.goto(sp.x, sp.y, sp.z, sp.speed)
 
@@ -208,6 +207,7 @@ class VirtualSwarm:
             u = self.uavs[uav]
             s = u.state
             a = u.agent
-            self.record.telemetry.append(
-                (round(self.t, 3), uav, round(s.x, 3), round(s.y, 3), round(s.z, 3), round(s.vx, 3), round(s.vy, 3), round(s.vz, 3), a.mode().name, -1 if a.target is None else a.target)
-            )
+            self.record.telemetry.append(TelemetryRow(
+                round(self.t, 3), uav, round(s.x, 3), round(s.y, 3), round(s.z, 3), round(s.vx, 3), round(s.vy, 3),
+                round(s.vz, 3), a.mode().name, -1 if a.target is None else a.target,
+            ))

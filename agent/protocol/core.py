@@ -18,6 +18,7 @@ from agent.protocol.autopilot import GuidedCopter
 from agent.protocol.avoidance import AvoidanceParams, choose_velocity
 from agent.protocol.config import ProtocolConfig
 from agent.protocol.detection import SelfWatch, suspect_stale
+from agent.protocol.events import Event, EventKind, FlightPhase, SetpointKind
 from agent.protocol.fusion import HeartbeatTable
 from agent.protocol.heartbeat import COST, NONE_ID, VX, VZ, Mode, Status, X, Y, Z
 from agent.protocol.mission import Mission, TargetTracker
@@ -49,9 +50,9 @@ class VehicleSample:
 
 @dataclass(frozen=True, slots=True)
 class Setpoint:
-    """What the vehicle should fly. kind: goto (position) | velocity | land (here, then disarm)."""
+    """What the vehicle should fly: a position (goto), a velocity, or land here and disarm."""
 
-    kind: str
+    kind: SetpointKind
     x: float = 0.0
     y: float = 0.0
     z: float = 0.0
@@ -61,26 +62,11 @@ class Setpoint:
     speed: float | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class Event:
-    t: float
-    kind: str
-    uav: int
-    fields: dict[str, Any]
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"t": round(self.t, 6), "kind": self.kind, "uav": self.uav, **self.fields}
-
-
 @dataclass
 class Output:
     datagrams: list[bytes] = field(default_factory=list)
     setpoint: Setpoint | None = None
     events: list[Event] = field(default_factory=list)
-
-
-def _opt(v: int) -> int | None:
-    return None if v == NONE_ID else int(v)
 
 
 class Agent:
@@ -108,9 +94,8 @@ class Agent:
         self.sample_t = 0.0
         self.link_up = True
         self.watch = SelfWatch(config.lost_after_s)
-        self.cut_off = False
-        self.rtl = False
-        self.landing = False
+        self.cut_off = False  # connectivity (the heartbeat's CUT_OFF bit); the flight follows ``phase``
+        self.phase = FlightPhase.MISSION
         self.arrived = False
         self.replacement = Replacement(uav_id, mission, config)
         self.recovery = Recovery(settle_s=config.heartbeat_period_s)
@@ -214,7 +199,7 @@ class Agent:
         if len(flipped):
             uavs = self.table.rows["uav"][flipped]
             for uav, lost in zip(uavs.tolist(), lost_now.tolist()):
-                self._emit(now, "lost" if lost else "cleared", subject=uav, via="heartbeat")
+                self._emit(now, EventKind.LOST if lost else EventKind.CLEARED, subject=uav, via="heartbeat")
 
     def update_vehicle(self, now: float, sample: VehicleSample) -> None:
         self.sample, self.sample_t = sample, now
@@ -225,13 +210,13 @@ class Agent:
         """A down vehicle link freezes the own entry's GPS time: the swarm sees it go stale."""
         if up != self.link_up:
             self.link_up = up
-            self._emit(now, "vehicle_link_up" if up else "vehicle_link_down")
+            self._emit(now, EventKind.VEHICLE_LINK_UP if up else EventKind.VEHICLE_LINK_DOWN)
 
     def command_rtl(self, now: float) -> None:
-        if not self.rtl:
-            self.rtl = True
+        if not self.phase.homebound:
+            self.phase = FlightPhase.RETURNING
             self.replacement.abandon()
-            self._emit(now, "rtl")
+            self._emit(now, EventKind.RTL)
 
     # -- the tick ----------------------------------------------------------------
     def tick(self, now: float) -> Output:
@@ -240,7 +225,7 @@ class Agent:
         self._watch_self(now)
         sp = None
         if self.sample is not None:
-            fly_to, waiting = (None, False) if (self.cut_off or self.rtl) else self._protocol(now)
+            fly_to, waiting = self._protocol(now) if self.phase is FlightPhase.MISSION else (None, False)
             sp = self._avoiding(self._setpoint(fly_to, waiting))
         out = Output(setpoint=sp)
         if self.next_hb is None or now >= self.next_hb:
@@ -277,41 +262,44 @@ class Agent:
         if due is None or now_us - due <= 0:
             return
         for uav in suspect_stale(self.table, now_us, self._lost_us).tolist():
-            self._emit(now, "suspected", subject=uav)
-            self._emit(now, "lost", subject=uav, via="timeout")
+            self._emit(now, EventKind.SUSPECTED, subject=uav)
+            self._emit(now, EventKind.LOST, subject=uav, via="timeout")
 
     def _watch_self(self, now: float) -> None:
         cut = self.watch.cut_off(now, self.table.echo_lost)
         if cut and not self.cut_off:
             self.cut_off = True
-            self._emit(now, "self_cut_off", target=self.target, echo_lost=self.table.echo_lost)
+            if self.phase is FlightPhase.MISSION:
+                self.phase = FlightPhase.SAFE_HOLD
+            self._emit(now, EventKind.SELF_CUT_OFF, target=self.target, echo_lost=self.table.echo_lost)
             self._drop_target()
             self.recovery.finish()
             self.hold_xy = self._xy()
             self.layer_z = self.cfg.safe_altitude_m
         elif not cut and self.cut_off:
             self.cut_off = False
-            self._emit(now, "reconnected")
-            self._emit(now, "recovery_started", **self.recovery.start(now, "reconnected"))
+            if self.phase is FlightPhase.SAFE_HOLD:
+                self.phase = FlightPhase.MISSION
+            self._emit(now, EventKind.RECONNECTED)
+            self._emit(now, EventKind.RECOVERY_STARTED, **self.recovery.start(now, "reconnected"))
 
     def _protocol(self, now: float) -> tuple[int | None, bool]:
         """Auto-replacement and recovery for this tick; returns (contention target to fly to, waiting)."""
         if not self.watch.settled(now):
             return None, False  # alone, or just joined: the table does not yet show who holds what
         if self.target is None and not self.recovery.active:
-            self._emit(now, "recovery_started", **self.recovery.start(now, "unassigned"))
+            self._emit(now, EventKind.RECOVERY_STARTED, **self.recovery.start(now, "unassigned"))
         if self.recovery.active and not self.recovery.ready(now):
             return None, False
         if not self._worth_a_look():
             return None, False
         me, peers = self._peers()
         d = self.replacement.step(now, me, peers)
-        for kind, fields in d.events:
-            self._emit(now, kind, **fields)
+        self._events += d.events
         if d.yielded is not None:
             self._drop_target()
             self.hold_xy = self._xy()
-            self._emit(now, "recovery_started", **self.recovery.start(now, "yielded"))
+            self._emit(now, EventKind.RECOVERY_STARTED, **self.recovery.start(now, "yielded"))
         if d.took is not None:
             self._take(now, d.took, d.took_cost)
         return d.fly_to, d.waiting
@@ -382,10 +370,10 @@ class Agent:
         self.tracker = TargetTracker(self.mission.targets[target])
         self.arrived = True
         self.layer_z = self.mission.altitude_m
-        self._emit(now, "target_taken", target=target, previous=old, replaced=self.replaced, cost=self.claim_cost)
+        self._emit(now, EventKind.TARGET_TAKEN, target=target, previous=old, replaced=self.replaced, cost=self.claim_cost)
         if self.recovery.active:
             self.recovery.finish()
-            self._emit(now, "recovery_done", target=target)
+            self._emit(now, EventKind.RECOVERY_DONE, target=target)
 
     def _last_holder(self, target: int) -> int | None:
         view = self.table.view
@@ -408,35 +396,35 @@ class Agent:
     def _setpoint(self, fly_to: int | None, waiting: bool) -> Setpoint:
         alt = self.layer_z
         speed = self.cfg.cruise_speed_mps
-        if self.rtl:
+        if self.phase.homebound:
             # Fly home on the layer with avoidance, then land: a plain autopilot RTL would not avoid anyone.
             hx, hy = self.mission.homes.get(self.id, self._xy())
             x, y = self._xy()
-            if not self.landing and math.hypot(hx - x, hy - y) > self.cfg.arrival_radius_m:
-                return Setpoint("goto", hx, hy, alt, speed=speed)
-            self.landing = True  # once over home, land whatever drifts: never climb back up
-            return Setpoint("land", hx, hy, 0.0, speed=speed)
-        if self.cut_off:
+            if self.phase is FlightPhase.RETURNING and math.hypot(hx - x, hy - y) > self.cfg.arrival_radius_m:
+                return Setpoint(SetpointKind.GOTO, hx, hy, alt, speed=speed)
+            self.phase = FlightPhase.LANDING  # once over home, land whatever drifts: never climb back up
+            return Setpoint(SetpointKind.LAND, hx, hy, 0.0, speed=speed)
+        if self.phase is FlightPhase.SAFE_HOLD:
             hx, hy = self.hold_xy or self._xy()
-            return Setpoint("goto", hx, hy, self.cfg.safe_altitude_m, speed=speed)
+            return Setpoint(SetpointKind.GOTO, hx, hy, self.cfg.safe_altitude_m, speed=speed)
         x, y = self._xy()
         if fly_to is not None:
             rx, ry = self.mission.targets[fly_to].reference
-            return Setpoint("goto", rx, ry, alt, speed=speed)
+            return Setpoint(SetpointKind.GOTO, rx, ry, alt, speed=speed)
         if waiting or self.tracker is None:
             hx, hy = self.hold_xy or (x, y)
             self.hold_xy = (hx, hy)
-            return Setpoint("goto", hx, hy, alt, speed=speed)
+            return Setpoint(SetpointKind.GOTO, hx, hy, alt, speed=speed)
         self.hold_xy = None
         wx, wy = self.tracker.waypoint(x, y, self.cfg.arrival_radius_m)
         if not self.arrived and math.hypot(self.tracker.target.reference[0] - x, self.tracker.target.reference[1] - y) <= self.cfg.arrival_radius_m:
             self.arrived = True
-        return Setpoint("goto", wx, wy, alt, speed=speed)
+        return Setpoint(SetpointKind.GOTO, wx, wy, alt, speed=speed)
 
     def _avoiding(self, sp: Setpoint) -> Setpoint:
         """§5: replace a straight flight by the nearest velocity clear of UAVs and obstacles, when one is needed."""
         s = self.sample
-        if not self.cfg.avoidance_enabled or sp.kind != "goto" or s is None or not s.airborne:
+        if not self.cfg.avoidance_enabled or sp.kind is not SetpointKind.GOTO or s is None or not s.airborne:
             return sp
         if s.z - sp.z > self.cfg.layer_separation_m / 2 and self._layer_occupied(s.x, s.y, sp.z):
             sp = replace(sp, z=s.z)  # velocity obstacles are horizontal: enter a layer only where it is clear
@@ -460,7 +448,7 @@ class Agent:
             v = choose_velocity(self.id, here, moving, slow, ids, pos, vel, obstacles, self._avoid)
             if v[0] == slow[0] and v[1] == slow[1]:
                 return sp  # the braking approach is clear: the autopilot stops on the point
-        return Setpoint("velocity", sp.x, sp.y, sp.z, float(v[0]), float(v[1]), want[2], sp.speed)
+        return Setpoint(SetpointKind.VELOCITY, sp.x, sp.y, sp.z, float(v[0]), float(v[1]), want[2], sp.speed)
 
     def _neighbours(self, s: VehicleSample, desired: tuple[float, float]) -> tuple[Sequence, Sequence, Sequence]:
         """Same-layer, live, fresh neighbours near us, or none if no conflict lies within the horizon.
@@ -586,9 +574,10 @@ class Agent:
         return o[near] if near else _NO_OBSTACLES
 
     def mode(self) -> Mode:
-        if self.rtl:
+        """The heartbeat's mode field: the flight phase, and within the mission what the protocol is at."""
+        if self.phase.homebound:
             return Mode.RTL
-        if self.cut_off:
+        if self.phase is FlightPhase.SAFE_HOLD:
             return Mode.SAFE_HOLD
         if self.replacement.contention is not None:
             return Mode.CONTENDING
@@ -631,7 +620,7 @@ class Agent:
         self.counters["datagrams_out"] += len(dgs)
         return dgs
 
-    def _emit(self, now: float, kind: str, **fields: Any) -> None:
+    def _emit(self, now: float, kind: EventKind, **fields: Any) -> None:
         self._events.append(Event(now, kind, self.id, fields))
 
     # -- introspection -----------------------------------------------------------

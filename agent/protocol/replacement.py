@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from agent.protocol.config import ProtocolConfig
+from agent.protocol.events import Event, EventKind
 from agent.protocol.mission import Mission, Target
 
 
@@ -57,14 +59,15 @@ class Contention:
 
 @dataclass
 class Decision:
-    """What the contention concluded this tick."""
+    """What the contention concluded this tick (at ``t``), with the events it reports."""
 
+    t: float = 0.0
     fly_to: int | None = None  # target to fly toward (None: hold position while contending, or not contending)
     waiting: bool = False
     took: int | None = None
     took_cost: float = 0.0
     yielded: int | None = None
-    events: list[tuple[str, dict]] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)
 
 
 def distance(p: Peer, t: Target) -> float:
@@ -120,7 +123,7 @@ class Replacement:
     # -- the tick -----------------------------------------------------------
     def step(self, now: float, me: Peer, peers: list[Peer]) -> Decision:
         """Run one iteration of Fig. 4-6 for this UAV; ``peers`` are the other live UAVs."""
-        d = Decision()
+        d = Decision(now)
         if me.target is not None and self._must_yield(me, peers, d):
             return d
         if self.contention is None:
@@ -134,7 +137,7 @@ class Replacement:
         if rivals and any((p.cost, p.uav) < (me.cost, me.uav) for p in rivals):
             keeper = min(rivals, key=lambda p: (p.cost, p.uav))
             d.yielded = me.target
-            d.events.append(("claim_yielded", {"target": me.target, "to": keeper.uav, "cost": me.cost}))
+            self._report(d, EventKind.CLAIM_YIELDED, target=me.target, to=keeper.uav, cost=me.cost)
             self.abandon()
             return True
         return False
@@ -147,7 +150,7 @@ class Replacement:
         cost = f32(distance(me, t))
         settle = self.cfg.contention_settle_periods * self.cfg.heartbeat_period_s
         self.contention = Contention(t.id, cost, now, now + settle)
-        d.events.append(("contention_entered", {"target": t.id, "cost": cost}))
+        self._report(d, EventKind.CONTENTION_ENTERED, target=t.id, cost=cost)
 
     def _contend(self, now: float, me: Peer, peers: list[Peer], d: Decision) -> None:
         c = self.contention
@@ -172,7 +175,7 @@ class Replacement:
             return
         if dist <= self.cfg.arrival_radius_m:
             d.took, d.took_cost = c.target, c.cost
-            d.events.append(("contention_won", {"target": c.target, "cost": c.cost}))
+            self._report(d, EventKind.CONTENTION_WON, target=c.target, cost=c.cost)
             self.contention = None
             self.withdrawn.pop(t.id, None)
             return
@@ -185,14 +188,19 @@ class Replacement:
         rank = sum(1 for p in ties if p.uav < me.uav)
         if rank:
             c.wait_until += rank * self.cfg.conflict_time_interval_s
-            d.events.append(("conflict_wait", {"target": c.target, "cost": c.cost, "rank": rank, "wait_s": rank * self.cfg.conflict_time_interval_s}))
+            self._report(d, EventKind.CONFLICT_WAIT, target=c.target, cost=c.cost, rank=rank,
+                         wait_s=rank * self.cfg.conflict_time_interval_s)
 
     def _withdraw(self, d: Decision, reason: str, rival: int, rival_cost: float) -> None:
         c = self.contention
         assert c is not None
-        d.events.append(("contention_withdrawn", {"target": c.target, "cost": c.cost, "reason": reason, "rival": rival, "rival_cost": rival_cost}))
+        self._report(d, EventKind.CONTENTION_WITHDRAWN, target=c.target, cost=c.cost, reason=reason, rival=rival,
+                     rival_cost=rival_cost)
         self.withdrawn[c.target] = rival
         self.contention = None
+
+    def _report(self, d: Decision, kind: EventKind, **fields: Any) -> None:
+        d.events.append(Event(d.t, kind, self.own_id, fields))
 
     def abandon(self) -> None:
         """Drop any contention (cut off, mission end, yielding)."""
