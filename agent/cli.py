@@ -70,11 +70,11 @@ def parse_options(argv: list[str] | None):
         raise UsageError(f"--id: {args.id!r} is not an integer") from None
     if not 0 <= uav_id < 0xFFFF:
         raise UsageError(f"--id: {uav_id} out of range 0..65534")
-    from agent.vehicle.driver import ConnectionError_, parse_connection  # here, after entry() chose the imports
+    from agent.vehicle.connection import ConnectionStringError, parse_connection  # here, after entry() chose the imports
 
     try:
         conn = parse_connection(args.mavlink)
-    except ConnectionError_ as exc:
+    except ConnectionStringError as exc:
         raise UsageError(f"--mavlink: {exc}") from None
     try:
         peers = parse_peers(args.peers)

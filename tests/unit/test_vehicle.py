@@ -18,16 +18,11 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.protocol.core import Setpoint as Sp
-from agent.vehicle.driver import (
-    GUIDED,
-    LOITER,
-    MASK_POSITION,
-    MASK_VELOCITY,
-    RTL,
-    ConnectionError_,
-    VehicleDriver,
-    parse_connection,
-)
+from agent.vehicle.driver import VehicleDriver
+from agent.vehicle.connection import ConnectionStringError, parse_connection
+from agent.vehicle.messages import MASK_POSITION, MASK_VELOCITY
+from mavkit.modes import CopterMode
+GUIDED, LOITER, RTL = CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL
 from mavkit.geo import Origin
 
 WAIT_S = 20.0
@@ -270,7 +265,7 @@ def test_parse_connection() -> None:
     ],
 )
 def test_parse_connection_errors(text: str, fragment: str) -> None:
-    with pytest.raises(ConnectionError_, match=fragment):
+    with pytest.raises(ConnectionStringError, match=fragment):
         parse_connection(text)
 
 
@@ -306,8 +301,8 @@ async def test_bring_up_over_tcp_and_fly_setpoints() -> None:
         m = ap.setpoints[-1]
         assert (m.vx, m.vy, m.vz) == pytest.approx((2.0, 1.0, -0.5))  # NED
 
-        d.set_setpoint(Sp("rtl"))
-        await wait_for(lambda: ap.mode == RTL and d.status()["mode"] == "RTL", what="RTL")
+        d.set_setpoint(Sp("land"))
+        await wait_for(lambda: ap.mode == 9 and d.status()["mode"] == "LAND", what="RTL")
         assert not task.done()
 
 
@@ -525,7 +520,7 @@ async def test_a_tcp_link_that_reaches_itself_is_refused_and_reports_nothing(mon
     simultaneous open); the agent would then wait for its own HEARTBEATs forever."""
     import socket
 
-    from agent.vehicle.driver import _TcpLink
+    from agent.vehicle.links import TcpLink as _TcpLink
 
     loop = asyncio.get_running_loop()
     real = loop.create_connection
