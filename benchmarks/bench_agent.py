@@ -35,6 +35,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 BIN = Path(sys.executable).parent
 PERIOD_S = 0.5
 
@@ -84,7 +86,7 @@ def sender(n: int, port: int, period: float, relay: str, seconds: float) -> None
             now_us = int(time.time() * 1e6)
             entries["gps_us"] = now_us
             others = entries[:0] if relay == "own" else (entries[:i] if i == n - 1 else
-                                                        hb.np.concatenate((entries[:i], entries[i + 1:])))
+                                                        np.concatenate((entries[:i], entries[i + 1:])))
             for dg in hb.encode(1000 + i, seqs[i], now_us, entries[i:i + 1], others):
                 s.sendto(dg, dest)
                 seqs[i] += 1

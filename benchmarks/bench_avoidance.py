@@ -18,7 +18,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agent.protocol.avoidance import AvoidanceParams, choose_velocity  # noqa: E402
+from agent.protocol.avoidance import AvoidanceParams, choose_velocity
 
 N_NEIGHBOURS = 100
 N_OBSTACLES = 10

@@ -12,6 +12,7 @@ per vehicle.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import random
 import selectors
@@ -73,10 +74,8 @@ def drain(socks: list[socket.socket], seconds: float) -> int:
     total, end = 0, time.monotonic() + seconds
     while (left := end - time.monotonic()) > 0:
         for key, _ in sel.select(timeout=min(left, 0.1)):
-            try:
+            with contextlib.suppress(BlockingIOError):
                 total += len(key.fileobj.recv(65536))  # type: ignore[union-attr]
-            except BlockingIOError:
-                pass
     sel.close()
     return total
 

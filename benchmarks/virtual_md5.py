@@ -26,7 +26,7 @@ CASES = ["paper-case1", "paper-case2", "paper-case3", "experiment-6uav", "quick"
 
 def fingerprint(name: str) -> tuple[str, str]:
     if name.startswith("grid-"):
-        from bench_core import big_swarm
+        from benchmarks.bench_core import big_swarm
 
         scn = scenario_from_dict(big_swarm(int(name.split("-")[1])))
     else:

@@ -33,7 +33,7 @@ import socket
 import sys
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -74,11 +74,12 @@ class Medium(asyncio.DatagramProtocol):
         self.listen: tuple[str, int] | None = None
 
     # -- datagrams ---------------------------------------------------------------------
-    def connection_made(self, transport) -> None:  # type: ignore[override]
-        self.transport = transport
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        # a datagram endpoint's transport (uvloop's is no asyncio.DatagramTransport subclass)
+        self.transport = cast(asyncio.DatagramTransport, transport)
         self.loop = asyncio.get_running_loop()
 
-    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
         self.counters["datagrams_in"] += 1
         sender = self._sender(data)
         if sender is None:
@@ -121,7 +122,7 @@ class Medium(asyncio.DatagramProtocol):
             return self.resolved[uav]
         host, port = self.agents[uav]
         try:
-            ip = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
+            ip = str(socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0])
         except OSError:
             return None
         self.resolved[uav] = (ip, port)
@@ -216,7 +217,7 @@ _OPS = {
 }
 
 
-async def serve_control(medium: Medium, host: str, port: int) -> asyncio.AbstractServer:
+async def serve_control(medium: Medium, host: str, port: int) -> asyncio.Server:
     """JSON-lines control server, the same protocol as uav-sitl's; raises OSError when the port is taken."""
     return await serve_json_lines(medium.handle, host, port)
 

@@ -9,6 +9,7 @@ each child also gets SIGTERM from the kernel if the launcher is killed outright.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import os
 import random
 import signal
@@ -18,7 +19,6 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
 
 # Linux: a child asks the kernel for SIGTERM when the launcher dies, even by SIGKILL (which no
 # finally block sees), then becomes the real command by exec. A shim instead of preexec_fn,
@@ -34,8 +34,7 @@ _DEATH_SIGNAL_SHIM = (
 @dataclass
 class Child:
     name: str
-    proc: subprocess.Popen
-    log: IO | None
+    proc: subprocess.Popen[bytes]
     expected_exit: bool = False
 
     @property
@@ -57,12 +56,12 @@ class Supervisor:
 
     def spawn(self, name: str, argv: list[str], log_path: Path | None = None, env: dict | None = None) -> Child:
         """Start ``argv`` in a new session with stdout/stderr to ``log_path`` (or /dev/null)."""
-        log = open(log_path, "ab", buffering=0) if log_path is not None else None
-        out = log if log is not None else subprocess.DEVNULL
         if sys.platform.startswith("linux"):
             argv = [sys.executable, "-c", _DEATH_SIGNAL_SHIM, str(os.getpid()), *argv]
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=out, start_new_session=True, env=env)
-        child = Child(name, proc, log)
+        # the child writes to its own copy of the descriptor: ours is closed once it has started
+        with open(log_path or os.devnull, "ab", buffering=0) as out:
+            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=out, start_new_session=True, env=env)
+        child = Child(name, proc)
         self.children.append(child)
         return child
 
@@ -83,29 +82,22 @@ class Supervisor:
             _signal_group(c.proc, signal.SIGTERM)
         deadline = time.monotonic() + self.term_timeout_s
         for c in children:
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 c.proc.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
         for c in children:
             # the group too: a child's own children must not outlive it
             _signal_group(c.proc, signal.SIGKILL)
             if c.proc.poll() is None:
                 c.proc.wait(5.0)
-            if c.log is not None:
-                c.log.close()
-                c.log = None
 
     def stop_all(self) -> None:
         """Stop every child, newest first (agents before the medium and the sitl)."""
         self.stop(list(reversed(self.children)))
 
 
-def _signal_group(proc: subprocess.Popen, sig: int) -> None:
-    try:
+def _signal_group(proc: subprocess.Popen[bytes], sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(proc.pid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
 
 
 def port_free(port: int, kind: int, host: str = "127.0.0.1") -> bool:

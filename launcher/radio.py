@@ -57,7 +57,7 @@ class RadioModel:
             return False
         if self.groups is None:
             return True
-        return any(a in g and b in g for g in self.groups) or not any(a in g for g in self.groups) and not any(b in g for g in self.groups)
+        return any(a in g and b in g for g in self.groups) or (not any(a in g for g in self.groups) and not any(b in g for g in self.groups))
 
     def link(self, a: int, b: int) -> LinkConditions:
         ca, cb = self.per_uav.get(a, self.default), self.per_uav.get(b, self.default)
@@ -66,7 +66,7 @@ class RadioModel:
     def deliveries(self, sender: int, receivers: list[int], rng: np.random.Generator) -> list[tuple[int, float]]:
         """(receiver, delay_s) for each UAV that gets this datagram."""
         got, delays = self.deliveries_array(sender, np.asarray(receivers, dtype=np.int64), rng)
-        return list(zip(got.tolist(), delays.tolist()))
+        return list(zip(got.tolist(), delays.tolist(), strict=True))
 
     def deliveries_array(self, sender: int, receivers: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Vectorized form: the receivers that get the datagram and their delays.
@@ -82,6 +82,9 @@ class RadioModel:
         if self.groups is not None:
             ok &= np.array([self.connected(sender, int(r)) for r in receivers], dtype=bool)
         cand = receivers[ok]
+        lat: np.ndarray | float  # per receiver, or one value for all
+        jit: np.ndarray | float
+        loss: np.ndarray | float
         if self.per_uav:
             conds = [self.link(sender, int(r)) for r in cand.tolist()]
             lat = np.array([c.latency_s for c in conds])

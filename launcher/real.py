@@ -72,7 +72,7 @@ class Ports:
     taken: set[int] = field(default_factory=set)
 
     @classmethod
-    def allocate(cls, uavs: list[int]) -> "Ports":
+    def allocate(cls, uavs: list[int]) -> Ports:
         taken: set[int] = set()
         base = free_port_block(len(uavs), 10, taken)
         return cls(
@@ -98,7 +98,7 @@ class Ports:
 @dataclass
 class Record:
     events: list[dict[str, Any]] = field(default_factory=list)  # fault records, scenario seconds
-    telemetry: list[tuple] = field(default_factory=list)
+    telemetry: list[TelemetryRow] = field(default_factory=list)
     clock_offsets: list[float] = field(default_factory=list)  # sitl GPS minus wall clock, s
 
 
@@ -243,7 +243,7 @@ class RealRun:
             self._sock.settimeout(left)
             try:
                 data, _ = self._sock.recvfrom(65536)
-            except (socket.timeout, OSError):
+            except (TimeoutError, OSError):
                 break
             try:
                 reply = json.loads(data)

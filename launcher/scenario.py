@@ -6,7 +6,7 @@ action of ``uav-fault`` (or ``end`` / ``insert``) at a scenario time.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
@@ -71,7 +71,7 @@ class InsertEvent(_At):
 
 
 ScenarioEvent = Annotated[
-    Union[CutEvent, LatencyEvent, LossEvent, PartitionEvent, HealEvent, VehicleLinkEvent, EndEvent, InsertEvent],
+    CutEvent | LatencyEvent | LossEvent | PartitionEvent | HealEvent | VehicleLinkEvent | EndEvent | InsertEvent,
     Field(discriminator="action"),
 ]
 _events = TypeAdapter(list[ScenarioEvent])

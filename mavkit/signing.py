@@ -9,7 +9,8 @@ import hashlib
 import hmac
 import time
 import types
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 KEY_LEN = 32
 MAVLINK_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z
@@ -29,7 +30,7 @@ def mavlink_signature(key: bytes, frame_without_signature: bytes) -> bytes:
 
 
 def _clocked_signing_class(base: type) -> type:
-    class ClockedSigning(base):  # type: ignore[misc, valid-type]
+    class ClockedSigning(base):
         """pymavlink's signing state whose timestamp never falls behind the wall clock."""
 
         def __init__(self, clock: Callable[[], float]) -> None:

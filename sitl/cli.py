@@ -88,7 +88,9 @@ def _load_scenario(path: Path) -> tuple[Origin | None, list[int], list[tuple[flo
 
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
     """Turn the command line into a server configuration, or raise UsageError."""
-    origin, ids, homes = Origin(), [], []
+    origin = Origin()
+    ids: list[int] = []
+    homes: list[tuple[float, float]] = []
     if args.scenario:
         scenario_origin, ids, homes = _load_scenario(args.scenario)
         origin = scenario_origin or origin
@@ -106,7 +108,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
     _parse_ids(",".join(map(str, ids)))
     _check_numbers(args, count)
     params = dict(parse_param_assignment(text) for text in args.param)
-    vehicles = [VehicleConfig(sysid, home, origin, args.boot_delay, params) for sysid, home in zip(ids, homes)]
+    vehicles = [VehicleConfig(sysid, home, origin, args.boot_delay, params) for sysid, home in zip(ids, homes, strict=True)]
     return ServerConfig(
         vehicles=vehicles, origin=origin, bind=args.bind, base_port=args.base_port,
         out_host=None if args.no_udp else args.out_host, out_base_port=args.out_base_port,
@@ -132,7 +134,7 @@ def _check_numbers(args: argparse.Namespace, count: int) -> None:
     if args.boot_delay < 0.0:
         raise UsageError("--boot-delay must not be negative")
     for name, base in (("--base-port", args.base_port), ("--out-base-port", args.out_base_port)):
-        if not (1 <= base and base + 10 * (count - 1) <= 65535):
+        if not (base >= 1 and base + 10 * (count - 1) <= 65535):
             raise UsageError(f"{name} {base}: ports {base}..{base + 10 * (count - 1)} must lie in 1..65535")
 
 

@@ -20,7 +20,8 @@ import asyncio
 import json
 import math
 import socket
-from typing import TYPE_CHECKING, Any, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from mavkit.errors import ControlError
 from mavkit.net import connected_to_itself
@@ -103,12 +104,12 @@ def _param(swarm: Swarm, request: dict[str, Any]) -> dict[str, Any]:
     return {"ok": True, "values": stored}
 
 
-async def serve(swarm: Swarm, host: str, port: int) -> asyncio.AbstractServer:
+async def serve(swarm: Swarm, host: str, port: int) -> asyncio.Server:
     """Start the control server; raises OSError when the port is taken."""
     return await serve_json_lines(lambda request: handle_request(swarm, request), host, port)
 
 
-async def serve_json_lines(handle: Callable[[Any], dict[str, Any]], host: str, port: int) -> asyncio.AbstractServer:
+async def serve_json_lines(handle: Callable[[Any], dict[str, Any]], host: str, port: int) -> asyncio.Server:
     """A TCP server answering each JSON line with ``handle(request)`` as one JSON line.
 
     A line that is not JSON gets an error reply; an over-long line or a broken connection

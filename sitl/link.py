@@ -12,9 +12,10 @@ import logging
 import random
 import struct
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Generic, TypeVar, cast
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -24,6 +25,7 @@ log = logging.getLogger("sitl.link")
 UDP_PAYLOAD_MAX = 1400  # keep datagrams under a typical MTU
 TCP_BACKLOG_MAX = 512 * 1024  # a client that stops reading loses telemetry rather than our memory
 UDP_PEERS_MAX = 8
+_Item = TypeVar("_Item")
 
 
 @dataclass
@@ -58,16 +60,16 @@ class TlogWriter:
         self._file.close()
 
 
-class DelayLine:
+class DelayLine(Generic[_Item]):
     """First-in first-out queue that releases each item ``latency`` seconds after it entered."""
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, release: Callable[[object], None]) -> None:
+    def __init__(self, loop: asyncio.AbstractEventLoop, release: Callable[[_Item], None]) -> None:
         self._loop = loop
         self._release = release
-        self._queue: deque[tuple[float, object]] = deque()
+        self._queue: deque[tuple[float, _Item]] = deque()
         self._timer: asyncio.TimerHandle | None = None
 
-    def push(self, item: object, latency: float) -> None:
+    def push(self, item: _Item, latency: float) -> None:
         self._queue.append((self._loop.time() + latency, item))
         if self._timer is None:
             self._timer = self._loop.call_at(self._queue[0][0], self._drain)
@@ -113,8 +115,8 @@ class VehicleLink:
         self.dropped = 0
         self.tcp_port: int | None = None
         self.udp_local: tuple[str, int] | None = None
-        self._out_delay = DelayLine(loop, self._deliver)  # type: ignore[arg-type]
-        self._in_delay = DelayLine(loop, self._accept)  # type: ignore[arg-type]
+        self._out_delay = DelayLine(loop, self._deliver)
+        self._in_delay = DelayLine(loop, self._accept)
 
     # ----------------------------------------------------------------- faults
 
@@ -193,7 +195,7 @@ class VehicleLink:
             parser = self.parsers[key] = _parser(self.signing_key, self._streams)
         try:
             messages = parser.parse_buffer(data) or []
-        except Exception as exc:  # noqa: BLE001 - a codec failure must never stop the vehicle
+        except Exception as exc:
             log.warning("vehicle %d: undecodable input (%s), parser reset", self.vehicle.sysid, exc)
             self.garbled_bytes += len(data)
             self.parsers[key] = _parser(self.signing_key, self._streams)
@@ -224,7 +226,7 @@ class VehicleLink:
             self.tlog.write(self.gps_us(), bytes(msg.get_msgbuf()))
         try:
             self.vehicle.handle(msg, self.sim_now())
-        except Exception:  # noqa: BLE001 - a message we mishandle is logged, the vehicle flies on
+        except Exception:
             log.exception("vehicle %d: error handling %s", self.vehicle.sysid, msg.get_type())
         self.flush()
 
@@ -296,15 +298,17 @@ class TcpClient(asyncio.Protocol):
         self.transport: asyncio.Transport | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.transport = transport  # type: ignore[assignment]
-        self.link.tcp_clients.add(self.transport)  # type: ignore[arg-type]
+        # a stream server hands its protocol a stream transport (uvloop's is no asyncio.Transport subclass)
+        self.transport = cast(asyncio.Transport, transport)
+        self.link.tcp_clients.add(self.transport)
         log.info("vehicle %d: TCP client %s connected", self.link.vehicle.sysid, transport.get_extra_info("peername"))
 
     def data_received(self, data: bytes) -> None:
         self.link.receive(self, data)
 
     def connection_lost(self, exc: Exception | None) -> None:
-        self.link.tcp_clients.discard(self.transport)  # type: ignore[arg-type]
+        if self.transport is not None:
+            self.link.tcp_clients.discard(self.transport)
         self.link.forget(self)
         log.info("vehicle %d: TCP client disconnected", self.link.vehicle.sysid)
 

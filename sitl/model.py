@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 
 @dataclass(frozen=True)
@@ -22,7 +22,7 @@ class Limits:
     max_vaccel_mps2: float = 2.5
 
 
-class CommandKind(str, Enum):
+class CommandKind(StrEnum):
     NONE = "none"  # hold current velocity decaying to zero (brake)
     POSITION = "position"  # fly to (x, y, z) at up to `speed`
     VELOCITY = "velocity"  # track (vx, vy, vz)
@@ -132,4 +132,4 @@ GPS_EPOCH_UNIX_S = 1_700_000_000.0  # simulated clocks start here (2023-11-14), 
 
 def gps_time_us(sim_time_s: float, epoch_unix_s: float = GPS_EPOCH_UNIX_S) -> int:
     """UTC microseconds of a simulation instant: what GPS_RAW_INT/SYSTEM_TIME report."""
-    return int(round((epoch_unix_s + sim_time_s) * 1e6))
+    return round((epoch_unix_s + sim_time_s) * 1e6)

@@ -96,7 +96,7 @@ class Swarm:
             link.udp_peers.append(out)
             link.udp_local = transport.get_extra_info("sockname")[:2]
         log.info("vehicle %d: TCP %s:%d, UDP stream to %s (from %s)", link.vehicle.sysid, cfg.bind, link.tcp_port,
-                 "%s:%d" % out if out else "none", "%s:%d" % link.udp_local if link.udp_local else "-")
+                 _hostport(out) if out else "none", _hostport(link.udp_local) if link.udp_local else "-")
 
     def step(self, dt: float) -> None:
         """One physics step of every vehicle, then whatever telemetry is due."""
@@ -108,7 +108,7 @@ class Swarm:
             try:
                 vehicle.tick(now, dt)
                 vehicle.due(now)
-            except Exception:  # noqa: BLE001 - one vehicle's bug must not stop the others
+            except Exception:
                 log.exception("vehicle %d: step failed", vehicle.sysid)
                 vehicle.outbox.clear()
             link.flush()
@@ -145,8 +145,8 @@ class Swarm:
         for link in self.links:
             for transport in list(link.tcp_clients):
                 transport.close()
-        for transport in self._udp:
-            transport.close()
+        for endpoint in self._udp:
+            endpoint.close()
         for server in self._servers:
             await server.wait_closed()
         for link in self.links:
@@ -160,3 +160,8 @@ class Swarm:
             "sim_time_s": round(self.sim_time, 3),
             "vehicles": [link.status() for link in self.links],
         }
+
+
+def _hostport(addr: tuple[str, int]) -> str:
+    """HOST:PORT, the way the command line spells an address, for the start-up log line."""
+    return f"{addr[0]}:{addr[1]}"

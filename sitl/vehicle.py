@@ -13,8 +13,8 @@ ArduPilot, where the EKF origin is set where the vehicle boots.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 

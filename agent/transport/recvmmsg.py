@@ -112,7 +112,7 @@ class BatchReader:
 
     def datagrams(self, lengths: list[int]) -> list[memoryview]:
         view, size = self._view, self.size
-        return [view[o : o + n] for o, n in zip(range(0, len(lengths) * size, size), lengths)]
+        return [view[o : o + n] for o, n in zip(range(0, len(lengths) * size, size), lengths, strict=True)]
 
     def names(self, count: int) -> bytes:
         """The sender of each datagram, a struct sockaddr_in each (SOCKADDR_IN_LEN bytes)."""

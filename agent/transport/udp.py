@@ -34,12 +34,14 @@ datagrams are dropped and counted either way.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ipaddress
 import os
 import socket
 import struct
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Callable, Iterator
+from typing import Any, TypeVar
 
 from agent.transport import recvmmsg
 from agent.transport.addresses import Address, PeerSpec
@@ -48,6 +50,7 @@ MAX_UDP_PAYLOAD = 65507
 # A swarm of 100 relaying full tables delivers ~800 datagrams per 0.5 s period; the kernel
 # default (~208 KiB) overflows on bursts, so ask for more (capped by net.core.rmem_max).
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
+_T = TypeVar("_T")
 
 
 MAX_DRAIN_DATAGRAMS = 4096  # read per drain() at most: a flood must not stall the tick
@@ -82,9 +85,9 @@ class TransportCounters:
     receive_errors: int = 0
     receive_calls: int = 0  # polled reads: system calls made (one recvmmsg reads a batch)
     kernel_drops: int = 0  # receive-queue overflows of our sockets (/proc/net/udp), -1 if unknown
-    senders: set = field(default_factory=set)
+    senders: set[Address] = field(default_factory=set)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {
             "datagrams_in": self.datagrams_in,
             "datagrams_out": self.datagrams_out,
@@ -104,10 +107,10 @@ class TransportCounters:
 
 
 class _Proto(asyncio.DatagramProtocol):
-    def __init__(self, owner: "UdpTransport") -> None:
+    def __init__(self, owner: UdpTransport) -> None:
         self.owner = owner
 
-    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
         self.owner._on_datagram(data, addr)
 
     def error_received(self, exc: Exception) -> None:
@@ -219,22 +222,22 @@ class UdpTransport:
         """Address our datagrams are sent from."""
         if self._tx_sock is None:
             return None
-        return tuple(self._tx_sock.getsockname()[:2])  # type: ignore[return-value]
+        host, port = self._tx_sock.getsockname()[:2]
+        return (host, port)
 
     @property
     def receive_address(self) -> Address | None:
         if self._rx_sock is None:
             return None
-        return tuple(self._rx_sock.getsockname()[:2])  # type: ignore[return-value]
+        host, port = self._rx_sock.getsockname()[:2]
+        return (host, port)
 
     def refresh_kernel_drops(self) -> int:
         """Datagrams the kernel dropped because our receive queue was full (Linux /proc/net/udp)."""
         inodes = set()
         for sock in self._sockets():
-            try:
+            with contextlib.suppress(OSError):
                 inodes.add(str(os.fstat(sock.fileno()).st_ino))
-            except OSError:
-                pass
         total = 0
         try:
             with open("/proc/net/udp", encoding="ascii") as f:
@@ -413,7 +416,7 @@ class UdpTransport:
             return any(ip in n for n in self._accept_nets)
         return host in self._peer_hosts
 
-    def _admit(self, data: bytes, addr) -> bool:
+    def _admit(self, data: bytes, addr: tuple[Any, ...]) -> bool:
         """Whether a datagram read from the socket goes to the core; counts it either way."""
         c = self.counters
         if self._is_own(addr):
@@ -436,16 +439,18 @@ class UdpTransport:
             c.senders.add((addr[0], addr[1]))  # an IPv4 address, whatever the event loop handed over
         return True
 
-    def _on_datagram(self, data: bytes, addr) -> None:
+    def _on_datagram(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        # only an event-driven transport, which has a consumer, installs the protocol calling this
+        assert self.on_datagram is not None
         if not self._admit(data, addr):
             return
         try:
             self.on_datagram(data, (addr[0], addr[1]))
-        except Exception:  # noqa: BLE001 - a bad datagram must never take the daemon down
+        except Exception:
             self.counters.dropped_malformed += 1
 
 
-def _distinct(*items):
+def _distinct(*items: _T | None) -> list[_T]:
     """The items that are not None, each object once, in order."""
     return list({id(x): x for x in items if x is not None}.values())
 
@@ -454,7 +459,7 @@ def _local_ipv4_addresses() -> set[str]:
     addrs = {"127.0.0.1"}
     try:
         for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET):
-            addrs.add(info[4][0])
+            addrs.add(str(info[4][0]))
     except OSError:
         pass
     return addrs
