@@ -1,241 +1,217 @@
-"""VehicleDriver against a small in-test autopilot speaking real MAVLink bytes over real sockets.
+"""The vehicle state against sitl's simulated ArduCopter, in virtual time.
 
-The fake autopilot here exists only to exercise the driver: ArduCopter-like mode numbers,
-arming checks (GPS fix + EKF flags), NAV_TAKEOFF only when armed in GUIDED, and switchable
-misbehaviour (refuse to arm, never acknowledge, fall back to LOITER, drop the link).
+Real MAVLink bytes both ways: the state's messages are packed with pymavlink and parsed
+by the simulator's side, the simulator's telemetry is packed by its codec and parsed on
+the agent's side. :class:`Bench` plays the driver's part without sockets or a clock: it
+polls the state when a message arrives or its deadline comes, and does what the state
+asks (send, reopen the link). Minutes of flight take milliseconds.
 """
 from __future__ import annotations
 
-import asyncio
-import contextlib
+import itertools
 import math
-import os
-import socket
-import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from agent.protocol.core import Setpoint as Sp
-from agent.vehicle.driver import VehicleDriver
+from agent.protocol.core import Setpoint
 from agent.vehicle.connection import ConnectionStringError, parse_connection
 from agent.vehicle.messages import MASK_POSITION, MASK_VELOCITY
-from mavkit.modes import CopterMode
-GUIDED, LOITER, RTL = CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL
+from agent.vehicle.state import (
+    HOUSEKEEPING_LATE,
+    DriverPhase,
+    DriverSettings,
+    GpsTime,
+    LinkChanged,
+    Reconnect,
+    Send,
+    VehicleSample,
+    VehicleState,
+)
 from mavkit.geo import Origin
+from mavkit.modes import CopterMode
+from mavkit.signing import enable_mavlink_signing
+from sitl.model import CommandKind
+from sitl.vehicle import Vehicle, VehicleConfig
 
-WAIT_S = 20.0
 ORIGIN = Origin(1.2966, 103.7764, 10.0)
+HOME = (5.0, -3.0)
+DT = 0.02  # the simulator's physics step
+GPS_EPOCH_S = 1_700_000_000
+AGENT_SYSID, AGENT_COMPID = 7, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+KEY = bytes(range(32))
+FAST = {"WPNAV_SPEED_UP": 1000, "WPNAV_SPEED": 1500, "WPNAV_ACCEL": 800, "WPNAV_SPEED_DN": 600, "LAND_SPEED": 400}
 
 
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-async def wait_for(pred, timeout: float = WAIT_S, what: str = "condition") -> None:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    while not pred():
-        if loop.time() > deadline:
-            raise AssertionError(f"{what} not met in {timeout} s")
-        await asyncio.sleep(0.02)
+def goto(x: float, y: float, z: float, speed: float | None = None) -> Setpoint:
+    return Setpoint("goto", x=x, y=y, z=z, speed=speed)  # type: ignore[arg-type]
 
 
 class RecordingLog:
     def __init__(self) -> None:
-        self.records: list[tuple[str, str, dict]] = []
+        self.records: list[tuple[str, str, dict[str, Any]]] = []
 
-    def _rec(self, level):
-        return lambda event, **kw: self.records.append((level, event, kw))
+    def _rec(self, level: str, event: str, **kw: Any) -> None:
+        self.records.append((level, event, kw))
 
-    def __getattr__(self, level):
-        if level in ("debug", "info", "warning", "error"):
-            return self._rec(level)
-        raise AttributeError(level)
+    def info(self, event: str, **kw: Any) -> None:
+        self._rec("info", event, **kw)
 
-    def events(self, name: str) -> list[dict]:
+    def warning(self, event: str, **kw: Any) -> None:
+        self._rec("warning", event, **kw)
+
+    def error(self, event: str, **kw: Any) -> None:
+        self._rec("error", event, **kw)
+
+    def events(self, name: str) -> list[dict[str, Any]]:
         return [kw for _, e, kw in self.records if e == name]
 
 
 @dataclass
-class Behaviour:
-    boot_delay_s: float = 0.0
-    arm_result: int | None = mavlink.MAV_RESULT_ACCEPTED  # None: never ack
-    ack_commands: bool = True
-    climb_mps: float = 20.0
-    position_every: int = 1  # GLOBAL_POSITION_INT on every k-th 50 ms step of the stream
+class Answer:
+    """A fault on the link: the vehicle's reply to a command replaced (None: no reply at all)."""
+
+    result: int | None
+    text: str = ""
 
 
-class FakeAutopilot:
-    """One vehicle: sysid 7, starts on the ground at mission (x, y) = home, AMSL = origin alt."""
+@dataclass
+class Bench:
+    """One simulated ArduCopter, the agent's vehicle state, and the link between them."""
 
-    def __init__(self, behaviour: Behaviour | None = None, home=(5.0, -3.0)) -> None:
-        self.b = behaviour or Behaviour()
-        self.mav = mavlink.MAVLink(self, srcSystem=7, srcComponent=1)
-        self.mode = 0  # STABILIZE
-        self.armed = False
-        self.x, self.y = home
-        self.z = 0.0
-        self.target_z: float | None = None
-        self.t0 = time.monotonic()
-        self.commands: list[tuple[int, float, int]] = []  # (command, param1, confirmation)
-        self.setpoints: list = []
-        self.sent: list[bytes] = []
-        self.peer_msgs: list = []
-        self._write = None
-        self._parser = mavlink.MAVLink(None)
-        self._parser.robust_parsing = True
-        self.arm_attempts = 0
-        self.positions_at: list[float] = []  # monotonic s each GLOBAL_POSITION_INT went out
-        self.beats_at: list[float] = []  # monotonic s each of the driver's HEARTBEATs came in
-        self.silent = False  # hung: sends nothing, the connection stays open
+    settings: DriverSettings = field(default_factory=lambda: DriverSettings(
+        takeoff_altitude_m=30.0, setpoint_period_s=0.2, command_timeout_s=0.5, max_backoff_s=0.5))
+    boot_delay_s: float = 1.0
+    params: dict[str, float] = field(default_factory=lambda: dict(FAST))
+    signed_vehicle: bool = False
+    signed_agent: bool = False
 
-    # codec sink
-    def write(self, buf: bytes) -> None:
-        if self._write is not None:
-            self._write(bytes(buf))
+    def __post_init__(self) -> None:
+        self.t = 0.0
+        self.vehicle = Vehicle(VehicleConfig(1, HOME, ORIGIN, self.boot_delay_s, self.params),
+                               lambda t: int((GPS_EPOCH_S + t) * 1e6))
+        self.agent_mav = mavlink.MAVLink(None, srcSystem=AGENT_SYSID, srcComponent=AGENT_COMPID)
+        self.agent_mav.robust_parsing = True
+        self.sitl_rx = mavlink.MAVLink(None)
+        self.sitl_rx.robust_parsing = True
+        if self.signed_vehicle:
+            enable_mavlink_signing(self.vehicle.mav, KEY)
+            enable_mavlink_signing(self.sitl_rx, KEY)
+        if self.signed_agent:
+            enable_mavlink_signing(self.agent_mav, KEY)
+        self.log = RecordingLog()
+        self.state = VehicleState(ORIGIN, self.settings, log=self.log, now=0.0)
+        self.answers: dict[int, Answer] = {}  # by command ID
+        self.cut = False  # nothing passes either way
+        self.silent = False  # the vehicle sends nothing, the link stays open
+        self.received: list[tuple[float, Any]] = []  # what reached the vehicle
+        self.sent_at: dict[str, list[float]] = {}  # when the vehicle sent each message type
+        self.samples: list[VehicleSample] = []
+        self.links: list[bool] = []
+        self.gps_times: list[float] = []
+        self.reconnects = 0
+        self._reopen_at: float | None = None
+        self.link_open = True
+        self.state.start(self.t)
+        self.state.link_opened(self.t)
+        self._carry_out()
 
-    def ready(self) -> bool:
-        return time.monotonic() - self.t0 >= self.b.boot_delay_s
+    # -- driving -------------------------------------------------------------------------
 
-    def feed(self, data: bytes) -> None:
-        for m in self._parser.parse_buffer(data) or []:
-            self.peer_msgs.append(m)
-            t = m.get_type()
-            if t == "HEARTBEAT":
-                self.beats_at.append(time.monotonic())
-            elif t == "COMMAND_LONG":
-                self._command(m)
-            elif t == "SET_POSITION_TARGET_GLOBAL_INT":
-                self.setpoints.append(m)
-                if self.mode == GUIDED and self.armed and not (m.type_mask & 1):
-                    x, y, z = ORIGIN.to_local(m.lat_int / 1e7, m.lon_int / 1e7, m.alt)
-                    self.x, self.y, self.target_z = x, y, z
+    def run(self, seconds: float, until: Callable[[], bool] | None = None) -> bool:
+        """Step the simulation for ``seconds``, or until ``until()`` holds; whether it did."""
+        for _ in range(round(seconds / DT)):
+            self.step()
+            if until is not None and until():
+                return True
+        return until is None
 
-    def _ack(self, cmd: int, result: int) -> None:
-        if self.b.ack_commands:
-            self.mav.send(self.mav.command_ack_encode(cmd, result, 0, 0, 255, 191))
+    def fly_until(self, until: Callable[[], bool], seconds: float = 120.0, what: str = "condition") -> None:
+        assert self.run(seconds, until), f"{what} not met in {seconds} s of flight (phase {self.state.phase})"
 
-    def _command(self, m) -> None:
-        self.commands.append((m.command, m.param1, m.confirmation))
-        c = m.command
-        if c == mavlink.MAV_CMD_DO_SET_MODE:
-            self.mode = int(m.param2)
-            self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
-        elif c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            self.arm_attempts += 1
-            if self.b.arm_result is None:
-                return
-            if not self.ready():
-                self.mav.send(self.mav.statustext_encode(3, b"PreArm: EKF not ready"))
-                self._ack(c, mavlink.MAV_RESULT_FAILED)
-                return
-            if self.b.arm_result == mavlink.MAV_RESULT_ACCEPTED:
-                self.armed = m.param1 == 1
-            else:
-                self.mav.send(self.mav.statustext_encode(3, b"PreArm: Throttle below failsafe"))
-            self._ack(c, self.b.arm_result)
-        elif c == mavlink.MAV_CMD_NAV_TAKEOFF:
-            if self.armed and self.mode == GUIDED:
-                self.target_z = m.param7
-                self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
-            else:
-                self._ack(c, mavlink.MAV_RESULT_DENIED)
-        else:
-            self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
+    def step(self) -> None:
+        self.t = round(self.t + DT, 9)
+        self.vehicle.tick(self.t, DT)
+        self.vehicle.due(self.t)
+        got = self._vehicle_output()
+        for m in got:
+            self.state.receive(m, self.t)
+        deadline = self.state.next_deadline()
+        if got or (deadline is not None and self.t >= deadline):
+            self.state.poll(self.t)
+        if self._reopen_at is not None and self.t >= self._reopen_at:
+            self._reopen_at = None
+            self.link_open = True
+            self.state.link_opened(self.t)
+        self._carry_out()
 
-    async def stream(self) -> None:
-        period = 0.05
-        n = 0
-        while True:
-            if self.silent:
-                await asyncio.sleep(period)
+    def set_setpoint(self, sp: Setpoint | None) -> None:
+        self.state.set_setpoint(sp, self.t)
+        self.state.poll(self.t)
+        self._carry_out()
+
+    # -- the link ------------------------------------------------------------------------
+
+    def _vehicle_output(self) -> list[Any]:
+        out, self.vehicle.outbox = self.vehicle.outbox, []
+        if self.cut or self.silent or not self.link_open:
+            return []
+        for m in out:
+            self.sent_at.setdefault(m.get_type(), []).append(self.t)
+        data = b"".join(m.pack(self.vehicle.mav) for m in out)
+        return list(self.agent_mav.parse_buffer(data) or [])
+
+    def _carry_out(self) -> None:
+        while self.state.outbox:
+            item = self.state.outbox.popleft()
+            if isinstance(item, Send):
+                self._to_vehicle(item.message.pack(self.agent_mav))
+            elif isinstance(item, VehicleSample):
+                self.samples.append(item)
+            elif isinstance(item, LinkChanged):
+                self.links.append(item.up)
+            elif isinstance(item, GpsTime):
+                self.gps_times.append(item.unix_s)
+            elif isinstance(item, Reconnect):
+                self.reconnects += 1
+                self.link_open = False
+                self.state.link_dropped(self.t)
+                self._reopen_at = self.t + 0.2  # as the driver does
+
+    def _to_vehicle(self, data: bytes) -> None:
+        if self.cut or not self.link_open:
+            return
+        for m in self.sitl_rx.parse_buffer(data) or []:
+            if m.get_type() == "BAD_DATA":
                 continue
-            if self.target_z is not None and self.armed:
-                dz = self.target_z - self.z
-                self.z += max(-self.b.climb_mps * period, min(self.b.climb_mps * period, dz))
-            if self.mode == RTL and self.armed:
-                self.z = max(0.0, self.z - 20 * period)
-            if n % 4 == 0:
-                base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
-                self.mav.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, 4))
-                self.mav.send(self.mav.system_time_encode(int((1_700_000_000 + time.monotonic() - self.t0) * 1e6), 0))
-            lat, lon, alt = ORIGIN.to_global(self.x, self.y, self.z)
-            if n % self.b.position_every == 0:
-                self.positions_at.append(time.monotonic())
-                self.mav.send(self.mav.global_position_int_encode(0, round(lat * 1e7), round(lon * 1e7), round(alt * 1000), int(self.z * 1000), 0, 0, 0, 0))
-            ok = self.ready()
-            self.mav.send(self.mav.gps_raw_int_encode(0, 3 if ok else 1, int(lat * 1e7), int(lon * 1e7), 0, 0, 0, 0, 0, 10))
-            flags = 0x37F & ~mavlink.EKF_CONST_POS_MODE if ok else mavlink.EKF_ATTITUDE | mavlink.EKF_CONST_POS_MODE
-            self.mav.send(self.mav.ekf_status_report_encode(flags, 0, 0, 0, 0, 0))
-            n += 1
-            await asyncio.sleep(period)
+            self.received.append((self.t, m))
+            answer = self.answers.get(m.command) if m.get_type() == "COMMAND_LONG" else None
+            if answer is None:
+                self.vehicle.handle(m, self.t)
+            elif answer.result is not None:
+                if answer.text:
+                    self.vehicle.say(mavlink.MAV_SEVERITY_CRITICAL, answer.text)
+                self.vehicle.emit(self.vehicle.mav.command_ack_encode(m.command, answer.result, 0, 0, AGENT_SYSID, AGENT_COMPID))
+
+    # -- what happened -------------------------------------------------------------------
+
+    def commands(self, command: int) -> list[Any]:
+        return [m for _, m in self.received if m.get_type() == "COMMAND_LONG" and m.command == command]
+
+    def targets(self) -> list[Any]:
+        return [m for _, m in self.received if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"]
+
+    def flying(self) -> bool:
+        return self.state.phase is DriverPhase.FLYING
 
 
-class TcpAutopilot(FakeAutopilot):
-    async def start(self) -> int:
-        self.server = await asyncio.start_server(self._client, "127.0.0.1", 0)
-        self.port = self.server.sockets[0].getsockname()[1]
-        self.writer = None
-        self.task = asyncio.create_task(self.stream())
-        return self.port
-
-    async def _client(self, reader, writer) -> None:
-        self.writer = writer
-        self._write = writer.write
-        try:
-            while data := await reader.read(4096):
-                self.feed(data)
-        except (ConnectionError, asyncio.CancelledError):
-            pass
-
-    def drop_client(self) -> None:
-        if self.writer is not None:
-            self._write = None
-            self.writer.transport.abort()
-            self.writer = None
-
-    async def stop(self) -> None:
-        self.task.cancel()
-        self.drop_client()
-        self.server.close()
-
-
-def make_driver(conn: str, log: RecordingLog, **kw) -> tuple[VehicleDriver, dict]:
-    seen = {"samples": [], "links": [], "times": []}
-    d = VehicleDriver(
-        parse_connection(conn),
-        ORIGIN,
-        takeoff_altitude_m=30.0,
-        setpoint_period_s=kw.pop("setpoint_period_s", 0.05),
-        on_sample=seen["samples"].append,
-        on_link=seen["links"].append,
-        on_time=lambda g, m: seen["times"].append(g),
-        log=log,
-        command_timeout_s=kw.pop("command_timeout_s", 0.5),
-        max_backoff_s=kw.pop("max_backoff_s", 0.5),
-        **kw,
-    )
-    return d, seen
-
-
-@contextlib.asynccontextmanager
-async def tcp_flight(behaviour: "Behaviour | None" = None, **kw):
-    """An in-test autopilot on TCP and a running driver against it; both stopped afterwards."""
-    ap = TcpAutopilot(behaviour)
-    port = await ap.start()
-    log = RecordingLog()
-    d, seen = make_driver(f"tcp:127.0.0.1:{port}", log, **kw)
-    task = asyncio.create_task(d.run())
-    try:
-        yield ap, d, seen, log, task
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await ap.stop()
+def flying_bench(**kw: Any) -> Bench:
+    bench = Bench(**kw)
+    bench.fly_until(bench.flying, what="flying")
+    return bench
 
 
 # -- connection strings -------------------------------------------------------------------
@@ -250,6 +226,8 @@ def test_parse_connection() -> None:
     s = parse_connection("/dev/ttyUSB0,57600")
     assert (s.kind, s.device, s.baud) == ("serial", "/dev/ttyUSB0", 57600)
     assert parse_connection("/dev/ttyACM0:115200").baud == 115200
+    assert parse_connection("serial:/dev/ttyS1,9600").device == "/dev/ttyS1"
+    assert str(parse_connection("/dev/ttyS0")) == "/dev/ttyS0,57600"
 
 
 @pytest.mark.parametrize(
@@ -260,6 +238,7 @@ def test_parse_connection() -> None:
         ("udpout:127.0.0.1:x", "not a number"),
         ("tcp:127.0.0.1:99999", "out of range"),
         ("/dev/ttyUSB0,12345", "unsupported baud"),
+        ("/dev/ttyUSB0,fast", "not a number"),
         ("bogus", "not a connection string"),
         ("udpout::14550", "destination"),
     ],
@@ -269,221 +248,254 @@ def test_parse_connection_errors(text: str, fragment: str) -> None:
         parse_connection(text)
 
 
+def test_a_connection_string_error_is_an_agent_error_and_a_value_error() -> None:
+    from agent.errors import AgentError
+
+    assert issubclass(ConnectionStringError, AgentError) and issubclass(ConnectionStringError, ValueError)
+
+
 # -- bring-up and flight ------------------------------------------------------------------
 
 
-async def test_bring_up_over_tcp_and_fly_setpoints() -> None:
-    async with tcp_flight(Behaviour(boot_delay_s=1.0)) as (ap, d, seen, log, task):
-        await wait_for(lambda: d.phase == "flying", what="flying")
-        assert ap.armed and ap.mode == GUIDED
-        assert seen["links"] == [True]
-        # the first arm was not tried before the vehicle reported GPS fix and EKF ready
-        assert ap.arm_attempts == 1
-        # streams were requested with SET_MESSAGE_INTERVAL
-        assert any(c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL for c, _, _ in ap.commands)
-        # take-off altitude is relative to the home (origin alt == home alt here)
-        assert any(c == mavlink.MAV_CMD_NAV_TAKEOFF for c, _, _ in ap.commands)
-        assert seen["samples"][-1].z >= 27.0 and seen["samples"][-1].airborne
-        assert seen["times"] and seen["times"][-1] > 1_700_000_000
+def test_bring_up_waits_for_the_ekf_then_arms_takes_off_and_flies_setpoints() -> None:
+    bench = flying_bench(boot_delay_s=3.0)
+    v, st = bench.vehicle, bench.state
+    assert v.armed and v.mode == "GUIDED" and bench.links == [True]
+    arm = bench.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+    armed_at = next(t for t, m in bench.received if m is arm[0])
+    assert len(arm) == 1 and armed_at >= 3.0  # armed once, after the vehicle was ready
+    # the streams the state asked for, at its rates
+    assert v.streams[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT].interval == pytest.approx(0.1)
+    assert v.streams[mavlink.MAVLINK_MSG_ID_ATTITUDE].interval is None
+    takeoff = bench.commands(mavlink.MAV_CMD_NAV_TAKEOFF)
+    assert [m.param7 for m in takeoff] == [30.0]  # relative to home, which is at the origin's altitude
+    assert bench.samples[-1].z >= 27.0 and bench.samples[-1].airborne
+    assert bench.gps_times and bench.gps_times[-1] > GPS_EPOCH_S
+    assert st.status()["phase"] == "flying" and st.last_error is None
 
-        d.set_setpoint(Sp("goto", x=40.0, y=-25.0, z=35.0, speed=8.0))
-        await wait_for(lambda: ap.setpoints and ap.setpoints[-1].type_mask == MASK_POSITION, what="position target")
-        m = ap.setpoints[-1]
-        assert m.coordinate_frame == mavlink.MAV_FRAME_GLOBAL_INT
-        x, y, z = ORIGIN.to_local(m.lat_int / 1e7, m.lon_int / 1e7, m.alt)
-        assert math.isclose(x, 40.0, abs_tol=0.05) and math.isclose(y, -25.0, abs_tol=0.05)
-        assert math.isclose(m.alt, ORIGIN.alt + 35.0, abs_tol=0.01)  # AMSL
-        await wait_for(lambda: any(c == mavlink.MAV_CMD_DO_CHANGE_SPEED and p == 1 for c, p, _ in ap.commands), what="speed")
-        await wait_for(lambda: abs(seen["samples"][-1].x - 40.0) < 0.1, what="sample follows")
+    bench.set_setpoint(goto(40.0, -25.0, 35.0, speed=8.0))
+    m = bench.targets()[-1]
+    assert m.type_mask == MASK_POSITION and m.coordinate_frame == mavlink.MAV_FRAME_GLOBAL_INT
+    x, y, _ = ORIGIN.to_local(m.lat_int / 1e7, m.lon_int / 1e7, m.alt)
+    assert math.isclose(x, 40.0, abs_tol=0.05) and math.isclose(y, -25.0, abs_tol=0.05)
+    assert math.isclose(m.alt, ORIGIN.alt + 35.0, abs_tol=0.01)  # AMSL
+    bench.fly_until(lambda: v.guided_speed == 8.0, 2.0, "DO_CHANGE_SPEED")
+    bench.fly_until(lambda: abs(bench.samples[-1].x - 40.0) < 0.1 and abs(bench.samples[-1].y + 25.0) < 0.1, what="arrival")
 
-        d.set_setpoint(Sp("velocity", vx=1.0, vy=2.0, vz=0.5))
-        await wait_for(lambda: ap.setpoints[-1].type_mask == MASK_VELOCITY, what="velocity target")
-        m = ap.setpoints[-1]
-        assert (m.vx, m.vy, m.vz) == pytest.approx((2.0, 1.0, -0.5))  # NED
+    bench.set_setpoint(Setpoint("velocity", vx=1.0, vy=2.0, vz=0.5))  # type: ignore[arg-type]
+    m = bench.targets()[-1]
+    assert m.type_mask == MASK_VELOCITY and (m.vx, m.vy, m.vz) == pytest.approx((2.0, 1.0, -0.5))  # NED
+    bench.run(0.1)
+    assert v.guided.kind is CommandKind.VELOCITY
 
-        d.set_setpoint(Sp("land"))
-        await wait_for(lambda: ap.mode == 9 and d.status()["mode"] == "LAND", what="RTL")
-        assert not task.done()
-
-
-async def test_refuses_to_arm_logs_and_retries_then_flies() -> None:
-    async with tcp_flight(Behaviour(arm_result=mavlink.MAV_RESULT_DENIED)) as (ap, d, _, log, task):
-        await wait_for(lambda: ap.arm_attempts >= 3, what="arm retries")
-        refused = log.events("command_refused")
-        assert refused and "DENIED" in refused[-1]["detail"] and "ARM_DISARM" in refused[-1]["detail"]
-        assert "Throttle below failsafe" in refused[-1]["detail"]  # the vehicle's reason is carried
-        assert d.phase == "arming" and not task.done()
-        assert d.status()["commands_refused"] >= 3
-        assert "ARM_DISARM" in d.status()["last_error"]
-        ap.b.arm_result = mavlink.MAV_RESULT_ACCEPTED  # the pilot fixed it
-        await wait_for(lambda: d.phase == "flying", what="flying after refusals")
+    bench.set_setpoint(Setpoint("land", x=0.0, y=0.0))  # type: ignore[arg-type]
+    bench.fly_until(lambda: v.mode == "LAND" and st.status()["mode"] == "LAND", 5.0, "LAND")
+    bench.fly_until(lambda: not v.armed, what="landed and disarmed")
+    assert st.counters.commands_refused == 0 and st.counters.command_timeouts == 0
 
 
-async def test_never_acks_times_out_and_retries_without_crash() -> None:
-    async with tcp_flight(Behaviour(arm_result=None), command_timeout_s=0.2) as (ap, d, _, log, task):
-        await wait_for(lambda: d.counters.command_timeouts >= 2, what="command timeouts")
-        assert not task.done()
-        assert d.phase == "arming"
-        no_ack = log.events("command_no_ack")
-        assert no_ack and no_ack[0]["command"] == "ARM_DISARM"
-        # each retry counts the confirmation field up
-        confs = [conf for c, _, conf in ap.commands if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM]
-        assert confs[:3] == [0, 1, 2]
-        failed = log.events("command_failed")
-        assert failed and "not acknowledged" in failed[-1]["detail"]
+def test_a_vehicle_not_ready_in_time_has_its_link_reopened() -> None:
+    settings = DriverSettings(takeoff_altitude_m=30.0, ready_timeout_s=2.0)
+    bench = Bench(settings=settings, boot_delay_s=1e9)
+    bench.run(3.0)
+    assert bench.log.events("vehicle_not_ready") and bench.reconnects == 1
+    assert not bench.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
 
 
-async def test_mode_fallback_is_corrected() -> None:
-    async with tcp_flight() as (ap, d, _, log, task):
-        await wait_for(lambda: d.phase == "flying")
-        d.set_setpoint(Sp("goto", x=1.0, y=2.0, z=30.0))
-        ap.mode = LOITER  # e.g. the pilot or a failsafe switched modes
-        await wait_for(lambda: d.counters.mode_fallbacks >= 1 and ap.mode == GUIDED, what="GUIDED restored")
-        assert log.events("vehicle_mode_fallback")[0]["mode"] == "LOITER"
+def test_a_refused_arm_is_logged_with_the_vehicles_reason_and_retried_with_back_off() -> None:
+    bench = Bench()
+    bench.answers[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = Answer(mavlink.MAV_RESULT_DENIED, "PreArm: Throttle below failsafe")
+    bench.fly_until(lambda: bench.state.counters.commands_refused >= 3, 10.0, "arm retries")
+    refused = bench.log.events("command_refused")
+    assert refused and "DENIED" in refused[-1]["detail"] and "ARM_DISARM" in refused[-1]["detail"]
+    assert "Throttle below failsafe" in refused[-1]["detail"]
+    st = bench.state
+    assert st.phase is DriverPhase.ARMING and st.counters.commands_refused >= 3
+    assert "ARM_DISARM" in str(st.status()["last_error"])
+    tries = [t for t, m in bench.received if m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM]
+    gaps = [b - a for a, b in itertools.pairwise(tries)]
+    assert gaps[0] >= 1.0  # back-off (1 s first) between tries, and GUIDED set again before each
+    del bench.answers[mavlink.MAV_CMD_COMPONENT_ARM_DISARM]  # the pilot fixed it
+    bench.fly_until(bench.flying, what="flying after refusals")
 
 
-async def test_a_setpoint_is_kept_alive_while_the_core_is_silent_and_repeats_are_not_resent() -> None:
-    async with tcp_flight(setpoint_period_s=0.5) as (ap, d, _, log, task):
-        await wait_for(lambda: d.phase == "flying")
-        d.set_setpoint(Sp("goto", x=5.0, y=6.0, z=30.0))
-        await wait_for(lambda: ap.setpoints, what="first setpoint")
-        first = len(ap.setpoints)
-        for _ in range(20):  # the core repeating itself every tick
-            d.set_setpoint(Sp("goto", x=5.0, y=6.0, z=30.0))
-        await asyncio.sleep(0.2)
-        assert len(ap.setpoints) == first
-        await asyncio.sleep(1.3)  # silent core: the driver sends it again about every 0.5 s
-        again = ap.setpoints[first:]
-        assert 2 <= len(again) <= 4
-        assert all(m.lat_int == ap.setpoints[0].lat_int and m.lon_int == ap.setpoints[0].lon_int for m in again)
+def test_a_command_never_acknowledged_times_out_with_the_confirmation_counted_up() -> None:
+    bench = Bench()
+    bench.answers[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = Answer(None)
+    bench.fly_until(lambda: bench.state.counters.command_timeouts >= 2, 20.0, "command timeouts")
+    assert bench.state.phase is DriverPhase.ARMING
+    no_ack = bench.log.events("command_no_ack")
+    assert no_ack and no_ack[0]["command"] == "ARM_DISARM"
+    assert [m.confirmation for m in bench.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)][:3] == [0, 1, 2]
+    failed = bench.log.events("command_failed")
+    assert failed and "not acknowledged" in failed[-1]["detail"]
 
 
-async def test_housekeeping_rides_on_position_reports_while_they_come() -> None:
-    """Our HEARTBEAT to the vehicle goes out on the wake-up of a position report, not on a
-    timer's of its own: each one follows a report at once (reports here every 0.3 s, while a
-    1 s timer of its own would drift 0.1 s against them each beat)."""
-    async with tcp_flight(Behaviour(position_every=6), setpoint_period_s=1.0) as (ap, d, _, log, task):
-        await wait_for(lambda: d.link_up, what="link up")
-        await asyncio.sleep(1.2)
-        ap.beats_at.clear()
-        await asyncio.sleep(4.2)
-        beats = list(ap.beats_at)
-        assert 3 <= len(beats) <= 5
-        lags = [t - max(p for p in ap.positions_at if p <= t) for t in beats]
-        assert max(lags) < 0.05, lags
+def test_a_mode_change_accepted_but_never_shown_fails_and_is_retried() -> None:
+    bench = Bench()
+    bench.answers[mavlink.MAV_CMD_DO_SET_MODE] = Answer(mavlink.MAV_RESULT_ACCEPTED)
+    bench.run(8.0)
+    failed = bench.log.events("command_failed")
+    assert failed and "heartbeat still shows STABILIZE, not GUIDED" in failed[-1]["detail"]
+    del bench.answers[mavlink.MAV_CMD_DO_SET_MODE]
+    bench.fly_until(bench.flying)
 
 
-async def test_a_silent_vehicle_times_out_on_the_housekeeping_timer() -> None:
-    """No reports, so no report wake-ups: the timer alone notices the HEARTBEATs stopped."""
-    async with tcp_flight(link_timeout_s=0.6) as (ap, d, seen, log, task):
-        await wait_for(lambda: d.phase == "flying")
-        ap.silent = True
-        went_silent = time.monotonic()
-        await wait_for(lambda: seen["links"][-1:] == [False], timeout=5.0, what="link down")
-        # the timeout, then at most 1.5 housekeeping periods (0.1 s here) and some slack
-        assert time.monotonic() - went_silent < 0.6 + 0.5
-        assert log.events("vehicle_heartbeat_timeout")
-        ap.silent = False
-        await wait_for(lambda: seen["links"][-1:] == [True] and d.phase == "flying", what="back")
+def test_an_autopilot_without_set_message_interval_gets_request_data_stream() -> None:
+    bench = Bench()
+    bench.answers[mavlink.MAV_CMD_SET_MESSAGE_INTERVAL] = Answer(mavlink.MAV_RESULT_UNSUPPORTED)
+    bench.fly_until(bench.flying)
+    legacy = [m for _, m in bench.received if m.get_type() == "REQUEST_DATA_STREAM"]
+    assert len(legacy) == 1 and legacy[0].req_stream_id == mavlink.MAV_DATA_STREAM_ALL and legacy[0].req_message_rate == 10
+    assert bench.vehicle.streams[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT].interval == pytest.approx(0.1)
 
 
-async def test_link_loss_reconnects_without_rearming() -> None:
-    async with tcp_flight(link_timeout_s=1.0) as (ap, d, seen, log, task):
-        await wait_for(lambda: d.phase == "flying")
-        arms = ap.arm_attempts
-        ap.drop_client()
-        await wait_for(lambda: seen["links"][-1:] == [False], what="link down")
-        await wait_for(lambda: seen["links"][-1:] == [True] and d.phase == "flying", what="reconnected")
-        assert ap.arm_attempts == arms  # still flying: no second arm, no second take-off
-        assert d.counters.reconnects >= 1 and d.counters.link_losses >= 1
+def test_a_mode_fallback_in_flight_is_corrected() -> None:
+    bench = flying_bench()
+    bench.set_setpoint(goto(1.0, 2.0, 30.0))
+    before = len(bench.targets())
+    bench.vehicle.set_mode("LOITER")  # the pilot or a failsafe switched modes
+    bench.fly_until(lambda: bench.state.counters.mode_fallbacks >= 1 and bench.vehicle.mode == "GUIDED", 5.0, "GUIDED again")
+    assert bench.log.events("vehicle_mode_fallback")[0]["mode"] == "LOITER"
+    # entering GUIDED dropped the target; once the HEARTBEAT shows GUIDED it goes out again
+    bench.fly_until(lambda: abs(bench.vehicle.guided.x - 1.0) < 0.05 and bench.state.custom_mode == CopterMode.GUIDED, 2.0)
+    assert len(bench.targets()) > before
 
 
-async def test_malformed_frames_are_dropped_and_counted() -> None:
-    async with tcp_flight() as (ap, d, _, log, task):
-        await wait_for(lambda: d.link_up, what="link up")
-        good = ap.mav.heartbeat_encode(2, 3, 0, 0, 4).pack(ap.mav)
-        bad_crc = bytearray(good)
-        bad_crc[-1] ^= 0xFF
-        unknown_id = bytearray(good)
-        unknown_id[7:10] = b"\x99\x99\x00"  # msgid 39321: not in the dialect
-        ap._write(b"\x00garbage\xfe\x01" + bytes(bad_crc) + bytes(unknown_id) + os.urandom(300))
-        await wait_for(lambda: d.counters.bad_frames >= 3, what="bad frames counted")
-        await wait_for(lambda: d.phase == "flying", what="still works")
-        assert not task.done()
+def test_a_vehicle_disarmed_in_flight_is_brought_up_again() -> None:
+    bench = flying_bench()
+    bench.set_setpoint(goto(5.0, -3.0, 30.0))
+    bench.vehicle.disarm("test")  # motors off: it falls
+    bench.fly_until(lambda: bench.vehicle.state.on_ground, 60.0, "on the ground")
+    bench.vehicle.set_mode("STABILIZE")
+    bench.fly_until(lambda: bool(bench.log.events("vehicle_disarmed_in_flight")), 3.0)
+    bench.fly_until(lambda: bench.flying() and bench.vehicle.armed and bench.vehicle.state.z > 25.0, what="flying again")
+    assert len(bench.commands(mavlink.MAV_CMD_NAV_TAKEOFF)) == 2
 
 
-async def test_udpin_link_and_truncated_datagrams() -> None:
-    ap = FakeAutopilot()
-    port = free_port(socket.SOCK_DGRAM)
-    log = RecordingLog()
-    d, _ = make_driver(f"udpin:127.0.0.1:{port}", log)
-    task = asyncio.create_task(d.run())
-    loop = asyncio.get_running_loop()
-
-    class P(asyncio.DatagramProtocol):
-        def datagram_received(self, data, addr):
-            ap.feed(data)
-
-    tr, _ = await loop.create_datagram_endpoint(P, remote_addr=("127.0.0.1", port))
-    ap._write = tr.sendto
-    stream = asyncio.create_task(ap.stream())
-    try:
-        await wait_for(lambda: d.phase == "flying", what="flying over udp")
-        frame = ap.mav.heartbeat_encode(2, 3, 0, 0, 4).pack(ap.mav)
-        tr.sendto(frame[:-4])  # a truncated frame must not poison the next datagram
-        await wait_for(lambda: d.counters.truncated_datagrams >= 1)
-        before = d.counters.frames_in
-        await wait_for(lambda: d.counters.frames_in > before + 5, what="frames after truncation")
-    finally:
-        stream.cancel()
-        task.cancel()
-        await asyncio.gather(task, stream, return_exceptions=True)
-        tr.close()
+def test_a_setpoint_is_kept_alive_while_the_core_is_silent_and_repeats_are_not_resent() -> None:
+    settings = DriverSettings(takeoff_altitude_m=30.0, setpoint_period_s=0.5, command_timeout_s=0.5)
+    bench = flying_bench(settings=settings)
+    sp = goto(5.0, 6.0, 30.0)
+    bench.set_setpoint(sp)
+    first = len(bench.targets())
+    for _ in range(20):  # the core repeating itself every tick
+        bench.set_setpoint(goto(5.0, 6.0, 30.0))
+    bench.run(0.2)
+    assert len(bench.targets()) == first
+    bench.run(1.3)  # a silent core: the state sends it again about every 0.5 s
+    again = bench.targets()[first:]
+    assert 2 <= len(again) <= 4
+    assert all((m.lat_int, m.lon_int) == (bench.targets()[0].lat_int, bench.targets()[0].lon_int) for m in again)
 
 
-async def test_serial_link_over_pty() -> None:
-    master, slave = os.openpty()
-    path = os.ttyname(slave)
-    os.set_blocking(master, False)
-    ap = FakeAutopilot()
-    loop = asyncio.get_running_loop()
-
-    def readable():
-        try:
-            ap.feed(os.read(master, 4096))
-        except (BlockingIOError, OSError):
-            pass
-
-    loop.add_reader(master, readable)
-
-    def write(b: bytes) -> None:
-        try:
-            os.write(master, b)
-        except BlockingIOError:
-            pass
-
-    ap._write = write
-    stream = asyncio.create_task(ap.stream())
-    log = RecordingLog()
-    d, _ = make_driver(f"{path},115200", log)
-    task = asyncio.create_task(d.run())
-    try:
-        await wait_for(lambda: d.phase == "flying", what="flying over serial")
-        assert ap.armed
-    finally:
-        stream.cancel()
-        task.cancel()
-        await asyncio.gather(task, stream, return_exceptions=True)
-        loop.remove_reader(master)
-        os.close(master)
-        os.close(slave)
+def test_housekeeping_rides_on_position_reports_while_they_come() -> None:
+    """Our HEARTBEAT goes out on a position report's wake-up, not on a timer of its own."""
+    settings = DriverSettings(takeoff_altitude_m=30.0, setpoint_period_s=1.0, position_rate_hz=1 / 0.3)
+    bench = flying_bench(settings=settings)
+    start = bench.t
+    bench.run(4.2)
+    beats = [t for t, m in bench.received if m.get_type() == "HEARTBEAT" and t > start]
+    reports = set(bench.sent_at["GLOBAL_POSITION_INT"])
+    assert 3 <= len(beats) <= 5 and all(t in reports for t in beats), (beats, sorted(reports))
 
 
-async def test_safe_stop_holds_in_loiter() -> None:
-    async with tcp_flight() as (ap, d, _, log, task):
-        await wait_for(lambda: d.phase == "flying")
-        result = await d.safe_stop("hold", timeout_s=1.0)
-        assert result == "LOITER" and ap.mode == LOITER
+def test_a_silent_vehicle_times_out_on_the_housekeeping_deadline_and_comes_back_without_rearming() -> None:
+    settings = DriverSettings(takeoff_altitude_m=30.0, link_timeout_s=1.5, command_timeout_s=0.5)
+    bench = flying_bench(settings=settings)
+    bench.silent = True
+    went_silent = bench.t
+    bench.fly_until(lambda: bench.links[-1:] == [False], 5.0, "link down")
+    # the timeout after the last HEARTBEAT (1 Hz), then at most the late housekeeping and a step
+    assert bench.t - went_silent <= 1.0 + 1.5 + HOUSEKEEPING_LATE * settings.housekeeping_s + DT
+    assert bench.log.events("vehicle_heartbeat_timeout") and bench.reconnects == 1
+    assert bench.state.counters.link_losses == 1
+    bench.silent = False
+    bench.fly_until(lambda: bench.links[-1:] == [True] and bench.flying(), 10.0, "back")
+    assert len(bench.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)) == 1  # still flying: no second arm
+    assert len(bench.commands(mavlink.MAV_CMD_NAV_TAKEOFF)) == 1
+    assert bench.log.events("vehicle_already_flying")
+
+
+def test_a_cut_link_is_reopened_until_the_vehicle_answers_again() -> None:
+    bench = flying_bench()
+    bench.set_setpoint(goto(20.0, 0.0, 30.0))
+    bench.cut = True
+    bench.run(10.0)
+    assert bench.links == [True, False] and bench.state.phase is DriverPhase.WAITING_HEARTBEAT
+    assert bench.state.status()["link"] == "down"
+    bench.cut = False
+    bench.fly_until(lambda: bench.flying(), 10.0, "flying again")
+    bench.run(0.5)
+    assert bench.links == [True, False, True]
+    assert len(bench.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)) == 1
+    # the target goes out again on the new link
+    m = bench.targets()[-1]
+    x, _, _ = ORIGIN.to_local(m.lat_int / 1e7, m.lon_int / 1e7, m.alt)
+    assert math.isclose(x, 20.0, abs_tol=0.05)
+
+
+def test_safe_stop_holds_in_loiter_and_says_when_there_is_nothing_to_do() -> None:
+    bench = Bench()
+    early = bench.state.safe_stop("hold", 0.5, bench.t)
+    assert early.done and early.result == "not flying"
+    bench.fly_until(bench.flying)
+    stop = bench.state.safe_stop("hold", 0.5, bench.t)
+    bench.fly_until(lambda: stop.done, 1.0, "safe stop")
+    assert stop.result == "LOITER"
+    bench.fly_until(lambda: bench.state.custom_mode == CopterMode.LOITER, 2.0)
+    assert bench.state.safe_stop("hold", 0.5, bench.t).result == "already"
+
+
+def test_safe_stop_without_an_answer_fails_in_bounded_time() -> None:
+    bench = flying_bench()
+    bench.answers[mavlink.MAV_CMD_DO_SET_MODE] = Answer(None)
+    stop = bench.state.safe_stop("rtl", 0.5, bench.t)
+    bench.fly_until(lambda: stop.done, 0.6, "safe stop")
+    assert str(stop.result).startswith("failed: DO_SET_MODE") and bench.log.events("safe_state_failed")
+
+
+# -- who the vehicle is -------------------------------------------------------------------
+
+
+def test_only_an_autopilot_heartbeat_names_the_vehicle_and_other_systems_are_foreign() -> None:
+    st = VehicleState(ORIGIN, DriverSettings(takeoff_altitude_m=10.0))
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    other = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    rx = mavlink.MAVLink(None)
+
+    def feed(mav: Any, msg: Any) -> None:
+        for m in rx.parse_buffer(msg.pack(mav)) or []:
+            st.receive(m, 0.0)
+
+    feed(gcs, gcs.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+    feed(other, other.global_position_int_encode(0, 0, 0, 0, 0, 0, 0, 0, 0))
+    assert st.target_system is None and st.counters.foreign_frames == 2
+    feed(other, other.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 4, 3))
+    assert st.target_system == 3 and st.link_up and st.mode_label() == "GUIDED"
+    feed(gcs, gcs.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+    assert st.counters.foreign_frames == 3 and st.counters.frames_in == 1
+    assert list(st.outbox) == [LinkChanged(True)]
+
+
+def test_with_signing_on_both_ends_the_vehicle_flies() -> None:
+    bench = flying_bench(signed_vehicle=True, signed_agent=True)
+    assert all(m.get_signed() for _, m in bench.received)
+    assert bench.vehicle.armed
+
+
+def test_a_signing_agent_never_takes_an_unsigned_autopilot_for_its_vehicle() -> None:
+    bench = Bench(signed_agent=True)
+    bench.run(3.0)
+    assert bench.state.target_system is None and bench.links == []
+    assert bench.state.counters.frames_in == 0
+
+
+def test_an_unsigned_agent_is_not_obeyed_by_a_signing_vehicle() -> None:
+    bench = Bench(signed_vehicle=True)
+    bench.run(5.0)
+    assert bench.received == [] and bench.state.phase is DriverPhase.REQUESTING_STREAMS
+    assert not bench.vehicle.armed
 
 
 # -- the daemon's GPS clock, fed by the vehicle's time reports -----------------------------
@@ -513,29 +525,3 @@ def test_gps_clock_follows_earliest_reports_and_ignores_stale_ones() -> None:
     # a jump forward is stepped at once
     c.observe(5000.0, 40.0)
     assert c.offset == 4960.0 and c.steps == 2
-
-
-async def test_a_tcp_link_that_reaches_itself_is_refused_and_reports_nothing(monkeypatch) -> None:
-    """Connecting before the autopilot listens can connect the socket to itself (TCP
-    simultaneous open); the agent would then wait for its own HEARTBEATs forever."""
-    import socket
-
-    from agent.vehicle.links import TcpLink as _TcpLink
-
-    loop = asyncio.get_running_loop()
-    real = loop.create_connection
-
-    async def reaching_itself(factory, host=None, port=None, **kw):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        s.connect(s.getsockname())
-        s.setblocking(False)
-        return await real(factory, sock=s)
-
-    monkeypatch.setattr(loop, "create_connection", reaching_itself)
-    closed: list[str] = []
-    link = _TcpLink(parse_connection("tcp:127.0.0.1:5760"), lambda data: None, closed.append)
-    with pytest.raises(ConnectionRefusedError, match="reached itself"):
-        await link.open()
-    await asyncio.sleep(0.05)
-    assert closed == [] and link.transport is None
