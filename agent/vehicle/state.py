@@ -41,10 +41,10 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable, Generator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from enum import StrEnum
-from typing import Any, Generic, Protocol, TypeVar
+from typing import Any, Protocol, TypeVar
 
 from agent.errors import AgentError
 from agent.vehicle.messages import (
@@ -58,6 +58,7 @@ from agent.vehicle.messages import (
     UNIX_US_PLAUSIBLE,
     mavlink,
 )
+from agent.vehicle.procedure import EARLY_S, Procedure, Steps, Wait, never
 from mavkit.geo import Origin
 from mavkit.modes import CopterMode, mode_name
 
@@ -69,7 +70,6 @@ BEAT_PERIOD_S = 1.0  # our HEARTBEAT to the vehicle
 CONFIRM_S = 3.0  # how long an accepted mode change or arming has to show in the HEARTBEAT
 FIRST_SAMPLE_S = 10.0  # how long the bring-up waits for the first position report
 STREAM_TIMEOUT_S, STREAM_TRIES = 1.0, 2  # per SET_MESSAGE_INTERVAL: optional, so tried briefly
-_EPS = 1e-6  # a timer may fire this early: its deadline counts as reached
 _AIRBORNE_STATES = (
     mavlink.MAV_LANDED_STATE_IN_AIR,
     mavlink.MAV_LANDED_STATE_TAKEOFF,
@@ -247,68 +247,6 @@ class DriverSettings:
     @property
     def housekeeping_s(self) -> float:
         return max(0.1, min(1.0, self.link_timeout_s / 3, self.setpoint_period_s))
-
-
-# -- procedures: sequences of waits ----------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Wait:
-    """What a procedure waits for: ``until()`` true, or ``deadline`` passed (None: no deadline)."""
-
-    until: Callable[[], bool]
-    deadline: float | None = None
-
-
-Steps = Generator[Wait, bool, T]  # sent True when the condition held, False on the deadline
-
-
-def _never() -> bool:
-    return False
-
-
-class Procedure(Generic[T]):
-    """A generator of :class:`Wait` run to its end by ``VehicleState.poll``; runs to its first wait at once."""
-
-    def __init__(self, name: str, steps: Steps[T]) -> None:
-        self.name = name
-        self._steps = steps
-        self._wait: Wait | None = None
-        self.done = False
-        self.result: T | None = None
-        self.error: Exception | None = None
-        self._resume(None)
-
-    @property
-    def deadline(self) -> float | None:
-        return None if self._wait is None else self._wait.deadline
-
-    def advance(self, now: float) -> bool:
-        """Resume if the wait is over; whether it was."""
-        wait = self._wait
-        if self.done or wait is None:
-            return False
-        if wait.until():
-            self._resume(True)
-        elif wait.deadline is not None and now + _EPS >= wait.deadline:
-            self._resume(False)
-        else:
-            return False
-        return True
-
-    def cancel(self) -> None:
-        """Stop it where it waits; its ``finally`` clauses run."""
-        if not self.done:
-            self.done = True
-            self._steps.close()
-
-    def _resume(self, value: bool | None) -> None:
-        try:
-            self._wait = self._steps.send(value)  # type: ignore[arg-type]  # None starts it
-        except StopIteration as stop:
-            self.done, self.result = True, stop.value
-        except Exception as exc:  # kept for the state to judge
-            self.done, self.error = True, exc
 
 
 @dataclass
@@ -630,7 +568,7 @@ class VehicleState:
         return (yield Wait(until, None if timeout_s is None else self.now + timeout_s))
 
     def _sleep(self, seconds: float) -> Steps[None]:
-        yield Wait(_never, self.now + seconds)
+        yield Wait(never, self.now + seconds)
 
     # -- commands ----------------------------------------------------------------------
 
@@ -887,7 +825,7 @@ class VehicleState:
         period = self.settings.housekeeping_s
         if self._reported and now - self._housekept_at >= period:
             return True
-        return now + _EPS >= self._housekept_at + HOUSEKEEPING_LATE * period
+        return now + EARLY_S >= self._housekept_at + HOUSEKEEPING_LATE * period
 
     def _housekeep(self, now: float) -> None:
         """Our HEARTBEAT to the vehicle every second, the vehicle's HEARTBEAT timeout, and
