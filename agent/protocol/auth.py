@@ -195,9 +195,6 @@ class Verifier:
             keep = keep[drop:]
         w.seen = set(keep)
 
-    def forget(self, sender: int) -> None:
-        self._windows.pop(sender, None)
-
     @property
     def senders(self) -> int:
         return len(self._windows)

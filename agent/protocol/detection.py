@@ -31,10 +31,6 @@ def suspect_stale(table: HeartbeatTable, now_us: int, lost_after_us: int) -> np.
     return view["uav"][slots].copy()
 
 
-def lost_ids(table: HeartbeatTable) -> set[int]:
-    return {int(u) for u in table.view["uav"][table.lost_mask()]}
-
-
 @dataclass
 class SelfWatch:
     """Whether this UAV is connected to the swarm, from what it hears and how it is echoed."""

@@ -22,6 +22,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from agent.protocol.errors import ProtocolError
+
 MAGIC = b"UH"
 VERSION = 1
 FLAG_TAG = 0x01
@@ -76,7 +78,7 @@ class Status(IntFlag):
     LINK_STALE = 0x04  # the UAV's own vehicle link is down; its state is not fresh
 
 
-class HeartbeatDecodeError(ValueError):
+class HeartbeatDecodeError(ProtocolError, ValueError):
     """Any reason an untrusted datagram is refused. ``reason`` is a short counter key."""
 
     def __init__(self, reason: str, detail: str = "") -> None:

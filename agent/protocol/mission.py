@@ -15,12 +15,13 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from agent.protocol.config import ProtocolConfig
+from agent.protocol.errors import ProtocolError
 from mavkit.geo import Origin
 
 UNASSIGNED_TIER = 1_000_000  # tier of a UAV with no target: below every priority
 
 
-class MissionFileError(Exception):
+class MissionFileError(ProtocolError):
     """A mission file that cannot be used; the message names the file, the field and the problem."""
 
 
