@@ -4,14 +4,14 @@ Every protocol decision is the core's (``agent.core.Agent``). The daemon only
 
 * keeps the clock: GPS time from the vehicle (SYSTEM_TIME / GPS_RAW_INT) carried forward
   on the monotonic clock between reports,
-* feeds the core: heartbeat datagrams from the transport (read and fused in batches
-  before a tick, twice per heartbeat period), vehicle samples and link state,
+* feeds the core: heartbeat datagrams from the transport (read and handed over in batches
+  before the ticks the core names, ``Agent.fusion_due``), vehicle samples and link state,
 * ticks the core every ``control_period_s``, locked to the vehicle's position reports
   (which come at that rate), and carries out its Output: datagrams to the transport, the
   setpoint to the vehicle driver (which sends it at once), events to the log (one
   structured line each),
-* commands RTL at mission end (``duration_s`` after the vehicle first reached flight) or on
-  request from the status socket,
+* tells the core when the mission ends (``duration_s`` after the vehicle first reached
+  flight) and hands it RTL requests from the status socket (both ``Agent.end_mission``),
 * answers the status socket and SIGUSR1, and shuts down on SIGINT/SIGTERM: stop sending,
   put the vehicle in the configured safe state, exit 0 within a second.
 """
@@ -20,7 +20,6 @@ from __future__ import annotations
 import asyncio
 import gc
 import json
-import math
 import os
 import signal
 import time
@@ -54,10 +53,6 @@ SETPOINT_KEEPALIVE_S = 1.0
 # with the freshest sample, instead of on a timer of its own.
 TICK_EARLY = 0.7
 TICK_LATE = 1.25
-# Received heartbeats are fused on the first tick at least this many periods T after the
-# last fusion (every other tick at T = 0.5 s and a 0.2 s tick), or at once when a timeout
-# falls due. A fusion costs the agent more than the data in it, after its sleep.
-FUSE_EVERY_PERIODS = 0.5
 
 
 @dataclass
@@ -203,15 +198,11 @@ class Daemon:
         self.stopping = asyncio.Event()
         self.started_mono = time.monotonic()
         self.mission_start: float | None = None  # GPS time the vehicle first reached flight
-        self.rtl_commanded = False
         self.dropped_before_clock = 0
         self.ticks = 0
         self.late_ticks = 0
         self._tick_timer: asyncio.TimerHandle | None = None  # the next tick when no report comes first; None when not ticking
         self._tick_earliest = 0.0  # loop time from which a position report runs the next tick
-        self._fused_at = -math.inf  # loop time of the last fusion
-        # a tenth of a tick of slack, so the ticks' jitter does not push a fusion a tick late
-        self._fuse_every_s = FUSE_EVERY_PERIODS * self.cfg.heartbeat_period_s - 0.1 * self.cfg.control_period_s
         self._tick_start: float | None = None  # loop time the last tick ended
         self._tick_failed: asyncio.Future | None = None  # what the tick loop awaits: an error from a tick
         self.last_setpoint: Setpoint | None = None
@@ -220,35 +211,22 @@ class Daemon:
 
     # -- inputs to the core ------------------------------------------------------------
 
-    def _fuse_due(self) -> bool:
-        """Whether this tick reads and fuses the heartbeats: the first tick T/2 after the
-        last fusion, or one on which a timeout falls due (a UAV's loss, our cut-off), so a
-        heartbeat waiting unread never decides one.
-
-        Each peer's heartbeat then reaches the core within T/2 and a tick of its arrival,
-        as if the network were that much slower, which the protocol tolerates: it decides
-        on GPS times, and its timeouts are checked with everything read.
-        """
-        mono = asyncio.get_running_loop().time()
-        if mono - self._fused_at >= self._fuse_every_s or (self.clock.ready and self.core.timeout_due(self.clock.now())):
-            self._fused_at = mono
-            return True
-        return False
-
-    def _flush_datagrams(self) -> None:
-        """Read what the kernel queued and fuse it, in batches of at most MAX_BATCH_DATAGRAMS.
+    def _flush_datagrams(self, now: float) -> None:
+        """Read what the kernel queued and hand it to the core at ``now``, in batches of at
+        most MAX_BATCH_DATAGRAMS.
 
         The core decides only in ticks, so reading and fusing earlier would change nothing
         but the cost: the socket is drained on a tick (no wake-up per datagram) and one
         batch decodes and fuses far cheaper than one call per datagram. The received-at
-        time is then the tick's (see ``_fuse_due`` for which ticks).
+        time is then the tick's (``Agent.fusion_due`` says which ticks).
         """
-        now = self.clock.now() if self.clock.ready else None
         for datas in self.transport.drain_batches(MAX_BATCH_DATAGRAMS):
-            if now is None:
-                self.dropped_before_clock += len(datas)
-            else:
-                self.core.receive_batch(now, datas)
+            self.core.receive(now, datas)
+
+    def _drop_datagrams(self) -> None:
+        """Read and drop what the kernel queued before the clock is set: counted, not left to overflow."""
+        for datas in self.transport.drain_batches(MAX_BATCH_DATAGRAMS):
+            self.dropped_before_clock += len(datas)
 
     def _on_sample(self, s: DriverSample) -> None:
         if not self.clock.ready:
@@ -264,7 +242,8 @@ class Daemon:
     # -- status ------------------------------------------------------------------------
 
     def status(self) -> dict[str, Any]:
-        self._flush_datagrams()  # a status read between ticks must count what is queued
+        """A snapshot for the status socket and SIGUSR1. A query: it reads nothing and feeds
+        the core nothing, so polling it never changes when the core hears its peers."""
         core = self.core.status()
         self.transport.refresh_kernel_drops()
         return {
@@ -294,7 +273,7 @@ class Daemon:
                 "ticks": self.ticks,
                 "late_ticks": self.late_ticks,
                 "mission_start": self.mission_start,
-                "rtl_commanded": self.rtl_commanded,
+                "rtl_commanded": self.core.phase.homebound,
                 "setpoint": None if self.last_setpoint is None else self.last_setpoint.kind,
             },
         }
@@ -335,10 +314,9 @@ class Daemon:
     # -- control -----------------------------------------------------------------------
 
     def _command_rtl(self, why: str) -> None:
-        if self.clock.ready and not self.rtl_commanded:
-            self.rtl_commanded = True
+        if self.clock.ready and not self.core.phase.homebound:
             self.log.info("rtl_commanded", src="daemon", reason=why)
-            self.core.command_rtl(self.clock.now())
+            self.core.end_mission(self.clock.now())
 
     async def _wait_for_clock(self) -> None:
         loop = asyncio.get_running_loop()
@@ -347,7 +325,7 @@ class Daemon:
             if loop.time() >= deadline:
                 self.clock.use_system_time()
                 return
-            self._flush_datagrams()  # counted as dropped before the clock, not left to overflow
+            self._drop_datagrams()
             await asyncio.sleep(0.05)
 
     async def _tick_loop(self) -> None:
@@ -393,10 +371,11 @@ class Daemon:
         self._tick_timer = loop.call_at(start + TICK_LATE * period, self._run_tick)
 
     def _tick(self) -> None:
-        """One control tick: fuse what arrived (when ``_fuse_due``), tick the core, carry out its output."""
-        if self._fuse_due():
-            self._flush_datagrams()
+        """One control tick: hand over what arrived (when the core says a fusion is due), tick
+        the core, carry out its output."""
         now = self.clock.now()
+        if self.core.fusion_due(now):
+            self._flush_datagrams(now)
         out = self.core.tick(now)
         self.ticks += 1
         for dg in out.datagrams:
@@ -409,12 +388,8 @@ class Daemon:
         if self.mission_start is None and self.vehicle.phase == "flying":
             self.mission_start = now
             self.log.info("mission_started", src="daemon", gps_time=round(now, 3), duration_s=self.opts.duration_s)
-        if (
-            self.mission_start is not None
-            and self.opts.duration_s is not None
-            and now - self.mission_start >= self.opts.duration_s
-        ):
-            self._command_rtl("mission end")
+            if self.opts.duration_s is not None:
+                self.core.end_mission(now, at=now + self.opts.duration_s)
 
     async def _start_status(self) -> None:
         if self.opts.status is None:

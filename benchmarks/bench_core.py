@@ -57,25 +57,25 @@ def bench_fuse(repeat: int = 20000) -> dict[str, float]:
     agent = paper_agent(9999)
     template = bytearray(full_datagram(n))
     gps_at = [hb.HEADER_LEN + k * hb.ENTRY_LEN + 36 for k in range(n)]  # the entries' gps_us fields
-    agent.receive(now, bytes(template))
+    agent.receive(now, [bytes(template)])
     times = []
     for k in range(1, repeat + 1):
         for off in gps_at:
             struct.pack_into("<Q", template, off, 10**15 + k * 1000)
         data = bytes(template)
         t0 = time.perf_counter_ns()
-        agent.receive(now, data)
+        agent.receive(now, [data])
         times.append(time.perf_counter_ns() - t0)
     assert agent.counters["datagrams_fused"] == repeat + 1, agent.counters
     out["just received"] = statistics.median(times) / 1000
     agent = paper_agent(9999)
     datas = [full_datagram(n, gps_us=10**15 + k * 1000) for k in range(repeat)]
-    agent.receive(now, datas[0])
+    agent.receive(now, datas[:1])
     samples = []
     for chunk in range(0, repeat, 1000):
         t0 = time.perf_counter()
         for d in datas[chunk : chunk + 1000]:
-            agent.receive(now, d)
+            agent.receive(now, [d])
         samples.append((time.perf_counter() - t0) / 1000 * 1e6)
     assert agent.counters["datagrams_fused"] == repeat + 1, agent.counters
     out["pre-built"] = statistics.median(samples)
@@ -99,10 +99,10 @@ def bench_batch(n_peers: int = 100, periods: int = 40, per_period: int = 5) -> f
         dgs = [d for i in range(n_peers) for d in hb.encode(1000 + i, 0, t_us, e[i : i + 1], np.concatenate((e[:i], e[i + 1 :])))]
         step = -(-len(dgs) // per_period)
         batches += [(t_us / 1e6 + 0.01, dgs[j : j + step]) for j in range(0, len(dgs), step)]
-    agent.receive_batch(*batches[0])
+    agent.receive(*batches[0])
     t0 = time.perf_counter()
     for now, b in batches[1:]:
-        agent.receive_batch(now, b)
+        agent.receive(now, b)
     dt = time.perf_counter() - t0
     return dt / sum(len(b) for _, b in batches[1:]) * 1e6
 

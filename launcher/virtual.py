@@ -109,7 +109,7 @@ class VirtualSwarm:
             rec.update(uav=e.uav, state=e.state)
         elif isinstance(e, EndEvent):
             for u in self.uavs.values():
-                u.agent.command_rtl(self._gps())
+                u.agent.end_mission(self._gps())
         elif isinstance(e, InsertEvent):
             if e.uav not in self.uavs:
                 self._spawn(e.uav)
@@ -161,7 +161,7 @@ class VirtualSwarm:
             u = self.uavs[uav]
             a = u.agent
             if u.inbox:
-                a.receive_decoded(now, u.inbox)
+                a.receive(now, u.inbox)
                 u.inbox = []
             if u.vehicle_link:
                 s = u.state

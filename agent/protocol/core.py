@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -33,6 +33,7 @@ _RTL = int(Mode.RTL)
 _NO_IDS = np.empty(0, dtype=int)
 _NO_ROWS = np.empty((0, 3))
 _NO_OBSTACLES = np.empty((0, 3))
+_FUSE_EVERY_PERIODS = 0.5  # the queued datagrams fuse twice per heartbeat period (see fusion_due)
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,11 +63,25 @@ class Setpoint:
     speed: float | None = None
 
 
+class Deadlines(NamedTuple):
+    """What ``Agent.deadlines`` reports: GPS times, None when nothing of the kind is pending."""
+
+    heartbeat: float  # the next heartbeat (-inf: the very first, at once)
+    timeout: float | None  # a UAV goes stale, or we are cut off by silence
+    fusion: float  # the queued datagrams are next due to be fused
+    mission_end: float | None
+
+
 @dataclass
 class Output:
     datagrams: list[bytes] = field(default_factory=list)
     setpoint: Setpoint | None = None
     events: list[Event] = field(default_factory=list)
+
+
+# What ``Agent.receive`` takes: a datagram's bytes as read (possibly a view into a read
+# buffer), or the datagram already decoded.
+Incoming = bytes | bytearray | memoryview | hb.Datagram
 
 
 class Agent:
@@ -118,63 +133,67 @@ class Agent:
         self._obstacles = np.array(mission.obstacles, dtype=float).reshape(-1, 3)
         self._obstacle_list = [tuple(o) for o in self._obstacles.tolist()]
         self._now = 0.0
-        self._quiet = (-1, None)  # (table version, target) for which _worth_a_look found nothing to do
-        self._next_stale_us: tuple[int, int | None] = (-1, None)  # (table version, earliest timeout)
-        self._per_table: dict[str, tuple[tuple[int, int], Any]] = {}  # what _of_table keeps, by name
-        self._calm: tuple | None = None  # the neighbour query last answered "nobody in the way" in a still table
+        self._fused_at = -math.inf  # GPS time of the tick that last fused (see fusion_due)
+        # a tenth of a tick of slack, so the ticks' jitter does not push a fusion a tick late
+        self._fuse_every_s = _FUSE_EVERY_PERIODS * config.heartbeat_period_s - 0.1 * config.control_period_s
+        self._end_at: float | None = None  # when the mission ends, if that is still to come
+        self._per_table: dict[str, tuple[tuple[Any, ...], Any]] = {}  # what _of_table keeps, by name
 
     # -- inputs ----------------------------------------------------------------
-    def receive(self, now: float, data: bytes) -> None:
-        """A datagram from the network. Anything malformed or unauthentic is dropped and counted."""
-        dg = self._admit(now, data)
-        if dg is not None:
-            self._fuse(now, [dg.header.sender], dg.entries)
+    def receive(self, now: float, datagrams: Iterable[Incoming]) -> None:
+        """Datagrams from the network, as read in one pass: the core's one input door for them.
 
-    def receive_batch(self, now: float, datagrams: Iterable[bytes | memoryview]) -> None:
-        """Several datagrams read in one pass: each is checked alone, then all fuse at once.
-
-        Nothing of them is kept (entries are copied into the table): they may be views into
-        a read buffer that is reused once this returns."""
-        datas = list(datagrams)
-        self.counters["datagrams_in"] += len(datas)
-        batch = hb.decode_many(datas, self.cfg.datagram_budget_bytes)
-        for reason in batch.refused:
-            self.counters[f"dropped_{reason}"] += 1
-        if self.verifier is None:
-            self._fuse(now, batch.senders, batch.entries, lambda: batch.counts)
+        Each datagram is checked alone (anything malformed or unauthentic is dropped and
+        counted), then all fuse at once, as they would one at a time. Nothing of them is
+        kept (entries are copied into the table): they may be views into a read buffer that
+        is reused once this returns. A batch may instead hold already decoded
+        ``heartbeat.Datagram``s, all of them (the virtual swarm decodes each datagram once
+        for all its receivers): they skip the decoding, not the authentication.
+        """
+        if isinstance(datagrams, (bytes, bytearray, memoryview)):
+            raise TypeError("Agent.receive takes a batch of datagrams, not one datagram's bytes")
+        items = datagrams if isinstance(datagrams, list) else list(datagrams)
+        if not items:
             return
-        decoded = batch.datagrams()
-        kept = [dg for dg in decoded if self._authentic(dg, now)]
-        if kept:
-            self.receive_decoded(now, kept, batch.entries if len(kept) == len(decoded) else None)
+        self.counters["datagrams_in"] += len(items)
+        if isinstance(items[0], hb.Datagram):
+            self._admit(now, items, None)
+        elif len(items) == 1:  # the common read of one datagram: decoded alone, no batch joins
+            dg = self._decode(items[0])
+            if dg is not None:
+                self._admit(now, [dg], dg.entries)
+        else:
+            batch = hb.decode_many(items, self.cfg.datagram_budget_bytes)  # type: ignore[arg-type]
+            for reason in batch.refused:
+                self.counters[f"dropped_{reason}"] += 1
+            if self.verifier is None:
+                self._fuse(now, batch.senders, batch.entries, lambda: batch.counts)
+            else:
+                self._admit(now, batch.datagrams(), batch.entries)
 
-    def _admit(self, now: float, data: bytes) -> hb.Datagram | None:
-        """Decode and authenticate one datagram, or count why not."""
-        self.counters["datagrams_in"] += 1
+    def _decode(self, data: Incoming) -> hb.Datagram | None:
+        """One datagram decoded, or None and counted why not."""
         try:
-            dg = hb.decode(data, self.cfg.datagram_budget_bytes)
+            return hb.decode(data, self.cfg.datagram_budget_bytes)  # type: ignore[arg-type]
         except hb.HeartbeatDecodeError as err:
             self.counters[f"dropped_{err.reason}"] += 1
             return None
-        return dg if self.verifier is None or self._authentic(dg, now) else None
+
+    def _admit(self, now: float, dgs: list[hb.Datagram], joined: np.ndarray | None) -> None:
+        """Fuse the authentic ones of decoded datagrams; ``joined``, when given, is all their
+        entries end to end (what ``decode_many`` made)."""
+        kept = dgs if self.verifier is None else [dg for dg in dgs if self._authentic(dg, now)]
+        if not kept:
+            return
+        if joined is None or len(kept) != len(dgs):
+            joined = kept[0].entries if len(kept) == 1 else np.frombuffer(b"".join([dg.body for dg in kept]), hb.ENTRY_DTYPE)
+        self._fuse(now, [dg.header.sender for dg in kept], joined, lambda: [dg.header.count for dg in kept])
 
     def _authentic(self, dg: hb.Datagram, now: float) -> bool:
         reason = self.verifier(dg, now)  # type: ignore[misc]
         if reason is not None:
             self.counters[f"dropped_{reason}"] += 1
         return reason is None
-
-    def receive_decoded(self, now: float, datagrams: Iterable[hb.Datagram], joined: np.ndarray | None = None) -> None:
-        """Fuse already decoded and verified datagrams (a batch fuses like one at a time).
-
-        ``joined``, when given, is all their entries end to end (what ``decode_many`` made).
-        """
-        dgs = datagrams if isinstance(datagrams, list) else list(datagrams)
-        if not dgs:
-            return
-        if joined is None:
-            joined = dgs[0].entries if len(dgs) == 1 else np.frombuffer(b"".join([dg.body for dg in dgs]), hb.ENTRY_DTYPE)
-        self._fuse(now, [dg.header.sender for dg in dgs], joined, lambda: [dg.header.count for dg in dgs])
 
     def _fuse(self, now: float, senders: list[int], entries: np.ndarray, counts: Callable[[], list[int]] | None = None) -> None:
         """Fuse the entries of datagrams from ``senders``, end to end (``counts()`` entries
@@ -212,7 +231,17 @@ class Agent:
             self.link_up = up
             self._emit(now, EventKind.VEHICLE_LINK_UP if up else EventKind.VEHICLE_LINK_DOWN)
 
-    def command_rtl(self, now: float) -> None:
+    def end_mission(self, now: float, at: float | None = None) -> None:
+        """The mission ends at GPS time ``at`` (now when not given): from then on the UAV
+        flies home and lands. The one input for a scenario's end, a mission's duration
+        running out and an operator's request alike.
+        """
+        if at is not None and at > now:
+            self._end_at = at if self._end_at is None else min(self._end_at, at)
+        else:
+            self._go_home(now)
+
+    def _go_home(self, now: float) -> None:
         if not self.phase.homebound:
             self.phase = FlightPhase.RETURNING
             self.replacement.abandon()
@@ -220,7 +249,13 @@ class Agent:
 
     # -- the tick ----------------------------------------------------------------
     def tick(self, now: float) -> Output:
+        """Everything the core decides at ``now``: detection, its own connectivity, the
+        protocol, the setpoint and (when due) a heartbeat."""
         self._now = now
+        if self.fusion_due(now):
+            self._fused_at = now  # the shell handed over what it had queued (see fusion_due)
+        if self._end_at is not None and now >= self._end_at:
+            self._go_home(now)
         self._detect(now)
         self._watch_self(now)
         sp = None
@@ -236,25 +271,51 @@ class Agent:
         out.events, self._events = self._events, []
         return out
 
-    def timeout_due(self, now: float) -> bool:
-        """Whether a tick at ``now`` would hold a UAV lost by timeout or find us cut off.
+    # -- timing --------------------------------------------------------------------
+    def fusion_due(self, now: float) -> bool:
+        """Whether the shell should hand over the datagrams it has queued before a tick at ``now``.
 
-        For a shell that reads its input less often than it ticks: on such a tick it reads
-        first, so a heartbeat waiting unread never makes a UAV lost, or us cut off.
+        On the first tick at least half a heartbeat period after the last fusion (less a
+        tenth of a tick, so the ticks' jitter does not push it a tick late), and on any tick
+        on which a timeout falls due, so a heartbeat waiting unread never decides a loss or
+        a cut-off. A fusion costs more than the data in it: twice per period, every peer's
+        heartbeat still reaches the core within T/2 and a tick of its arrival, which the
+        protocol tolerates (it decides on GPS times). A query: ``tick`` keeps the schedule.
         """
+        since = now - self._fused_at
+        return since >= self._fuse_every_s or since < 0 or self._timeout_due(now)
+
+    def _timeout_due(self, now: float) -> bool:
+        """Whether a tick at ``now`` would hold a UAV lost by timeout or find us cut off (by silence)."""
         due = self._stale_due_us()
         if due is not None and int(now * US) - due > 0:
             return True
         return self.watch.cut_off(now, False)
 
+    def deadlines(self) -> Deadlines:
+        """When the core next has something to do, each reason apart (GPS s; None: nothing pending)."""
+        due = self._stale_due_us()
+        heard = self.watch.last_heard_s
+        return Deadlines(
+            heartbeat=-math.inf if self.next_hb is None else self.next_hb,
+            timeout=min((t for t in (None if due is None else (due + 1) / US,
+                                     None if heard is None else heard + self._lost_s) if t is not None), default=None),
+            fusion=self._fused_at + self._fuse_every_s,
+            mission_end=self._end_at,
+        )
+
+    def next_deadline(self) -> float:
+        """The earliest GPS time at which a tick has something to do (sans-IO style: the shell
+        may sleep until then, feeding inputs as they come): the next heartbeat, timeout,
+        fusion or the mission's end."""
+        return min(t for t in self.deadlines() if t is not None)
+
     def _stale_due_us(self) -> int | None:
-        """From when a live UAV is stale (its newest information older than Δ): kept per table version."""
-        version, due = self._next_stale_us
-        if version != self.table.version:
+        """From when a live UAV is stale (its newest information older than Δ), or None if nobody can be."""
+        def due() -> int | None:
             oldest = self.table.oldest_alive_gps_us()
-            due = None if oldest is None else oldest + self._lost_us
-            self._next_stale_us = (self.table.version, due)
-        return due
+            return None if oldest is None else oldest + self._lost_us
+        return self._of_table("stale_due_us", due)
 
     def _detect(self, now: float) -> None:
         now_us = int(now * US)
@@ -308,8 +369,10 @@ class Agent:
         """Cheap test before building the peer view: contention, a free better target, or a double claim."""
         if self.replacement.contention is not None or self.target is None:
             return True
-        if self._quiet == (self.table.version, self.target):
-            return False
+        return self._of_table("unsettled", self._unsettled, self.target)
+
+    def _unsettled(self) -> bool:
+        """Another live UAV holds our target, or a target above ours is free."""
         view = self.table.view
         live = (view["status"] & _GONE) == 0
         held = view["target"][live]
@@ -317,23 +380,21 @@ class Agent:
             return True
         tier = self.mission.tier_of(self.target)
         held_set = set(held.tolist())
-        if any(t.priority < tier and tid not in held_set and tid != self.target for tid, t in self.mission.targets.items()):
-            return True
-        self._quiet = (self.table.version, self.target)
-        return False
+        return any(t.priority < tier and tid not in held_set and tid != self.target for tid, t in self.mission.targets.items())
 
     def _peers(self) -> tuple[Peer, list[Peer]]:
         x, y = self._xy()
         me = Peer(self.id, x, y, self.target, self.replacement.want, self._cost(), self.mission.tier_of(self.target), True)
         return me, self._live_peers()
 
-    def _of_table(self, name: str, build: Callable[[], Any]) -> Any:
-        """``build()``, made again only when the table changes (its version or its row count).
+    def _of_table(self, name: str, build: Callable[[], Any], *also: Any) -> Any:
+        """``build()``, made again only when the table changes (its version or its row count)
+        or ``also`` (what else the value depends on) does. The agent's one memo.
 
         The tick reads these views of the table every control period; the table changes
         only when heartbeats come, every T.
         """
-        key = (self.table.version, self.table.n)
+        key = (self.table.version, self.table.n, *also)
         kept = self._per_table.get(name)
         if kept is None or kept[0] != key:
             kept = self._per_table[name] = (key, build())
@@ -469,19 +530,27 @@ class Agent:
         layer = p.layer_separation_m
         if n <= 32:  # a handful of rows: plain floats beat a dozen small numpy calls
             return self._neighbours_few(s, desired, reach, contact + p.safety_radius_m)
+        def select() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            dx, dy = f[:, X] - s.x, f[:, Y] - s.y
+            idx = np.nonzero((dx * dx + dy * dy <= reach * reach) & (np.abs(f[:, Z] - s.z) <= layer))[0]
+            if len(idx) == 0:
+                return _NO_IDS, _NO_ROWS, _NO_ROWS
+            return self._neighbours_many(t, f, idx, s, desired, contact + p.safety_radius_m)
+
         # Nobody in the way, with every UAV in the table standing still, stays so until the
         # table changes, we move or we want another velocity: positions no longer move with
-        # the heartbeats' age, and as rows age past their limits they only drop out.
-        key = (t.version, n, s.x, s.y, s.z, float(desired[0]), float(desired[1]))
-        if self._calm == key:
+        # the heartbeats' age, and as rows age past their limits they only drop out. That
+        # answer alone is kept (any other changes as the rows age); it saves a third of a
+        # 100-UAV run (benchmarks/bench_core.py swarm).
+        found: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+        def calm() -> bool:
+            found.append(select())
+            return len(found[0][0]) == 0 and self._table_still()
+
+        if self._of_table("calm", calm, s.x, s.y, s.z, float(desired[0]), float(desired[1])):
             return _NO_IDS, _NO_ROWS, _NO_ROWS
-        dx, dy = f[:, X] - s.x, f[:, Y] - s.y
-        idx = np.nonzero((dx * dx + dy * dy <= reach * reach) & (np.abs(f[:, Z] - s.z) <= layer))[0]
-        found = _NO_IDS, _NO_ROWS, _NO_ROWS
-        if len(idx):
-            found = self._neighbours_many(t, f, idx, s, desired, contact + p.safety_radius_m)
-        self._calm = key if len(found[0]) == 0 and self._table_still() else None
-        return found
+        return found[0] if found else select()
 
     def _table_still(self) -> bool:
         """Every live UAV in the table reports zero velocity."""

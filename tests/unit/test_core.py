@@ -26,7 +26,7 @@ def exchange(agents, now, alive=(1, 2, 3)):
         for d in out.datagrams:
             for v in alive:
                 if v != u:
-                    agents[v].receive(now, d)
+                    agents[v].receive(now, [d])
     return outs
 
 
@@ -55,26 +55,27 @@ def test_a_silent_uav_is_suspected_after_delta_not_before():
     assert 1 in agents[2].lost() and 1 in agents[3].lost()
 
 
-def test_timeout_due_foretells_every_tick_that_decides_a_timeout():
-    """A shell that reads its heartbeats less often than it ticks reads first when
-    ``timeout_due``: it must hold on each tick that suspects a UAV or finds us cut off,
-    and never while heartbeats keep coming. UAV 1's clock runs 0.3 s ahead of the
-    others', so the entries it holds go stale before it notices it hears nobody: two
-    timeouts on two different ticks."""
+def test_fusion_is_due_on_every_tick_that_decides_a_timeout():
+    """A shell that hands over its heartbeats less often than it ticks does so when
+    ``fusion_due``: it must hold on each tick that suspects a UAV or finds us cut off, and
+    the timeout deadline must have passed by then, while it stays ahead as long as
+    heartbeats keep coming. UAV 1's clock runs 0.3 s ahead of the others', so the entries
+    it holds go stale before it notices it hears nobody: two timeouts on two ticks."""
     agents, cfg = pair()
     ahead = {1: 0.3, 2: 0.0, 3: 0.0}
     t, step = T0, cfg.control_period_s
-    due_in_steady, decided, foretold = [], {1: [], 2: []}, {1: [], 2: []}
+    passed_in_steady, decided, foretold = [], {1: [], 2: []}, {1: [], 2: []}
     while t < T0 + 10 * cfg.heartbeat_period_s + 3 * cfg.lost_after_s:
         silent = t >= T0 + 10 * cfg.heartbeat_period_s  # from then on UAV 1 hears nobody and nobody hears it
         outs = {}
         for u, a in agents.items():
             now = t + ahead[u]
             a.update_vehicle(now, VehicleSample(a.sample.x, a.sample.y, 60.0))
-            due = a.timeout_due(now)
+            timeout = a.deadlines().timeout
+            due = (a.fusion_due(now), timeout is not None and now >= timeout)
             outs[u] = out = a.tick(now)
             if not silent:
-                due_in_steady.append(due)
+                passed_in_steady.append(due[1])
             elif u in decided:
                 for e in out.events:
                     if e.kind in ("suspected", "self_cut_off"):
@@ -84,11 +85,42 @@ def test_timeout_due_foretells_every_tick_that_decides_a_timeout():
             for d in out.datagrams:
                 for v in agents:
                     if v != u and not (silent and 1 in (u, v)):
-                        agents[v].receive(t + ahead[v], d)
+                        agents[v].receive(t + ahead[v], [d])
         t += step
-    assert not any(due_in_steady)
+    assert not any(passed_in_steady)
     assert set(decided[1]) == {"suspected", "self_cut_off"} and "suspected" in decided[2], decided
-    assert all(foretold[1]) and all(foretold[2])
+    assert all(all(d) for d in foretold[1] + foretold[2]), foretold
+
+
+def test_fusion_falls_due_twice_a_period_and_a_status_query_changes_nothing():
+    agents, cfg = pair()
+    a = agents[1]
+    assert a.fusion_due(T0)
+    a.tick(T0)
+    every = cfg.heartbeat_period_s / 2 - cfg.control_period_s / 10
+    assert not a.fusion_due(T0 + every - 0.01) and a.fusion_due(T0 + every)
+    assert a.deadlines().fusion == pytest.approx(T0 + every)
+    assert a.next_deadline() == min(t for t in a.deadlines() if t is not None)
+    before = (a.status(), a.fusion_due(T0 + 0.1), a.deadlines())
+    assert (a.status(), a.fusion_due(T0 + 0.1), a.deadlines()) == before
+
+
+def test_the_mission_ends_at_the_time_given_and_at_once_without_one():
+    agents, cfg = pair()
+    a, b = agents[1], agents[2]
+    a.tick(T0)
+    a.end_mission(T0, at=T0 + 1.0)
+    assert a.deadlines().mission_end == T0 + 1.0
+    assert not kinds(a.tick(T0 + 0.8), "rtl") and a.mode() is not hb.Mode.RTL
+    assert kinds(a.tick(T0 + 1.0), "rtl") and a.mode() is hb.Mode.RTL
+    b.end_mission(T0)
+    assert b.mode() is hb.Mode.RTL and kinds(b.tick(T0), "rtl")
+
+
+def test_one_datagram_is_a_batch_of_one():
+    agents, _ = pair()
+    with pytest.raises(TypeError):
+        agents[1].receive(T0, agents[2].tick(T0).datagrams[0])
 
 
 def test_fresh_information_clears_a_suspicion():
@@ -101,7 +133,7 @@ def test_fresh_information_clears_a_suspicion():
     agents[1].update_vehicle(t, VehicleSample(0, 0, 60))
     out = agents[1].tick(t)
     for d in out.datagrams:
-        agents[2].receive(t, d)
+        agents[2].receive(t, [d])
     assert 1 not in agents[2].lost()
     assert kinds(agents[2].tick(t), "cleared")
 
@@ -133,8 +165,8 @@ def test_batch_receive_fuses_like_one_at_a_time():
     datas = [d for u in (2, 3) for d in agents[u].tick(T0).datagrams] + [b"garbage"]
     one, many = agents[1], pair()[0][1]
     for d in datas:
-        one.receive(T0, d)
-    many.receive_batch(T0, datas)
+        one.receive(T0, [d])
+    many.receive(T0, datas)
     assert one.table.view.tobytes() == many.table.view.tobytes()
     assert one.counters == many.counters
 
@@ -153,7 +185,7 @@ def test_a_batch_of_views_is_not_kept_once_fused(senders, extra):
         buf[i * stride : i * stride + len(d)] = d
     views = [memoryview(buf)[i * stride : i * stride + len(d)] for i, d in enumerate(datas)]
     a = agents[1]
-    a.receive_batch(T0, views)
+    a.receive(T0, views)
     fused = a.table.view.tobytes()
     assert fused != pair()[0][1].table.view.tobytes()  # something was fused
     buf[:] = bytes(range(256)) * (len(buf) // 256)  # the next read
@@ -165,6 +197,6 @@ def test_garbage_is_counted_and_changes_nothing(bad):
     agents, _ = pair()
     a = agents[1]
     before = a.table.view.tobytes()
-    a.receive(T0, bad)
+    a.receive(T0, [bad])
     assert a.table.view.tobytes() == before
     assert sum(v for k, v in a.counters.items() if k.startswith("dropped_")) == 1

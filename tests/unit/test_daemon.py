@@ -43,48 +43,49 @@ async def test_a_flood_is_read_at_most_one_drain_bound_per_flush() -> None:
             for _ in range(sent):
                 s.sendto(b"not a heartbeat", ("127.255.255.255", port))
         batches = []
-        fuse = d.core.receive_batch
-        d.core.receive_batch = lambda now, datas: (batches.append(len(datas)), fuse(now, datas))
-        d._flush_datagrams()
+        fuse = d.core.receive
+        d.core.receive = lambda now, datas: (batches.append(len(datas)), fuse(now, datas))
+        await asyncio.sleep(0.02)
+        d.status()  # a query: reads nothing
+        assert d.core.counters["datagrams_in"] == 0 and not batches
+        d._flush_datagrams(d.clock.now())
         # a flood is read up to one drain bound and fused in bounded batches
         assert d.core.counters["datagrams_in"] == MAX_DRAIN_DATAGRAMS
         assert sum(batches) == MAX_DRAIN_DATAGRAMS and max(batches) <= daemon_mod.MAX_BATCH_DATAGRAMS
-        d._flush_datagrams()
+        d._flush_datagrams(d.clock.now())
         assert d.core.counters["datagrams_in"] + d.transport.refresh_kernel_drops() == sent
         assert d.core.counters["dropped_truncated"] == d.core.counters["datagrams_in"]
     finally:
         d.transport.close()
 
 
-async def test_heartbeats_are_fused_twice_a_period_and_at_once_when_a_timeout_is_due() -> None:
+async def test_heartbeats_are_fused_when_the_core_says_so_and_at_once_when_a_timeout_is_due() -> None:
     port = free_udp_port()
     d = _daemon(port)
     await d.transport.start()
-    loop = asyncio.get_running_loop()
     delta = d.cfg.lost_after_s
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
             send = lambda data: s.sendto(data, ("127.255.255.255", port))  # noqa: E731
-            # UAV 2's heartbeat, made 0.05 s before it would be stale, read and fused
-            send(signed(None, sender=2, gps_s=d.clock.now() - delta + 0.05)[0])
+            # UAV 2's heartbeat, made 0.15 s before it would be stale, read and fused on the first tick
+            send(signed(None, sender=2, gps_s=d.clock.now() - delta + 0.15)[0])
             await asyncio.sleep(0.02)
-            assert d._fuse_due()
-            d._flush_datagrams()
-            assert d.core.counters["datagrams_in"] == 1 and not d.core.timeout_due(d.clock.now())
+            now = d.clock.now()
+            assert d.core.fusion_due(now)
+            d._flush_datagrams(now)
+            d.core.tick(now)
+            assert d.core.counters["datagrams_in"] == 1
             # its next heartbeat waits in the socket; the next tick is not due to fuse
             send(signed(None, sender=2, gps_s=d.clock.now())[0])
-            assert not d._fuse_due()
-            await asyncio.sleep(0.1)  # the fused entry is now older than Δ
-            assert loop.time() - d._fused_at < d._fuse_every_s
+            assert not d.core.fusion_due(d.clock.now())
+            d.status()  # a status poll reads nothing either
+            assert d.core.counters["datagrams_in"] == 1
+            await asyncio.sleep(0.14)  # the fused entry is now older than Δ
+            assert d.clock.now() < d.core.deadlines().fusion and d.core.fusion_due(d.clock.now())
             d._tick()  # the timeout falls due: it reads first, and UAV 2 is not lost
             assert d.core.counters["datagrams_in"] == 2
             assert 2 not in d.core.lost()
-            # with nothing due, no fusion until half a period after the last
-            fused_at = d._fused_at
-            while not d._fuse_due():
-                await asyncio.sleep(0.01)
-            assert loop.time() - fused_at >= d.cfg.heartbeat_period_s / 2 - d.cfg.control_period_s / 10
     finally:
         d.transport.close()
 

@@ -244,7 +244,7 @@ class KeyedSwarm:
                         if v == 1 and not deliver_to_1:
                             self.pending.append(d)
                         else:
-                            b.receive(self.now, d)
+                            b.receive(self.now, [d])
                             if v == 1:
                                 self.history.append(d)
 
@@ -292,7 +292,7 @@ def assert_refused(data: bytes, now: float | None = None) -> None:
     s = swarm()
     a = s.agents[1]
     before = snapshot(a)
-    a.receive(s.now if now is None else now, data)
+    a.receive(s.now if now is None else now, [data])
     a.tick(s.now)
     assert snapshot(a) == before
 
@@ -306,7 +306,7 @@ def test_the_fresh_datagrams_would_be_accepted_and_change_state():
     control.run(0.4, deliver_to_1=False)
     a = control.agents[1]
     before = snapshot(a)
-    a.receive(control.now, control.pending[-1])
+    a.receive(control.now, [control.pending[-1]])
     assert snapshot(a) != before
 
 
@@ -372,11 +372,11 @@ def test_refusals_are_counted_by_reason():
     s = swarm()
     a = s.agents[1]
     before = dict(a.counters)
-    a.receive(s.now, s.history[-1])
-    a.receive(s.now, signed(None, sender=2)[0])
-    a.receive(s.now, signed(SwarmKeys.single(KEY_X, key_id=1), sender=2)[0])
-    a.receive(s.now, b"\0" * 10)
-    a.receive(s.now, b"\0" * 2000)
+    a.receive(s.now, [s.history[-1]])
+    a.receive(s.now, signed(None, sender=2)[:1])
+    a.receive(s.now, signed(SwarmKeys.single(KEY_X, key_id=1), sender=2)[:1])
+    a.receive(s.now, [b"\0" * 10])
+    a.receive(s.now, [b"\0" * 2000])
     grew = {k: a.counters[k] - before.get(k, 0) for k in a.counters if a.counters[k] != before.get(k, 0)}
     for reason in ("replay", "unsigned", "bad_tag", "truncated", "oversize"):
         assert grew[f"dropped_{reason}"] >= 1, grew
@@ -389,8 +389,8 @@ def test_a_valid_datagram_after_a_flood_of_forgeries_is_still_fused():
     a = s.agents[1]
     forged = SwarmKeys.single(KEY_X)
     for k in range(300):  # forged IDs and far-ahead timestamps, none with the key
-        a.receive(s.now, signed(forged, sender=1000 + k, sent_s=s.now + 1.5, status=int(hb.Status.LOST))[0])
-        a.receive(s.now, signed(forged, sender=2, seq=10**6 + k, sent_s=s.now + 1.5)[0])
+        a.receive(s.now, signed(forged, sender=1000 + k, sent_s=s.now + 1.5, status=int(hb.Status.LOST))[:1])
+        a.receive(s.now, signed(forged, sender=2, seq=10**6 + k, sent_s=s.now + 1.5)[:1])
     assert a.verifier.senders == 2 and a.table.n == 2
     fused = a.counters["datagrams_fused"]
     s.run(1.0)
@@ -407,7 +407,7 @@ def test_future_stamped_relayed_entries_are_dropped_inside_a_valid_datagram():
     relayed = entries([2, 44], int(far * 1e6), status=int(hb.Status.LOST), target=1)
     row2 = a.table.get(2).tobytes()
     [d] = hb.encode(3, 10**6, int(s.now * 1e6), own, relayed, tagger=Tagger(keys))
-    a.receive(s.now, d)
+    a.receive(s.now, [d])
     assert a.verifier._windows[3].newest_us == int(s.now * 1e6)  # the datagram itself was good
     assert a.table.get(2).tobytes() == row2 and a.table.get(44) is None and not a.lost()
 
@@ -418,7 +418,7 @@ def test_a_member_flooding_forged_ids_is_bounded_by_max_swarm_size():
     cfg = scn.mission_file.protocol
     a = Agent(1, Mission.from_file(scn.mission_file), cfg, Tagger(keys), Verifier.for_config(keys, cfg))
     for k in range(2000):
-        a.receive(T0, signed(keys, sender=100 + k, sent_s=T0, others=[5000 + k])[0])
+        a.receive(T0, signed(keys, sender=100 + k, sent_s=T0, others=[5000 + k])[:1])
     assert a.table.n <= 16 and a.verifier.senders <= 16
     assert a.counters["dropped_peers_full"] > 0
 
@@ -636,6 +636,6 @@ def test_batch_intake_verifies_each_datagram():
     a = s.agents[1]
     forged = signed(SwarmKeys.single(KEY_X, key_id=1), sender=2, sent_s=s.now, status=int(hb.Status.LOST))[0]
     fused = a.counters["datagrams_fused"]
-    a.receive_batch(s.now, [forged, s.history[-1], signed(None, sender=900, sent_s=s.now)[0], s.pending[-1]])
+    a.receive(s.now, [forged, s.history[-1], signed(None, sender=900, sent_s=s.now)[0], s.pending[-1]])
     assert a.counters["datagrams_fused"] == fused + 1
     assert a.table.get(900) is None and not a.lost()
