@@ -49,7 +49,8 @@ GUARANTEES = ("detection", "false_positive", "false_cut_off", "uniqueness", "cov
 BOUNDS = {
     "detection": "every UAV p that heard q freshly for 2T + L + J + c before q fell silent to it (cut, partition, "
                  "freeze, crash, vehicle link) and that stays connected itself emits `lost` q within "
-                 "D = Δ + T + c + L + J of the fault; at loss 0 not before Δ − T − c (premature: a clock, not a loss)",
+                 "D = Δ + T + c + L + J of the fault (of the newest instant of q a relay can still bring it, after a "
+                 "partition changes); at loss 0 not before Δ − T − c (premature: a clock, not a loss)",
     "false_positive": "at loss 0, a `lost` q by p needs q to have been silent to p at some instant of [t − D, t]",
     "false_cut_off": "a UAV that heard and was heard by k ≥ 1 peers throughout [t − Δ, t] never cuts itself off, "
                      "unless all k·⌊Δ/T⌋ heartbeats could be lost with probability loss^(k·⌊Δ/T⌋) ≥ 1e-6",
@@ -760,26 +761,55 @@ def _silences(tl: Timeline) -> Iterable[tuple[float, int, int]]:
                     yield tl.times[k], q, p
 
 
-def _detections(run_: SoakRun, tl: Timeline, prm: Params) -> Iterable[tuple[float, int, int, float | None]]:
-    """(fault time, q, p, first `lost` q by p at or after it) for every pair the detection bound applies to."""
+def _relayed_freshness(tl: Timeline) -> list[dict[tuple[int, int], float]]:
+    """Per segment, the newest instant of q's own information p can hold by the segment's end.
+
+    q's information reaches p directly, or later through a UAV that heard q before a partition
+    changed: p's clock for q's loss starts from that newest instant, not from the direct cut.
+    """
+    fresh: dict[tuple[int, int], float] = {}
+    out = []
+    for k, ts in enumerate(tl.times):
+        s = tl.states[k]
+        te = tl.times[k + 1] if k + 1 < len(tl.times) else tl.end
+        prev = dict(fresh)
+        for q in s.alive:
+            for p in s.alive:
+                if s.flow(q, p):
+                    fresh[(q, p)] = te
+                    continue
+                relays = [r for r in s.alive if r != p and r not in s.cut and r not in s.deaf and s.active(p) and s.same_side(r, p)]
+                best = max((prev.get((q, r), -math.inf) for r in relays), default=-math.inf)
+                if best > fresh.get((q, p), -math.inf):
+                    fresh[(q, p)] = best
+        out.append(dict(fresh))
+    return out
+
+
+def _detections(run_: SoakRun, tl: Timeline, prm: Params) -> Iterable[tuple[float, int, int, float | None, float]]:
+    """(fault time, q, p, first `lost` q by p at or after it, deadline) for every pair the detection bound applies to."""
     marks = _lost_events(run_)
     warm = 2 * prm.T + prm.lat + prm.jit + prm.cp
+    fresh = _relayed_freshness(tl)
     for t0, q, p in _silences(tl):
         if t0 - warm < 0 or not tl.always(t0 - warm, t0, lambda s: s.flow(q, p)) or _held_lost(marks[(p, q)], t0 - 1e-6):
             continue
-        if t0 + prm.D > tl.end or not tl.always(t0, t0 + prm.D, lambda s: s.active(p) and not s.flow(q, p)):
+        k0 = int(np.searchsorted(tl.times, t0 + 1e-9, side="right")) - 1
+        f = max([t0] + [fresh[k].get((q, p), t0) for k in range(k0, len(tl.times)) if tl.times[k] <= t0 + prm.D + 1e-9])
+        if f + prm.D > tl.end or not tl.always(t0, f + prm.D, lambda s: s.active(p) and not s.flow(q, p)):
             continue
         got = [t for t, lost in marks[(p, q)] if lost and t0 - 1e-9 <= t]
-        yield t0, q, p, (got[0] if got else None)
+        yield t0, q, p, (got[0] if got else None), f
 
 
 def _check_detection(scn: Scenario, run_: SoakRun, tl: Timeline, prm: Params) -> list[Violation]:
     out = []
-    for t0, q, p, t in _detections(run_, tl, prm):
-        if t is None or t > t0 + prm.D + 1e-6:
+    for t0, q, p, t, f in _detections(run_, tl, prm):
+        if t is None or t > f + prm.D + 1e-6:
             late = f"at {t - t0:.2f} s" if t is not None else "never"
-            out.append(Violation("detection", f"UAV {p} detected the loss of {q} (silent from {t0:.2f} s) {late} > D = {prm.D:.2f} s", t0, (p, q)))
-        elif prm.loss == 0 and t < t0 + prm.delta - prm.T - prm.cp - 1e-6:
+            relay = f" (relayed until {f:.2f} s)" if f > t0 else ""
+            out.append(Violation("detection", f"UAV {p} detected the loss of {q} (silent from {t0:.2f} s{relay}) {late} > D = {prm.D:.2f} s", t0, (p, q)))
+        elif prm.loss == 0 and f == t0 and t < t0 + prm.delta - prm.T - prm.cp - 1e-6:
             out.append(Violation("detection", f"UAV {p} held {q} lost {t - t0:.2f} s after it fell silent, before Δ − T − c = {prm.delta - prm.T - prm.cp:.2f} s", t, (p, q)))
     return out
 
@@ -1057,7 +1087,7 @@ def stats(scn: Scenario, run_: SoakRun, tl: Timeline, prm: Params) -> dict[str, 
             p, q, t = e["uav"], e["subject"], e["t"]
             if not tl.ever(max(0.0, t - prm.D), t, lambda s: not s.flow(q, p)):
                 false_losses += 1
-    lags = [t - t0 - prm.delta for t0, _, _, t in _detections(run_, tl, prm) if t is not None]
+    lags = [t - f - prm.delta for _, _, _, t, f in _detections(run_, tl, prm) if t is not None]
     mins = [a.distance_m for a in run_.approaches]
     meta = scenario_meta(scn)
     return {"pair_hours": pair_s / 3600, "false_losses": false_losses, "slack": prm.n_slack, "loss": prm.loss,
@@ -1144,6 +1174,11 @@ def report(results: list[dict[str, Any]], out_dir: Path, wall_s: float) -> int:
         path.write_text(to_toml(r["scenario"]))
         gs = sorted({v["guarantee"] for v in r["violations"]})
         print(f"  seed {r['seed']}: {', '.join(gs)}: {path}  (python benchmarks/soak.py --replay {path})")
+        for g in gs:
+            first = next(v for v in r["violations"] if v["guarantee"] == g)
+            print(f"      {g}: {first['message'][:200]}")
+    if failing:
+        (out_dir / "violations.json").write_text(json.dumps([{k: r[k] for k in ("seed", "violations", "stats")} for r in failing], indent=1))
     return 1 if failing else 0
 
 
