@@ -11,7 +11,7 @@ import contextlib
 import os
 import socket
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 from agent.vehicle.connection import ConnectionSpec
 from mavkit.net import connected_to_itself
@@ -96,9 +96,9 @@ class _StreamProto(asyncio.Protocol):
         self.transport: asyncio.Transport | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
-        self.link.connected(transport)
+        stream = cast(asyncio.Transport, transport)  # uvloop's transports do not subclass asyncio's
+        self.transport = stream
+        self.link.connected(stream)
 
     def data_received(self, data: bytes) -> None:
         self.link.on_bytes(data)

@@ -129,6 +129,19 @@ async def test_over_tcp_the_driver_brings_the_vehicle_up_flies_a_setpoint_and_st
             assert link.vehicle.mode == "LOITER" and not task.done()
 
 
+def test_the_tcp_link_works_on_uvloop_too() -> None:
+    """The agent runs on uvloop, whose transports are not asyncio's classes."""
+    uvloop = pytest.importorskip("uvloop")
+
+    async def bring_up() -> None:
+        async with sitl() as swarm:
+            w = Watched(f"tcp:127.0.0.1:{swarm.links[0].tcp_port}")
+            async with running(w):
+                await w.until(w.flying, "flying on uvloop")
+
+    uvloop.run(bring_up())
+
+
 async def test_a_closed_tcp_connection_is_reopened_and_the_flight_goes_on_without_rearming() -> None:
     async with sitl() as swarm:
         link = swarm.links[0]
