@@ -160,7 +160,7 @@ class VirtualSwarm:
         for uav in ids:
             u = self.uavs[uav]
             a = u.agent
-            if u.inbox:
+            if u.inbox and a.fusion_due(now):  # the core's cadence, as in the daemon
                 a.receive(now, u.inbox)
                 u.inbox = []
             if u.vehicle_link:

@@ -22,6 +22,11 @@ class ProtocolConfig(BaseModel):
     cruise_speed_mps: float = Field(5.0, gt=0, le=50, description="horizontal speed to targets")
     arrival_radius_m: float = Field(3.0, gt=0, le=100, description="a UAV is at a target point within this horizontal distance")
     control_period_s: float = Field(0.2, gt=0, le=10, description="period of the protocol/control tick")
+    fusion_period_s: float | None = Field(
+        None, ge=0, le=60,
+        description="received heartbeats are fused on the first tick at least this long after the last fusion "
+        "(less a tenth of a tick), and at once when a timeout falls due; none: T/2",
+    )
     datagram_budget_bytes: int = Field(1400, ge=128, le=65000, description="largest heartbeat datagram; bigger tables are split")
     max_swarm_size: int = Field(256, ge=1, le=4096, description="bound on the peer table (memory and CPU bound under floods)")
     max_future_skew_s: float = Field(2.0, ge=0, le=3600, description="relayed entries stamped further than this in the future are dropped")
@@ -35,6 +40,17 @@ class ProtocolConfig(BaseModel):
         """Δ, seconds."""
         return self.lost_after_periods * self.heartbeat_period_s
 
+    @property
+    def fusion_every_s(self) -> float:
+        """The fusion period in effect: ``fusion_period_s``, T/2 when not set.
+
+        A fusion costs more than the data in it, so the shells hand their queued datagrams
+        over twice per period T rather than every tick; a heartbeat then reaches the core
+        at most T/2 and a tick after it arrived, which the protocol tolerates (it decides
+        on GPS times, and a due timeout always fuses first).
+        """
+        return self.heartbeat_period_s / 2 if self.fusion_period_s is None else self.fusion_period_s
+
     @model_validator(mode="after")
     def _tick_fits_period(self) -> "ProtocolConfig":
         if self.control_period_s > self.heartbeat_period_s:
@@ -45,4 +61,5 @@ class ProtocolConfig(BaseModel):
         """Parameters as they appear in a run's summary.json."""
         d = self.model_dump()
         d["lost_after_s"] = self.lost_after_s
+        d["fusion_period_s"] = self.fusion_every_s
         return d

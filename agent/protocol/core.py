@@ -33,7 +33,6 @@ _RTL = int(Mode.RTL)
 _NO_IDS = np.empty(0, dtype=int)
 _NO_ROWS = np.empty((0, 3))
 _NO_OBSTACLES = np.empty((0, 3))
-_FUSE_EVERY_PERIODS = 0.5  # the queued datagrams fuse twice per heartbeat period (see fusion_due)
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,7 +134,7 @@ class Agent:
         self._now = 0.0
         self._fused_at = -math.inf  # GPS time of the tick that last fused (see fusion_due)
         # a tenth of a tick of slack, so the ticks' jitter does not push a fusion a tick late
-        self._fuse_every_s = _FUSE_EVERY_PERIODS * config.heartbeat_period_s - 0.1 * config.control_period_s
+        self._fuse_every_s = config.fusion_every_s - 0.1 * config.control_period_s
         self._end_at: float | None = None  # when the mission ends, if that is still to come
         self._per_table: dict[str, tuple[tuple[Any, ...], Any]] = {}  # what _of_table keeps, by name
 
@@ -275,12 +274,11 @@ class Agent:
     def fusion_due(self, now: float) -> bool:
         """Whether the shell should hand over the datagrams it has queued before a tick at ``now``.
 
-        On the first tick at least half a heartbeat period after the last fusion (less a
-        tenth of a tick, so the ticks' jitter does not push it a tick late), and on any tick
-        on which a timeout falls due, so a heartbeat waiting unread never decides a loss or
-        a cut-off. A fusion costs more than the data in it: twice per period, every peer's
-        heartbeat still reaches the core within T/2 and a tick of its arrival, which the
-        protocol tolerates (it decides on GPS times). A query: ``tick`` keeps the schedule.
+        On the first tick at least ``ProtocolConfig.fusion_every_s`` (T/2 by default) after
+        the last fusion, less a tenth of a tick so the ticks' jitter does not push it a tick
+        late, and on any tick on which a timeout falls due, so a heartbeat waiting unread
+        never decides a loss or a cut-off. The daemon and the virtual swarm both follow it.
+        A query: ``tick`` keeps the schedule.
         """
         since = now - self._fused_at
         return since >= self._fuse_every_s or since < 0 or self._timeout_due(now)

@@ -200,3 +200,11 @@ def test_garbage_is_counted_and_changes_nothing(bad):
     a.receive(T0, [bad])
     assert a.table.view.tobytes() == before
     assert sum(v for k, v in a.counters.items() if k.startswith("dropped_")) == 1
+
+
+def test_the_fusion_period_is_the_configs():
+    agents, cfg = pair(fusion_period_s=0.0)
+    a = agents[1]
+    a.tick(T0)
+    assert cfg.fusion_every_s == 0.0 and a.fusion_due(T0 + cfg.control_period_s)
+    assert pair()[1].fusion_every_s == cfg.heartbeat_period_s / 2
