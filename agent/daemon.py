@@ -146,7 +146,7 @@ class GpsClock:
 
 
 class _StatusProto(asyncio.DatagramProtocol):
-    def __init__(self, daemon: "Daemon") -> None:
+    def __init__(self, daemon: Daemon) -> None:
         self.daemon = daemon
         self.transport: asyncio.DatagramTransport | None = None
 
@@ -361,7 +361,7 @@ class Daemon:
             self.late_ticks += 1  # paused (SIGSTOP) or overloaded
         try:
             self._tick()
-        except Exception as exc:  # noqa: BLE001 - ends the tick loop with the error, like a failed task
+        except Exception as exc:
             if self._tick_failed is not None and not self._tick_failed.done():
                 self._tick_failed.set_exception(exc)
             return
@@ -452,7 +452,7 @@ class Daemon:
         tick_task.cancel()
         try:
             result = await asyncio.wait_for(self.vehicle.safe_stop(self.opts.safe_state, timeout_s=0.5), 0.7)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             result = "timeout"
         vehicle_task.cancel()
         await asyncio.wait({vehicle_task, tick_task}, timeout=0.2)

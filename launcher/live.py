@@ -69,7 +69,7 @@ class LiveView:
         self._progress = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} s"))
         self._task = self._progress.add_task(name, total=duration_s)
 
-    def __enter__(self) -> "LiveView":
+    def __enter__(self) -> LiveView:
         if self.tty:
             self._live = Live(console=Console(file=self.stream), refresh_per_second=2, transient=False)
             self._live.__enter__()

@@ -7,8 +7,9 @@ drives; this module only moves their datagrams, flies their setpoints and applie
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -120,7 +121,7 @@ class VirtualSwarm:
     def _gps(self) -> float:
         return GPS_START_S + self.t
 
-    def run(self, on_tick: Callable[["VirtualSwarm"], None] | None = None) -> RunRecord:
+    def run(self, on_tick: Callable[[VirtualSwarm], None] | None = None) -> RunRecord:
         """Run the whole scenario; ``on_tick`` (tests) sees the swarm after every control tick."""
         duration = self.scenario.mission_file.duration_s
         tick = self.cfg.control_period_s

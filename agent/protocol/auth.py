@@ -42,7 +42,7 @@ class SwarmKeys:
                 raise ValueError("key IDs are 0..255 and keys are 32 bytes")
 
     @classmethod
-    def single(cls, key: bytes, key_id: int = 0) -> "SwarmKeys":
+    def single(cls, key: bytes, key_id: int = 0) -> SwarmKeys:
         return cls(key_id, {key_id: bytes(key)})
 
     @property
@@ -80,7 +80,7 @@ class Tagger:
 class _Window:
     """One verified sender's replay window over (sent_us, seq)."""
 
-    __slots__ = ("newest_us", "floor", "seen")
+    __slots__ = ("floor", "newest_us", "seen")
 
     def __init__(self) -> None:
         self.newest_us = 0
@@ -132,7 +132,7 @@ class Verifier:
         self.evicted = 0
 
     @classmethod
-    def for_config(cls, keys: SwarmKeys, cfg: Any, own_id: int | None = None) -> "Verifier":
+    def for_config(cls, keys: SwarmKeys, cfg: Any, own_id: int | None = None) -> Verifier:
         """Window sized from a ProtocolConfig: one per swarm member, ages from T, Δ and the skew bound."""
         per_burst = -(-cfg.max_swarm_size // max(1, hb.max_entries(cfg.datagram_budget_bytes) - 1))
         return cls(

@@ -52,7 +52,7 @@ class ProtocolConfig(BaseModel):
         return self.heartbeat_period_s / 2 if self.fusion_period_s is None else self.fusion_period_s
 
     @model_validator(mode="after")
-    def _tick_fits_period(self) -> "ProtocolConfig":
+    def _tick_fits_period(self) -> ProtocolConfig:
         if self.control_period_s > self.heartbeat_period_s:
             raise ValueError("control_period_s must not exceed heartbeat_period_s")
         return self

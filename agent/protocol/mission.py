@@ -55,7 +55,7 @@ class TargetSpec(_Strict):
     radius_m: float = Field(10.0, gt=0, le=10_000, description="orbit radius")
 
     @model_validator(mode="after")
-    def _points_fit_mode(self) -> "TargetSpec":
+    def _points_fit_mode(self) -> TargetSpec:
         if self.mode is TargetMode.PATROL and len(self.points) < 2:
             raise ValueError("a patrol target needs at least 2 points")
         if self.mode is not TargetMode.PATROL and len(self.points) != 1:
@@ -97,7 +97,7 @@ class MissionFile(_Strict):
         return v
 
     @model_validator(mode="after")
-    def _uavs_fit_targets(self) -> "MissionFile":
+    def _uavs_fit_targets(self) -> MissionFile:
         ids = [u.id for u in self.uavs]
         if len(set(ids)) != len(ids):
             raise ValueError(f"uav ids repeat: {sorted(ids)}")
@@ -165,7 +165,7 @@ class Mission:
     obstacles: tuple[tuple[float, float, float], ...]  # (x, y, radius)
 
     @classmethod
-    def from_file(cls, mf: MissionFile) -> "Mission":
+    def from_file(cls, mf: MissionFile) -> Mission:
         return cls(
             targets={t.id: build_target(t, mf.mission.orbit_points) for t in mf.targets},
             altitude_m=mf.mission.altitude_m,

@@ -10,11 +10,11 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from agent.keys import load_key_file
-from mavkit.keyfile import KeyFileError, generate_key_file, load_single_key
 from agent.protocol import heartbeat as hb
 from agent.protocol.auth import SwarmKeys, Tagger, Verifier
 from agent.protocol.core import Agent, VehicleSample
 from agent.protocol.mission import Mission
+from mavkit.keyfile import KeyFileError, generate_key_file, load_single_key
 from mavkit.signing import MAVLINK_EPOCH_UNIX_S, enable_mavlink_signing, mavlink_signing_status, mavlink_timestamp
 from tests.unit.swarms import build
 from tests.unit.wire import T0, entries, signed
