@@ -12,10 +12,15 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+from collections.abc import Callable, Coroutine
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, TextIO
 
 from agent.transport.addresses import DEFAULT_PEERS, EndpointError, parse_hostport, parse_peers
 from mavkit.errors import UsageError
+
+if TYPE_CHECKING:  # the daemon is imported late: --help and usage errors stay fast
+    from agent.daemon import DaemonOptions
 
 EXIT_USAGE = 2
 
@@ -58,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def parse_options(argv: list[str] | None):
+def parse_options(argv: list[str] | None) -> tuple[argparse.Namespace, DaemonOptions]:
     """Parse and validate everything; raise UsageError with a one-line message."""
     from agent.daemon import DaemonOptions
     from agent.missionfile import load_mission
@@ -136,7 +141,7 @@ def parse_options(argv: list[str] | None):
     return args, opts
 
 
-def _log_stream(path: str | None):
+def _log_stream(path: str | None) -> TextIO:
     if path is None:
         return sys.stderr
     try:
@@ -172,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     from agent.daemon import Daemon
 
     agent_logging.configure(args.log_format, args.log_level, stream)
-    runner = None
+    runner: Callable[[Coroutine[Any, Any, int]], int | None] | None = None
     if args.loop in ("auto", "uvloop"):
         try:
             import uvloop
@@ -191,9 +196,10 @@ def main(argv: list[str] | None = None) -> int:
         return await Daemon(opts).run()
 
     try:
-        return runner(_main())
+        code = runner(_main())
     except KeyboardInterrupt:  # a second Ctrl-C during shutdown
         return 0
+    return 0 if code is None else code
 
 
 def entry() -> int:

@@ -41,7 +41,7 @@ def stream(n_entries: int, count: int, sender: int = 7) -> list[bytes]:
     out = []
     for k in range(count):
         e = hb.empty_entries(n_entries)
-        e["uav"] = [sender] + list(range(100, 100 + n_entries - 1))
+        e["uav"] = [sender, *range(100, 100 + n_entries - 1)]
         e["gps_us"] = int(NOW_S * 1e6) + k
         e["target"] = e["want"] = e["replacement"] = hb.NONE_ID
         t_us = int(NOW_S * 1e6) + k * 10
@@ -80,8 +80,8 @@ def bench_size(n_entries: int, repeat: int) -> dict[str, float]:
     mission, cfg = Mission.from_file(scn.mission_file), scn.mission_file.protocol
     for name, verifier in (("receive_plain_us", None), ("receive_verified_us", Verifier.for_config(KEYS, cfg))):
         a = Agent(9999, mission, cfg, verifier=verifier)
-        a.receive(NOW_S, datas[0])
-        out[name] = per_item_us(lambda d: a.receive(NOW_S, d), datas[1:])
+        a.receive(NOW_S, datas[:1])
+        out[name] = per_item_us(lambda d, a=a: a.receive(NOW_S, [d]), datas[1:])
         assert not any(k.startswith("dropped_") for k in a.counters), a.counters
     out["receive_added_us"] = out["receive_verified_us"] - out["receive_plain_us"]
     return out

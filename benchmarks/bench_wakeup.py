@@ -4,7 +4,7 @@ and run after sleeping.
     .venv/bin/python benchmarks/bench_wakeup.py
 
 The work is one tick's worth of fusion at N = 10 (four relayed 11-entry datagrams through
-``Agent.receive_batch``), the same at N = 100 (160 datagrams: 40 peers' 100-entry tables,
+``Agent.receive``), the same at N = 100 (160 datagrams: 40 peers' 100-entry tables,
 as one 0.2 s tick receives them) and, separately, five different numpy calls on a
 10-element array.
 Each is timed (process CPU time) once right after a sleep of the given length, many times,
@@ -25,9 +25,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_core import paper_agent  # noqa: E402
-
 from agent.protocol import heartbeat as hb  # noqa: E402
+from benchmarks.bench_core import paper_agent  # noqa: E402
 
 SLEEPS_S = (0.0, 0.001, 0.01, 0.05, 0.2)
 REPEAT = 25
@@ -76,7 +75,7 @@ def main() -> None:
         return prepare
 
     def fuse(arg: tuple[float, list[bytes]]) -> None:
-        agent.receive_batch(*arg)
+        agent.receive(*arg)
 
     a = np.zeros(10, np.float32)
 

@@ -17,6 +17,7 @@ MAVLink parser with signing on.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import random
 import struct
@@ -62,7 +63,7 @@ def keyed_swarm():
                     if v == 1 and step >= 45:
                         fresh.append(d)
                         continue
-                    b.receive(now, d)
+                    b.receive(now, [d])
                     if v == 1:
                         heard.append(d)
     victim = agents[1]
@@ -185,8 +186,8 @@ def run(count: int, seed: int) -> int:
         kinds[kind] += 1
         fused = victim.counters["datagrams_fused"]
         try:
-            victim.receive(now, data)
-        except Exception as exc:  # noqa: BLE001 - the point is to report it
+            victim.receive(now, [data])
+        except Exception as exc:
             print(f"input {n} ({kind}) raised {exc!r}: {data.hex()}")
             return 1
         if victim.counters["datagrams_fused"] != fused:
@@ -221,18 +222,16 @@ def run_atheris(runs: int) -> int:
         from mavkit.signing import enable_mavlink_signing
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    victim, now, fresh, heard, snapshot = keyed_swarm()
+    victim, now, _fresh, heard, snapshot = keyed_swarm()
     before = snapshot()
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     enable_mavlink_signing(parser, KEY, sign_outgoing=False)
 
     def one(data: bytes) -> None:
-        try:
+        with contextlib.suppress(hb.HeartbeatDecodeError):
             hb.decode(data)
-        except hb.HeartbeatDecodeError:
-            pass
-        victim.receive(now, data)
+        victim.receive(now, [data])
         if snapshot() != before:
             raise AssertionError(f"state changed by {data.hex()}")
         for m in parser.parse_buffer(data) or []:
