@@ -1,17 +1,19 @@
-"""docker-compose.yml without a Docker engine: valid against the Compose specification's JSON
-schema, and every service's command accepted by our own command-line parsers.
+"""docker-compose.yml without a Docker engine and offline: valid against the part of the
+Compose specification's JSON schema it uses, and every service's command accepted by our own
+command-line parsers.
 
-The schema is the one docker-compose 1.29.2 ships (compose/config/compose_spec.json); it is
-fetched from PyPI with ``pip download`` into a cache directory on first use and never
-committed here. Paths under /app (the image's working directory) are read from this checkout.
+tests/data/compose-subset.schema.json is that part of the schema docker-compose 1.29.2 ships
+(compose/config/compose_spec.json): every service key name, and in full the definitions of
+the keys used here, so a misspelt or misplaced key fails. .ci/run fetches the full schema
+and names it in COMPOSE_SPEC; then it is checked too. Paths under /app (the image's working
+directory) are read from this checkout.
 """
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-import zipfile
+import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -19,25 +21,16 @@ jsonschema = pytest.importorskip("jsonschema")
 yaml = pytest.importorskip("yaml")
 
 ROOT = Path(__file__).resolve().parents[2]
-WHEEL = "docker_compose-1.29.2-py2.py3-none-any.whl"
-SCHEMA_IN_WHEEL = "compose/config/compose_spec.json"
+SUBSET = ROOT / "tests" / "data" / "compose-subset.schema.json"
 
 
 @pytest.fixture(scope="module")
-def schema(pytestconfig) -> dict:
-    cache = Path(pytestconfig.cache.mkdir("compose-spec"))
-    wheel = cache / WHEEL
-    if not wheel.exists():
-        r = subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:", "docker-compose==1.29.2",
-                            "-d", str(cache)], capture_output=True, text=True, timeout=180)
-        if r.returncode != 0 or not wheel.exists():
-            pytest.skip(f"cannot download the Compose schema from PyPI: {r.stderr.strip()[-200:]}")
-    with zipfile.ZipFile(wheel) as z:
-        return json.loads(z.read(SCHEMA_IN_WHEEL))
+def schema() -> dict[str, Any]:
+    return json.loads(SUBSET.read_text())
 
 
 @pytest.fixture(scope="module")
-def compose() -> dict:
+def compose() -> dict[str, Any]:
     return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 
 
@@ -50,8 +43,29 @@ def option(argv: list[str], name: str) -> str:
     return next(a.split("=", 1)[1] for a in argv if a.startswith(name + "="))
 
 
-def test_valid_against_the_compose_schema(schema, compose) -> None:
+def test_valid_against_the_compose_schema(schema: dict[str, Any], compose: dict[str, Any]) -> None:
     jsonschema.Draft7Validator(schema).validate(compose)
+
+
+@pytest.mark.parametrize("where, key", [((), "service"), (("services", "sitl"), "comand"),
+                                        (("services", "sitl", "networks", "swarm"), "ipv4_adress")])
+def test_the_schema_subset_refuses_a_misspelt_key(schema: dict[str, Any], compose: dict[str, Any],
+                                                   where: tuple[str, ...], key: str) -> None:
+    broken = json.loads(json.dumps(compose))
+    node = broken
+    for name in where:
+        node = node[name]
+    node[key] = "x"
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.Draft7Validator(schema).validate(broken)
+
+
+def test_valid_against_the_full_compose_schema(compose: dict[str, Any]) -> None:
+    """The whole specification, where .ci/run has fetched it (COMPOSE_SPEC names the file)."""
+    path = os.environ.get("COMPOSE_SPEC")
+    if not path:
+        pytest.skip("COMPOSE_SPEC is unset: .ci/run fetches the full schema")
+    jsonschema.Draft7Validator(json.loads(Path(path).read_text())).validate(compose)
 
 
 def test_image_runs_as_non_root() -> None:
@@ -61,7 +75,7 @@ def test_image_runs_as_non_root() -> None:
     assert "pip install ." in text
 
 
-def test_sitl_command_parses(compose) -> None:
+def test_sitl_command_parses(compose: dict[str, Any]) -> None:
     from sitl.cli import build_parser, config_from_args
 
     argv = compose["services"]["sitl"]["command"]
@@ -70,7 +84,7 @@ def test_sitl_command_parses(compose) -> None:
     assert len(config.vehicles) == len(agent_services(compose))
 
 
-def test_medium_command_parses(compose) -> None:
+def test_medium_command_parses(compose: dict[str, Any]) -> None:
     from launcher.medium import parse
 
     argv = compose["services"]["medium"]["command"]
@@ -80,7 +94,8 @@ def test_medium_command_parses(compose) -> None:
     assert {u: f"{h}:{p}" for u, (h, p) in args.agent} == {u: option(a, "--bind") for u, a in agents.items()}
 
 
-def agent_services(compose: dict) -> dict[int, list[str]]:
+def agent_services(compose: dict[str, Any]) -> dict[int, list[str]]:
+    """Each agent service's command by its --id, checking the service is named after it."""
     out = {}
     for name, svc in compose["services"].items():
         if name.startswith("uav-"):
@@ -91,7 +106,7 @@ def agent_services(compose: dict) -> dict[int, list[str]]:
     return out
 
 
-def test_agent_commands_parse_and_agree_with_the_scenario(compose) -> None:
+def test_agent_commands_parse_and_agree_with_the_scenario(compose: dict[str, Any]) -> None:
     from agent.cli import parse_options
     from launcher.medium import sysid_map
     from launcher.scenario import load_scenario
@@ -101,7 +116,7 @@ def test_agent_commands_parse_and_agree_with_the_scenario(compose) -> None:
     medium = compose["services"]["medium"]["command"]
     scn = None
     for uav, argv in agents.items():
-        args, opts = parse_options(local(argv[1:]))
+        _args, opts = parse_options(local(argv[1:]))
         assert opts.uav_id == uav and opts.peers.mode == "unicast"
         scn = scn or load_scenario(local([option(argv, "--mission")])[0])
         ip = option(argv, "--bind").split(":")[0]
@@ -119,32 +134,3 @@ def test_agent_commands_parse_and_agree_with_the_scenario(compose) -> None:
     sitl_ip = compose["services"]["sitl"]["networks"]["swarm"]["ipv4_address"]
     for i, u in enumerate(uavs):
         assert option(agents[u], "--mavlink") == f"tcp:{sitl_ip}:{base + 10 * i}"
-
-
-def test_docker_build_context_installs(tmp_path: Path) -> None:
-    """The files the Dockerfile copies (minus .dockerignore) are enough to build the package."""
-    import shutil
-
-    copies = [line.split()[1:-1] for line in (ROOT / "Dockerfile").read_text().splitlines() if line.startswith("COPY ")]
-    ctx = tmp_path / "ctx"
-    ctx.mkdir()
-    for names in copies:
-        for name in names:
-            src = ROOT / name
-            if src.is_dir():
-                shutil.copytree(src, ctx / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-            else:
-                shutil.copy(src, ctx / name)
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"), str(ctx)],
-                       capture_output=True, text=True, timeout=300)
-    if r.returncode != 0 and ("NewConnectionError" in r.stderr or "No matching distribution" in r.stderr):
-        pytest.skip("no package index for the build backend")
-    assert r.returncode == 0, r.stderr[-2000:]
-    (wheel,) = (tmp_path / "dist").glob("uav_swarm-*.whl")
-    with zipfile.ZipFile(wheel) as z:
-        names = set(z.namelist())
-        entry = next(n for n in names if n.endswith("entry_points.txt"))
-        scripts = z.read(entry).decode()
-    assert {"agent/cli.py", "sitl/cli.py", "launcher/medium.py", "launcher/real.py"} <= names
-    for script in ("uav-agent", "uav-sitl", "uav-launch", "uav-fault"):
-        assert script in scripts

@@ -2,16 +2,22 @@
 from __future__ import annotations
 
 import socket
+from collections.abc import Iterator
 
 import pytest
 
 from agent.transport import recvmmsg
 
-pytestmark = pytest.mark.skipif(not recvmmsg.available(), reason="no recvmmsg here")
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.skipif(not recvmmsg.available(), reason="no recvmmsg here"),
+    pytest.mark.allow_skip("recvmmsg is Linux-only"),
+]
 
 
 @pytest.fixture
-def pair():
+def pair() -> Iterator[tuple[socket.socket, list[socket.socket]]]:
+    """A non-blocking receiver on 127.0.0.1 and two senders on different loopback hosts."""
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     rx.setblocking(False)
@@ -23,7 +29,7 @@ def pair():
         s.close()
 
 
-def test_one_call_reads_what_is_queued_as_recvfrom_would(pair) -> None:
+def test_one_call_reads_what_is_queued_as_recvfrom_would(pair: tuple[socket.socket, list[socket.socket]]) -> None:
     rx, tx = pair
     sent = [(tx[i % 2], bytes([65 + i]) * (10 * i + 1)) for i in range(6)]
     for s, data in sent:
@@ -39,7 +45,7 @@ def test_one_call_reads_what_is_queued_as_recvfrom_would(pair) -> None:
     assert reader.read(rx, 8) == 0  # nothing left: no error, nothing read
 
 
-def test_a_read_takes_at_most_what_it_is_asked_and_the_rest_waits(pair) -> None:
+def test_a_read_takes_at_most_what_it_is_asked_and_the_rest_waits(pair: tuple[socket.socket, list[socket.socket]]) -> None:
     rx, tx = pair
     for i in range(11):
         tx[0].sendto(b"%d" % i, rx.getsockname())

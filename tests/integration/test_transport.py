@@ -3,24 +3,25 @@ from __future__ import annotations
 
 import asyncio
 import random
+import select
 import socket
+from collections.abc import Callable
 
 import pytest
+from conftest import free_udp_port
 
 from agent.transport import recvmmsg
-from agent.transport.addresses import EndpointError, parse_hostport, parse_peers
+from agent.transport.addresses import Address, parse_peers
 from agent.transport.udp import UdpTransport
 
+pytestmark = pytest.mark.integration
+
 WAIT_S = 10.0
+NO_RECVMMSG = pytest.mark.allow_skip("recvmmsg is Linux-only; the recvfrom path runs everywhere")
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-async def wait_for(pred, timeout: float = WAIT_S) -> None:
+async def wait_for(pred: Callable[[], object], timeout: float = WAIT_S) -> None:
+    """Poll ``pred`` every 10 ms of the running loop until it holds."""
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout
     while not pred():
@@ -30,10 +31,12 @@ async def wait_for(pred, timeout: float = WAIT_S) -> None:
 
 
 class Sink:
-    def __init__(self) -> None:
-        self.got: list[tuple[bytes, tuple[str, int]]] = []
+    """An event-driven transport's consumer that keeps what it was handed."""
 
-    def __call__(self, data: bytes, addr) -> None:
+    def __init__(self) -> None:
+        self.got: list[tuple[bytes, Address]] = []
+
+    def __call__(self, data: bytes, addr: Address) -> None:
         self.got.append((data, addr))
 
     @property
@@ -42,14 +45,23 @@ class Sink:
 
 
 @pytest.fixture(params=["recvmmsg", "recvfrom"])
-def reads(request, monkeypatch) -> str:
+def reads(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """How a polled transport reads: batches with recvmmsg (Linux), or one recvfrom per
     datagram, as where recvmmsg is missing. Both must apply the same rules."""
     if request.param == "recvfrom":
         monkeypatch.setattr(recvmmsg, "available", lambda: False)
     elif not recvmmsg.available():
+        request.node.add_marker(NO_RECVMMSG)
         pytest.skip("no recvmmsg here")
     return request.param
+
+
+async def readable(t: UdpTransport) -> None:
+    """Until a datagram waits in the transport's receive socket (select in a thread, not a sleep)."""
+    sock = t._rx_sock
+    assert sock is not None
+    ready, _, _ = await asyncio.to_thread(select.select, [sock], [], [], WAIT_S)
+    assert ready, "nothing arrived"
 
 
 def received(t: UdpTransport, sink: Sink) -> list[bytes]:
@@ -59,41 +71,6 @@ def received(t: UdpTransport, sink: Sink) -> list[bytes]:
     out = sink.payloads
     sink.got.clear()
     return out
-
-
-# -- parsing ------------------------------------------------------------------------------
-
-
-def test_parse_peers_modes() -> None:
-    assert parse_peers("127.255.255.255:47000").mode == "broadcast"
-    assert parse_peers("255.255.255.255:47000").mode == "broadcast"
-    assert parse_peers("239.1.2.3:47000").mode == "multicast"
-    spec = parse_peers("127.0.0.1:47100, 127.0.0.1:47101")
-    assert spec.mode == "unicast"
-    assert spec.addresses == (("127.0.0.1", 47100), ("127.0.0.1", 47101))
-    assert parse_peers("localhost:5").addresses == (("127.0.0.1", 5),)
-
-
-@pytest.mark.parametrize(
-    "text, fragment",
-    [
-        ("", "empty"),
-        ("127.0.0.1", "HOST:PORT"),
-        ("127.0.0.1:abc", "not a number"),
-        ("127.0.0.1:70000", "out of range"),
-        ("example.org:47000", "not an IPv4 address"),
-        ("239.1.2.3:47000,127.0.0.1:47001", "only peer"),
-        ("0.0.0.0:47000", "not a destination"),
-    ],
-)
-def test_parse_peers_errors(text: str, fragment: str) -> None:
-    with pytest.raises(EndpointError, match=fragment):
-        parse_peers(text)
-
-
-def test_parse_hostport_default_port() -> None:
-    assert parse_hostport("127.0.0.1", default_port=9) == ("127.0.0.1", 9)
-    assert parse_hostport(":9") == ("0.0.0.0", 9)
 
 
 # -- broadcast ----------------------------------------------------------------------------
@@ -135,8 +112,8 @@ async def test_oversize_dropped_and_counted(polled: bool, reads: str) -> None:
         raw.sendto(b"w" * 5000, ("127.255.255.255", port))  # the polled read cuts it: still oversize
         raw.sendto(b"y" * 200, ("127.255.255.255", port))
         got: list[bytes] = []
-        await wait_for(lambda: got.extend(t.drain()) or t.counters.dropped_oversize == 2
-                       and len(sink.got) + len(got) == 1)
+        await wait_for(lambda: got.extend(t.drain()) or (t.counters.dropped_oversize == 2
+                       and len(sink.got) + len(got) == 1))
         assert (got if polled else sink.payloads) == [b"y" * 200]
         assert t.counters.bytes_in == 200
         # sending oversize is refused too, not truncated
@@ -245,7 +222,7 @@ async def test_accept_from_networks(polled: bool, reads: str) -> None:
     try:
         s2.sendto(b"no", ("127.255.255.255", port))
         s1.sendto(b"yes", ("127.255.255.255", port))
-        await wait_for(lambda: got.extend(received(t, sink)) or got == [b"yes"] and t.counters.dropped_unknown_sender == 1)
+        await wait_for(lambda: got.extend(received(t, sink)) or (got == [b"yes"] and t.counters.dropped_unknown_sender == 1))
     finally:
         s1.close()
         s2.close()
@@ -280,7 +257,9 @@ async def test_polled_transport_delivers_only_when_drained(peers_of, reads: str)
             sender.send(f"hb-{i}".encode())
         polled.send(b"from-polled")
         await wait_for(lambda: len(sender_sink.got) == 1)  # polled sending works as before
-        await asyncio.sleep(0.2)
+        await readable(polled)
+        for _ in range(20):  # loop iterations in which an event-driven reader would have run
+            await asyncio.sleep(0)
         assert sink.got == []  # nothing is read behind the owner's back
         first = polled.drain(limit=20)  # at most 20 read, own echoes among them
         assert len(first) == 20 - polled.counters.own_ignored
@@ -305,7 +284,8 @@ async def test_polled_transport_delivers_only_when_drained(peers_of, reads: str)
     assert polled.drain() == []  # closed: nothing to read, no error
 
 
-async def test_polled_transport_reads_one_at_a_time_where_recvmmsg_is_refused(monkeypatch) -> None:
+@NO_RECVMMSG
+async def test_polled_transport_reads_one_at_a_time_where_recvmmsg_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
     """A seccomp filter or an old kernel can refuse recvmmsg itself: nothing is lost."""
     if not recvmmsg.available():
         pytest.skip("no recvmmsg here")
