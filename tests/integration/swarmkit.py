@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import free_udp_port
 
 
 def port_is_free(port: int, kind: int = socket.SOCK_STREAM) -> bool:
@@ -31,12 +32,6 @@ def free_port_block(n: int, step: int = 10, kind: int = socket.SOCK_STREAM) -> i
         if all(port_is_free(base + i * step, kind) for i in range(n)):
             return base
     raise RuntimeError("no free port block")
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def query(port: int, op: str = "status", timeout: float = 1.0) -> dict | None:
@@ -93,13 +88,14 @@ def run_swarm(tmp_path: Path, mission: Path, ids: list[int], homes: list[tuple[f
         pytest.skip("uav-sitl is not installed")
     base = free_port_block(len(ids))
     hb_port = free_udp_port()
-    sitl = subprocess.Popen(
-        [str(BIN / "uav-sitl"), "--count", str(len(ids)), "--ids", ",".join(str(i + 1) for i in range(len(ids))),
-         "--homes", ";".join(f"{x},{y}" for x, y in homes), "--origin", "1.2966,103.7764,0",
-         "--boot-delay", "1", "--base-port", str(base), "--no-udp", "--control", "off",
-         "--param", "FS_GCS_ENABLE=0", *sitl_args],
-        stdout=subprocess.DEVNULL, stderr=open(tmp_path / "sitl.log", "w"),
-    )
+    with open(tmp_path / "sitl.log", "w") as sitl_log:  # the child writes to its own copy of the descriptor
+        sitl = subprocess.Popen(
+            [str(BIN / "uav-sitl"), "--count", str(len(ids)), "--ids", ",".join(str(i + 1) for i in range(len(ids))),
+             "--homes", ";".join(f"{x},{y}" for x, y in homes), "--origin", "1.2966,103.7764,0",
+             "--boot-delay", "1", "--base-port", str(base), "--no-udp", "--control", "off",
+             "--param", "FS_GCS_ENABLE=0", *sitl_args],
+            stdout=subprocess.DEVNULL, stderr=sitl_log,
+        )
     agents: dict[int, subprocess.Popen] = {}
     status: dict[int, int] = {}
     logs: dict[int, Path] = {}

@@ -7,6 +7,7 @@ PreArm STATUSTEXT) or never acknowledges the arm command.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import socket
@@ -17,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import free_udp_port
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavkit.geo import Origin
@@ -66,7 +68,7 @@ class StubbornAutopilot:
         while not self.stop.is_set():
             try:
                 conn, _ = self.srv.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -90,7 +92,7 @@ class StubbornAutopilot:
                 data = conn.recv(4096)
                 if not data:
                     return
-            except socket.timeout:
+            except TimeoutError:
                 data = b""
             except OSError:
                 return
@@ -110,7 +112,7 @@ class StubbornAutopilot:
             now = time.monotonic()
             if now >= next_tx:
                 next_tx = now + 0.2
-                lat, lon, alt = ORIGIN.to_global(0.0, 0.0, 0.0)
+                lat, lon, _alt = ORIGIN.to_global(0.0, 0.0, 0.0)
                 try:
                     send(out.heartbeat_encode(2, 3, 1, mode, 3))
                     send(out.system_time_encode(int(time.time() * 1e6), 0))
@@ -126,12 +128,6 @@ class StubbornAutopilot:
         self.thread.join(5)
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def query(port: int, req: dict | bytes) -> dict | None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.settimeout(1.0)
@@ -145,10 +141,8 @@ def query(port: int, req: dict | bytes) -> dict | None:
 def log_records(path: Path) -> list[dict]:
     out = []
     for line in path.read_text().splitlines():
-        try:
+        with contextlib.suppress(json.JSONDecodeError):
             out.append(json.loads(line))
-        except json.JSONDecodeError:
-            pass
     return out
 
 

@@ -62,7 +62,7 @@ id = {uid}
 home = [{hx}, {hy}]
 target = {i}
 """
-    for i, (uid, (hx, hy)) in enumerate(zip(IDS, HOMES))
+    for i, (uid, (hx, hy)) in enumerate(zip(IDS, HOMES, strict=True))
 )
 
 
@@ -74,6 +74,7 @@ def swarm(tmp_path: Path):
         yield sw
 
 
+@pytest.mark.slow(50)
 def test_four_agents_detect_loss_replace_and_recover(swarm) -> None:
     agents, status, logs = swarm["agents"], swarm["status"], swarm["logs"]
     procs = list(agents.values())

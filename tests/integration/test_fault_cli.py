@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow(50)]  # one swarm flown through the module
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -80,8 +80,21 @@ def swarm(tmp_path_factory):
                 proc.kill()
 
 
-def test_bad_arguments_exit_2(swarm) -> None:
-    proc, run = swarm
+def fault_in_process(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
+    """launcher.fault.main, the console script's body, in this process: its exit code and stderr."""
+    from launcher.fault import main
+
+    try:
+        code = main(list(args))
+    except SystemExit as exc:  # argparse's own errors
+        code = exc.code if isinstance(exc.code, int) else 1
+    return code, capsys.readouterr().err
+
+
+def test_bad_arguments_exit_2(swarm, capsys: pytest.CaptureFixture[str]) -> None:
+    """In-process: each case is a usage error found before anything is sent (the script's
+    exit code itself is seen by the other tests here)."""
+    _proc, run = swarm
     for args, msg in [
         (["cut", "9"], "unknown UAV 9"),
         (["loss", "1.5"], "within [0, 1]"),
@@ -92,9 +105,9 @@ def test_bad_arguments_exit_2(swarm) -> None:
         (["explode"], "invalid choice"),
         ([], "required"),
     ]:
-        r = fault("--run", str(run), *args)
-        assert r.returncode == 2, (args, r.stdout, r.stderr)
-        assert msg in r.stderr, (args, r.stderr)
+        code, err = fault_in_process(capsys, "--run", str(run), *args)
+        assert code == 2, (args, err)
+        assert msg in err, (args, err)
     r = fault("--run", str(run / "nowhere"), "heal")
     assert r.returncode == 2 and "control.json" in r.stderr
 
@@ -126,7 +139,10 @@ def roles() -> tuple[int, int, list[int]]:
 def test_live_cut_and_restore_change_the_outcome(swarm) -> None:
     proc, run = swarm
     victim, target, others = roles()
-    on_target = lambda: all((s := status(run, u)) and s["mode"] == "ON_TARGET" for u in [victim, *others])  # noqa: E731
+
+    def on_target() -> bool:
+        return all((s := status(run, u)) and s["mode"] == "ON_TARGET" for u in [victim, *others])
+
     try:
         poll(on_target, 90, "all on target", proc)
     except AssertionError as err:
@@ -137,7 +153,10 @@ def test_live_cut_and_restore_change_the_outcome(swarm) -> None:
     r = fault("--run", str(run), "cut", str(victim))
     assert r.returncode == 0, r.stderr
     assert f"radio cut: {victim}" in r.stdout
-    lost_by_all = lambda: all(victim in (status(run, u) or {}).get("lost", []) for u in others)  # noqa: E731
+
+    def lost_by_all() -> bool:
+        return all(victim in (status(run, u) or {}).get("lost", []) for u in others)
+
     poll(lost_by_all, 15, f"{victim} lost by the others", proc)
     taker = poll(lambda: next((u for u in others if (status(run, u) or {}).get("target") == target), None), 60, f"T{target} taken over", proc)
     assert status(run, victim)["mode"] == "SAFE_HOLD" or status(run, victim)["cut_off"]

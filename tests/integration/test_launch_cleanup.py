@@ -128,9 +128,10 @@ def wait_flying(proc: subprocess.Popen, run: Path, timeout: float = 60) -> None:
     raise AssertionError("agents not flying")
 
 
+@pytest.mark.slow(20)  # a 12 s scenario
 def test_normal_end_leaves_nothing(tmp_path: Path) -> None:
     proc, run = start(tmp_path, 12)
-    out, err = proc.communicate(timeout=120)
+    _out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     assert "uav-launch: t=" in err  # without a terminal the live view logs lines
     summary = json.loads((run / "summary.json").read_text())
@@ -139,13 +140,14 @@ def test_normal_end_leaves_nothing(tmp_path: Path) -> None:
     assert_clean(run)
 
 
+@pytest.mark.slow(10)
 def test_sigint_mid_run_leaves_nothing(tmp_path: Path) -> None:
     proc, run = start(tmp_path, 300)
     try:
         wait_flying(proc, run)
         assert children_of(run), "children should be running"
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
+        _out, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -155,13 +157,14 @@ def test_sigint_mid_run_leaves_nothing(tmp_path: Path) -> None:
     assert_clean(run)
 
 
+@pytest.mark.slow(10)
 def test_crashed_child_stops_the_run(tmp_path: Path) -> None:
     proc, run = start(tmp_path, 300)
     try:
         wait_flying(proc, run)
         pid = agent_status(run, 2)["daemon"]["pid"]
         os.kill(pid, signal.SIGKILL)
-        out, err = proc.communicate(timeout=30)
+        _out, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -185,9 +188,12 @@ def test_live_view_on_a_terminal() -> None:
         assert word in text, word
 
 
+@pytest.mark.slow(45)  # a 40 s scenario
 def test_insert_starts_the_agent_at_its_time(tmp_path: Path) -> None:
     """A UAV with an ``insert`` event gets its agent process only then, and takes the free target."""
-    text = SCENARIO.format(duration=30).replace("[[uavs]]\nid = 2\nhome = [20, 0]\ntarget = 1\n", "")
+    # inserted at 5 s, the agent holds the free target about 12 s later: 40 s leave a loaded
+    # machine (a slow process start) room before the run ends
+    text = SCENARIO.format(duration=40).replace("[[uavs]]\nid = 2\nhome = [20, 0]\ntarget = 1\n", "")
     text += '\n[[uavs]]\nid = 2\nhome = [20, 0]\n\n[[events]]\nat_s = 5\naction = "insert"\nuav = 2\n'
     scn = tmp_path / "insert.toml"
     scn.write_text(text)
@@ -206,6 +212,7 @@ def test_insert_starts_the_agent_at_its_time(tmp_path: Path) -> None:
     assert_clean(run)
 
 
+@pytest.mark.slow(10)
 def test_sigkill_of_the_launcher_leaves_nothing(tmp_path: Path) -> None:
     """Even a launcher killed outright (no finally block runs) takes its children with it."""
     if not sys.platform.startswith("linux"):

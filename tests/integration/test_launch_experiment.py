@@ -18,7 +18,7 @@ import pytest
 
 from launcher.rundir import read_run
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow(165)]  # a 155 s scenario in real time
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "configs" / "experiment-6uav.toml"

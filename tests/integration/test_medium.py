@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import time
+from typing import Any
 
 import pytest
 
@@ -38,7 +39,10 @@ def medium():
     argv = [sys.executable, "-m", "launcher.medium", "--listen", f"127.0.0.1:{listen}", "--control", f"127.0.0.1:{control}",
             "--seed", "1"] + [a for u, s in socks.items() for a in ("--agent", f"{u}=127.0.0.1:{s.getsockname()[1]}")]
     proc = subprocess.Popen(argv, stderr=subprocess.PIPE)
-    ctl = lambda req: request_sync("127.0.0.1", control, req)  # noqa: E731
+
+    def ctl(req: dict[str, Any]) -> dict[str, Any]:
+        return request_sync("127.0.0.1", control, req)
+
     deadline = time.monotonic() + 20
     while True:
         try:
@@ -56,7 +60,9 @@ def medium():
 
 
 def exchange(m: dict, sender: int, wait_s: float = 1.0) -> dict[int, float]:
-    """Send one datagram from ``sender``; which others got it, and after how long."""
+    """Send one datagram from ``sender``; which others got it, and after how long.
+
+    Waits ``wait_s``, or less once every other agent has it (nothing more can arrive)."""
     for s in m["socks"].values():  # drain
         try:
             while True:
@@ -69,7 +75,7 @@ def exchange(m: dict, sender: int, wait_s: float = 1.0) -> dict[int, float]:
     m["socks"][sender].sendto(data, m["to"])
     got: dict[int, float] = {}
     deadline = t0 + wait_s
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and len(got) < len(m["socks"]) - 1:
         for u, s in m["socks"].items():
             try:
                 if s.recv(4096) == data:
@@ -120,7 +126,9 @@ def test_garbage_and_unknown_senders_dropped_and_counted(medium) -> None:
     s = medium["socks"][1]
     s.sendto(b"not a heartbeat", medium["to"])
     s.sendto(datagram(99, 1), medium["to"])
-    time.sleep(0.3)
+    deadline = time.monotonic() + 5
+    while medium["ctl"]({"op": "status"})["counters"]["garbage"] < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
     assert medium["ctl"]({"op": "status"})["counters"]["garbage"] == 2
     assert exchange(medium, 1, 0.3) and set(exchange(medium, 1, 0.4)) == {2, 3}
 

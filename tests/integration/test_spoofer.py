@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from mavkit.keyfile import load_single_key
 from agent.protocol import heartbeat as hb
 from agent.protocol.auth import SwarmKeys, Tagger
+from mavkit.keyfile import load_single_key
 from mavkit.signing import enable_mavlink_signing
 from tests.integration.swarmkit import poll, protocol_events, query, run_swarm
 
@@ -60,7 +60,7 @@ conflict_time_interval_s = 1.0
 """ + "".join(
     f"\n[[targets]]\nid = {tid}\npriority = {prio}\npoints = [[{x}, {y}]]\n" for tid, prio, (x, y) in TARGETS
 ) + "".join(
-    f"\n[[uavs]]\nid = {uid}\nhome = [{hx}, {hy}]\ntarget = {i}\n" for i, (uid, (hx, hy)) in enumerate(zip(IDS, HOMES))
+    f"\n[[uavs]]\nid = {uid}\nhome = [{hx}, {hy}]\ntarget = {i}\n" for i, (uid, (hx, hy)) in enumerate(zip(IDS, HOMES, strict=True))
 )
 
 
@@ -113,7 +113,10 @@ class Spoofer(threading.Thread):
         now_us = int(time.time() * 1e6)
         lost = [(514, int(hb.Status.LOST), hb.NONE_ID)]
         claim = [(FAKE, 0, 0)]
-        random_tag = lambda body: os.urandom(hb.TAG_LEN)  # noqa: E731
+
+        def random_tag(body: bytes) -> bytes:
+            return os.urandom(hb.TAG_LEN)
+
         for sender, relayed in ((515, lost), (FAKE, lost + claim), (516, claim)):
             self.send(self.forged(sender, now_us, relayed, None, 0))  # unsigned
             self.send(self.forged(sender, now_us, relayed, random_tag, self.key_id))  # made-up tag
@@ -128,7 +131,7 @@ class Spoofer(threading.Thread):
             b = bytearray(real)
             struct.pack_into("<Q", b, hb.HEADER_LEN - 8, now_us + 100_000)  # re-stamped sent_us, tag kept
             self.send(bytes(b))
-        for k in range(40):  # a flood of forged IDs
+        for _ in range(40):  # a flood of forged IDs
             self.send(self.forged(1000 + self.rng.randrange(60000), now_us, claim, random_tag, self.key_id))
 
     def run(self) -> None:
@@ -138,7 +141,7 @@ class Spoofer(threading.Thread):
                     data, addr = self.rx.recvfrom(2048)
                     if addr != self.me and len(self.heard) < 5000:
                         self.heard.append(data)
-            except (TimeoutError, socket.timeout, BlockingIOError):
+            except (TimeoutError, BlockingIOError):
                 pass
             self.attack_once()
 
@@ -188,6 +191,7 @@ def steady(status: dict[int, int]):
     return st if ok else None
 
 
+@pytest.mark.slow(25)
 def test_spoofer_changes_nothing(keyed_swarm) -> None:
     agents, status, logs = keyed_swarm["agents"], keyed_swarm["status"], keyed_swarm["logs"]
     procs = list(agents.values())

@@ -7,17 +7,18 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from mavkit.modes import CopterMode
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from sitl.control import request_sync  # noqa: E402
-from tests.integration.swarmkit import port_is_free  # noqa: E402
+from sitl.control import request_sync
+from tests.integration.swarmkit import port_is_free
 
 REPO = Path(__file__).resolve().parents[2]
 mavlink = mavutil.mavlink
@@ -97,7 +98,8 @@ def start_sitl(tmp_path: Path, count: int = 1, ids: list[int] | None = None, par
         args += ["--param", f"{name}={value}"]
     args += extra or []
     log_path = tmp_path / f"sitl-{base}.log"
-    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=open(log_path, "w"))
+    with open(log_path, "w") as log:  # the child writes to its own copy of the descriptor
+        proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log)
     sitl = Sitl(proc, base, count, ids, log_path=log_path)
     deadline = time.monotonic() + 15
     while time.monotonic() < deadline:

@@ -26,7 +26,7 @@ class Sim:
         self.run(0.2)
 
     def run(self, seconds: float, until=None) -> None:
-        for _ in range(int(round(seconds / DT))):
+        for _ in range(round(seconds / DT)):
             self.t += DT
             self.v.tick(self.t, DT)
             if until is not None and until(self.v):
