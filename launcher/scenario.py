@@ -8,7 +8,7 @@ from __future__ import annotations
 import logging
 import warnings
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
@@ -77,7 +77,7 @@ class InsertEvent(_At):
 
 
 ScenarioEvent = Annotated[
-    Union[CutEvent, LatencyEvent, LossEvent, PartitionEvent, HealEvent, VehicleLinkEvent, EndEvent, InsertEvent],
+    CutEvent | LatencyEvent | LossEvent | PartitionEvent | HealEvent | VehicleLinkEvent | EndEvent | InsertEvent,
     Field(discriminator="action"),
 ]
 _events = TypeAdapter(list[ScenarioEvent])

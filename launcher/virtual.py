@@ -7,15 +7,18 @@ drives; this module only moves their datagrams, flies their setpoints and applie
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from agent.protocol import heartbeat as hb
 from agent.protocol.core import Agent, Setpoint, VehicleSample
+from agent.protocol.events import SetpointKind
 from agent.protocol.mission import Mission
 from launcher.radio import LinkConditions, RadioModel
+from launcher.rundir import TelemetryRow
 from launcher.scenario import (
     CutEvent,
     EndEvent,
@@ -50,10 +53,7 @@ class RunRecord:
     """What a run produced, in scenario seconds: protocol events and telemetry rows."""
 
     events: list[dict[str, Any]] = field(default_factory=list)
-    telemetry: list[tuple] = field(default_factory=list)
-
-
-TELEMETRY_COLUMNS = ("t", "uav", "x", "y", "z", "vx", "vy", "vz", "mode", "target")
+    telemetry: list[TelemetryRow] = field(default_factory=list)
 
 
 class VirtualSwarm:
@@ -112,7 +112,7 @@ class VirtualSwarm:
             rec.update(uav=e.uav, state=e.state)
         elif isinstance(e, EndEvent):
             for u in self.uavs.values():
-                u.agent.command_rtl(self._gps(u.uav))
+                u.agent.end_mission(self._gps(u.uav))
         elif isinstance(e, InsertEvent):
             if e.uav not in self.uavs:
                 self._spawn(e.uav)
@@ -124,7 +124,7 @@ class VirtualSwarm:
         """The GPS time UAV ``uav``'s clock reads (its offset added), or the true one."""
         return GPS_START_S + self.t + (self.clock_offset_s.get(uav, 0.0) if uav is not None else 0.0)
 
-    def run(self, on_tick: Callable[["VirtualSwarm"], None] | None = None) -> RunRecord:
+    def run(self, on_tick: Callable[[VirtualSwarm], None] | None = None) -> RunRecord:
         """Run the whole scenario; ``on_tick`` (tests) sees the swarm after every control tick."""
         duration = self.scenario.mission_file.duration_s
         tick = self.cfg.control_period_s
@@ -164,8 +164,8 @@ class VirtualSwarm:
             u = self.uavs[uav]
             a = u.agent
             now = self._gps(uav)
-            if u.inbox:
-                a.receive_decoded(now, u.inbox)
+            if u.inbox and a.fusion_due(now):  # the core's cadence, as in the daemon
+                a.receive(now, u.inbox)
                 u.inbox = []
             if u.vehicle_link:
                 s = u.state
@@ -191,14 +191,14 @@ class VirtualSwarm:
     def _command(self, u: SimUav, sp: Setpoint) -> model.Command:
         """Fly a setpoint as the vehicle driver would: take off vertically, then track; RTL lands at home."""
         s = u.state
-        if sp.kind == "land":
+        if sp.kind is SetpointKind.LAND:
             u.landed = True
             return model.goto(s.x, s.y, 0.0, sp.speed)
         if not u.airborne_once:
             if s.z < 0.95 * sp.z:
                 return model.goto(s.x, s.y, sp.z, sp.speed)
             u.airborne_once = True
-        if sp.kind == "velocity":
+        if sp.kind is SetpointKind.VELOCITY:
             return model.velocity(sp.vx, sp.vy, sp.vz)
         return model.goto(sp.x, sp.y, sp.z, sp.speed)
 
@@ -211,6 +211,7 @@ class VirtualSwarm:
             u = self.uavs[uav]
             s = u.state
             a = u.agent
-            self.record.telemetry.append(
-                (round(self.t, 3), uav, round(s.x, 3), round(s.y, 3), round(s.z, 3), round(s.vx, 3), round(s.vy, 3), round(s.vz, 3), a.mode().name, -1 if a.target is None else a.target)
-            )
+            self.record.telemetry.append(TelemetryRow(
+                round(self.t, 3), uav, round(s.x, 3), round(s.y, 3), round(s.z, 3), round(s.vx, 3), round(s.vy, 3),
+                round(s.vz, 3), a.mode().name, -1 if a.target is None else a.target,
+            ))

@@ -37,10 +37,6 @@ def suspect_stale(table: HeartbeatTable, now_us: int, lost_after_us: int) -> np.
     return view["uav"][slots].copy()
 
 
-def lost_ids(table: HeartbeatTable) -> set[int]:
-    return {int(u) for u in table.view["uav"][table.lost_mask()]}
-
-
 def own_echoes(entries: np.ndarray, own_id: int, senders: list[int],
                counts: Callable[[], list[int]] | None) -> list[tuple[int, int, bool]]:
     """(sender, GPS time µs, marked LOST) of every copy of our own entry in datagrams from

@@ -15,12 +15,13 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from agent.protocol.config import ProtocolConfig
+from agent.protocol.errors import ProtocolError
 from mavkit.geo import Origin
 
 UNASSIGNED_TIER = 1_000_000  # tier of a UAV with no target: below every priority
 
 
-class MissionFileError(Exception):
+class MissionFileError(ProtocolError):
     """A mission file that cannot be used; the message names the file, the field and the problem."""
 
 
@@ -54,7 +55,7 @@ class TargetSpec(_Strict):
     radius_m: float = Field(10.0, gt=0, le=10_000, description="orbit radius")
 
     @model_validator(mode="after")
-    def _points_fit_mode(self) -> "TargetSpec":
+    def _points_fit_mode(self) -> TargetSpec:
         if self.mode is TargetMode.PATROL and len(self.points) < 2:
             raise ValueError("a patrol target needs at least 2 points")
         if self.mode is not TargetMode.PATROL and len(self.points) != 1:
@@ -96,7 +97,7 @@ class MissionFile(_Strict):
         return v
 
     @model_validator(mode="after")
-    def _uavs_fit_targets(self) -> "MissionFile":
+    def _uavs_fit_targets(self) -> MissionFile:
         ids = [u.id for u in self.uavs]
         if len(set(ids)) != len(ids):
             raise ValueError(f"uav ids repeat: {sorted(ids)}")
@@ -164,7 +165,7 @@ class Mission:
     obstacles: tuple[tuple[float, float, float], ...]  # (x, y, radius)
 
     @classmethod
-    def from_file(cls, mf: MissionFile) -> "Mission":
+    def from_file(cls, mf: MissionFile) -> Mission:
         return cls(
             targets={t.id: build_target(t, mf.mission.orbit_points) for t in mf.targets},
             altitude_m=mf.mission.altitude_m,

@@ -23,7 +23,7 @@ def _run(agents, t, until, step, deliver=lambda u, v: True, tamper=None):
             for d in out.datagrams:
                 for v in agents:
                     if v != u and deliver(u, v):
-                        agents[v].receive(t, d)
+                        agents[v].receive(t, [d])
         for a in agents.values():
             a.update_vehicle(t, VehicleSample(a.sample.x, a.sample.y, 60.0))
         t += step
@@ -62,7 +62,7 @@ def test_latency_beyond_half_delta_does_not_cut_anyone_off():
     t, step, latency = T0, cfg.control_period_s, 1.8
     while t < T0 + 8 * cfg.lost_after_s:
         for due, v, d in [x for x in flight if x[0] <= t + 1e-9]:
-            agents[v].receive(t, d)
+            agents[v].receive(t, [d])
         flight = [x for x in flight if x[0] > t + 1e-9]
         for u, a in agents.items():
             out = a.tick(t)
@@ -84,7 +84,7 @@ def test_a_flood_of_lost_claims_answers_at_most_one_extra_heartbeat_per_half_per
     while t < end:
         for _ in range(4):
             for d in flood:
-                a.receive(t, d)
+                a.receive(t, [d])
         scheduled = t >= a.next_hb
         sent.append((t, len(a.tick(t).datagrams), scheduled))
         t += cfg.control_period_s
