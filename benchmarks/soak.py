@@ -504,7 +504,6 @@ class SoakSwarm(VirtualSwarm):
         self._ctx: dict[tuple[int, int], PairApproach] = {}
         self._layer = mf.protocol.layer_separation_m
         self._limit = 2 * mf.protocol.safety_radius_m
-        self._step_t = 0.0
         super().__init__(scenario)
 
     def _spawn(self, uav: int) -> None:
@@ -514,18 +513,13 @@ class SoakSwarm(VirtualSwarm):
             u.agent = SkewedAgent(u.agent, self._skew[uav])
         self.spawn_targets[uav] = (round(getattr(self, "t", 0.0), 6), u.agent.target)
 
-    def _physics(self, dt: float) -> None:
-        super()._physics(dt)
-        self._step_t = self._step_t + dt if self._step_t > self.t - 1e-9 else self.t + dt
-        self._measure(self._step_t)
+    def after_physics_step(self, t: float) -> None:
+        super().after_physics_step(t)
+        self._measure(t)
 
     def _measure(self, t: float) -> None:
         """Pairwise horizontal distance of airborne same-layer vehicles from SimUav.state, vectorized."""
-        n = len(self._order)
-        p = np.full((n, 3), np.nan)
-        for uav, u in self.uavs.items():
-            s = u.state
-            p[self._index[uav]] = (s.x, s.y, s.z)
+        p = self.vehicle_positions()  # rows in sorted-ID order, as self._order
         up = p[:, 2] > AIRBORNE_Z_M
         if up.sum() < 2:
             return

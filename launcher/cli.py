@@ -31,7 +31,7 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
     swarm = VirtualSwarm(scn, seed)
     rec = swarm.run()
     wall = time.perf_counter() - t0
-    summary = summarize(scn, "virtual", swarm.seed, rec.events, rec.telemetry, wall)
+    summary = summarize(scn, "virtual", swarm.seed, rec.events, rec.telemetry, wall, separation=swarm.separation)
     write_run(out, summary, rec.events, rec.telemetry)
     shutil.copyfile(scenario_path, out / "scenario.toml")  # uav-report re-renders from it, as in real mode
     if plots:

@@ -3,7 +3,8 @@
 The launcher moves processes, datagrams and faults; every protocol decision is the agents'.
 It starts the children on free loopback ports, keeps the scenario clock, applies the
 scenario's timed events through the same control interfaces ``uav-fault`` uses, polls
-telemetry at 1 Hz and finally builds the run directory exactly as the virtual mode does
+telemetry at 1 Hz, reads the vehicles' true positions at 10 Hz for separation and finally
+builds the run directory exactly as the virtual mode does
 (``launcher.summary.summarize`` and ``launcher.rundir.write_run``).
 
 Clocks: the sitl's GPS time is the UTC wall clock at speed-up 1, and the agents stamp their
@@ -24,6 +25,7 @@ import shutil
 import signal
 import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +38,7 @@ from launcher.medium import sysid_map
 from launcher.procs import Child, ChildCrashed, Supervisor, free_port, free_port_block, prefer_port
 from launcher.rundir import TelemetryRow, write_run
 from launcher.scenario import EndEvent, InsertEvent, Scenario, load_scenario
+from launcher.separation import REAL_RATE_HZ, SeparationMeter
 from launcher.summary import summarize
 from sitl.control import request_sync
 
@@ -102,6 +105,51 @@ class Record:
     clock_offsets: list[float] = field(default_factory=list)  # sitl GPS minus wall clock, s
 
 
+class SeparationSampler:
+    """Reads every vehicle's true state from the sitl at ``REAL_RATE_HZ`` into a SeparationMeter.
+
+    A thread of its own, because the 1 Hz telemetry poll waits up to STATUS_TIMEOUT_S on the
+    agents' status sockets and separation must not wait behind it. Every vehicle of the sitl
+    counts, whatever its agent does (frozen, crashed, cut off): the sitl is the sky.
+    """
+
+    def __init__(self, port: int, sysids: dict[int, int], meter: SeparationMeter, t0: float) -> None:
+        self.port, self.meter, self.t0 = port, meter, t0
+        self.uav_of = {sid: u for u, sid in sysids.items()}
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._loop, name="separation", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+
+    def _loop(self) -> None:
+        period = 1.0 / REAL_RATE_HZ
+        next_at = time.monotonic()
+        while not self._stop.is_set():
+            st = _request(self.port, {"op": "status"})
+            if st is not None:
+                self.observe(st)
+            next_at += period
+            self._stop.wait(max(0.0, next_at - time.monotonic()))
+
+    def observe(self, st: dict) -> None:
+        """One sitl status: all vehicles at the sitl's one instant (its GPS time)."""
+        p = self.meter.positions()
+        for v in st["vehicles"]:
+            u = self.uav_of.get(v["sysid"])
+            if u is not None:
+                loc = v["local"]
+                p[self.meter.index[u]] = (loc["x"], loc["y"], loc["z"])
+        with self._lock:
+            self.meter.observe(st["time_unix_us"] / 1e6 - self.t0, p)
+
+
 class RealRun:
     """One real-mode run: its children, ports, clock and records."""
 
@@ -121,6 +169,8 @@ class RealRun:
         self.last_status: dict[int, dict | None] = {}
         self.radio: dict | None = None
         self.ended = False
+        self.separation = SeparationMeter(self.uavs, self.mf.protocol.layer_separation_m)
+        self.sampler: SeparationSampler | None = None
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((HOST, 0))
 
@@ -138,6 +188,8 @@ class RealRun:
                 self.start_agent(u)
         self._wait("every agent's vehicle armed", self._all_armed, list(self.agents.values()))
         self.t0 = time.time()
+        self.sampler = SeparationSampler(self.ports.sitl_control, self.sysids, self.separation, self.t0)
+        self.sampler.start()
 
     def _all_armed(self) -> bool:
         """Scenario time 0 is when the swarm takes off, as in the virtual swarm (not process start-up)."""
@@ -366,6 +418,8 @@ class RealRun:
         """Stop every child; a second Ctrl-C must not cut the (bounded) clean-up short."""
         old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
+            if self.sampler is not None:
+                self.sampler.stop()
             self.sup.stop_all()
             self._sock.close()
         finally:
@@ -488,7 +542,8 @@ def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, plots: bool) -
     """The run directory from what was recorded, also for a run cut short (then without plots)."""
     events = run.rec.events + run.agent_events() + live_faults(run.out, run.t0 or 0.0)
     events.sort(key=lambda e: e["t"])
-    summary = summarize(scn, "real", seed, events, run.rec.telemetry, time.perf_counter() - wall0)
+    summary = summarize(scn, "real", seed, events, run.rec.telemetry, time.perf_counter() - wall0,
+                        separation=run.separation)
     write_run(run.out, summary, events, run.rec.telemetry)
     offs = run.rec.clock_offsets
     info = {"t0_unix": run.t0, "wall_time_s": summary.get("wall_time_s"), "telemetry_rows": len(run.rec.telemetry),

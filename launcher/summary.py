@@ -14,8 +14,9 @@ import numpy as np
 
 from launcher.rundir import TelemetryRow
 from launcher.scenario import CutEvent, Scenario
+from launcher.separation import SeparationMeter
 
-AIRBORNE_M = 10.0  # pairs count for separation once both are this high
+AIRBORNE_M = 10.0  # the 1 Hz telemetry estimate (plots, min_separation): pairs count once both are this high
 
 
 def _first(events: list[dict], pred) -> dict | None:
@@ -59,7 +60,11 @@ def losses(scn: Scenario, events: list[dict], telemetry: list[TelemetryRow]) -> 
 
 
 def min_separation(telemetry: list[TelemetryRow], layer_separation_m: float) -> tuple[float | None, list[dict]]:
-    """Minimum horizontal distance of same-layer airborne pairs, and where it was."""
+    """Minimum horizontal distance of same-layer pairs in the 1 Hz telemetry, and where it was.
+
+    An estimate only (a 1 Hz sample misses near passes at 10-14 m/s closing speed):
+    ``summarize`` takes separation from a :class:`SeparationMeter` fed the vehicles' states.
+    """
     by_t: dict[float, list[TelemetryRow]] = defaultdict(list)
     for row in telemetry:
         by_t[row.t].append(row)
@@ -157,10 +162,13 @@ def _homecoming(scn: Scenario, telemetry: list[TelemetryRow]) -> list[str]:
     return out
 
 
-def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry: list[TelemetryRow], wall_s: float | None = None) -> dict[str, Any]:
+def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry: list[TelemetryRow], wall_s: float | None = None,
+              separation: SeparationMeter | None = None) -> dict[str, Any]:
+    """The run's summary.json. Separation comes only from ``separation`` (true vehicle states):
+    without a meter it is reported as not measured (null), never estimated from telemetry."""
     mf = scn.mission_file
     loss_list = losses(scn, events, telemetry)
-    min_sep, where = min_separation(telemetry, mf.protocol.layer_separation_m)
+    min_sep, where = separation.min_separation() if separation is not None else (None, [])
     clearance = obstacle_clearance(scn, telemetry)
     summary = {
         "scenario": mf.name,
@@ -173,6 +181,8 @@ def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry
         "losses": loss_list,
         "min_separation_m": min_sep,
         "min_separation_at": where,
+        "closest_approach": separation.closest_approach() if separation is not None else [],
+        "separation_samples": separation.samples if separation is not None else 0,
         "min_obstacle_clearance_m": clearance,
         "returned_home": not _homecoming(scn, telemetry) if any(getattr(e, "action", None) == "end" for e in scn.events) else None,
         "violations": check_invariants(scn, events, telemetry, loss_list, min_sep, clearance),

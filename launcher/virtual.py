@@ -30,6 +30,7 @@ from launcher.scenario import (
     Scenario,
     VehicleLinkEvent,
 )
+from launcher.separation import SeparationMeter
 from sitl import model
 
 GPS_START_S = 1_700_000_000.0  # the swarm's GPS clock at scenario time 0 (any fixed UTC instant)
@@ -68,6 +69,7 @@ class VirtualSwarm:
         self.radio = RadioModel(default=LinkConditions(r.latency_s, r.jitter_s, r.loss))
         self.limits = model.Limits(max_speed_mps=max(self.cfg.cruise_speed_mps, model.Limits().max_speed_mps))
         self.uavs: dict[int, SimUav] = {}
+        self.separation = SeparationMeter([u.id for u in mf.uavs], self.cfg.layer_separation_m)
         self.pending = [u.id for u in mf.uavs if u.id in scenario.inserted]
         for u in mf.uavs:
             if u.id not in scenario.inserted:
@@ -128,7 +130,7 @@ class VirtualSwarm:
         steps_per_tick = max(1, round(tick / PHYSICS_DT_S))
         dt = tick / steps_per_tick
         next_tel = 0.0
-        n_ticks = int(round(duration / tick))
+        n_ticks = round(duration / tick)
         for k in range(n_ticks + 1):
             self.t = k * tick
             self._k = k
@@ -142,8 +144,9 @@ class VirtualSwarm:
                 self._sample_telemetry()
                 next_tel += self.telemetry_period_s
             if k < n_ticks:
-                for _ in range(steps_per_tick):
+                for i in range(steps_per_tick):
                     self._physics(dt)
+                    self.after_physics_step(self.t + (i + 1) * dt)
         return self.record
 
     def _deliver(self) -> None:
@@ -202,6 +205,21 @@ class VirtualSwarm:
     def _physics(self, dt: float) -> None:
         for u in self.uavs.values():
             u.state = model.step(u.state, u.command, dt, self.limits)
+
+    def vehicle_positions(self) -> np.ndarray:
+        """Every vehicle's true position now, one row per mission UAV in ``separation.uavs`` order (NaN: not spawned)."""
+        p = self.separation.positions()
+        index = self.separation.index
+        for uav, u in self.uavs.items():
+            s = u.state
+            p[index[uav]] = (s.x, s.y, s.z)
+        return p
+
+    def after_physics_step(self, t: float) -> None:
+        """The hook after every physics step, ``t`` the step's end (scenario s): the summary's
+        separation is measured here from the vehicles' own states, whatever their agents know.
+        Subclasses that watch each step extend it (and call it)."""
+        self.separation.observe(t, self.vehicle_positions())
 
     def _sample_telemetry(self) -> None:
         for uav in sorted(self.uavs):

@@ -14,7 +14,7 @@ def run(case: int, seed: int | None = None):
     scn = load_scenario(CONFIGS / f"paper-case{case}.toml")
     sw = VirtualSwarm(scn, seed)
     rec = sw.run()
-    return scn, rec, summarize(scn, "virtual", sw.seed, rec.events, rec.telemetry)
+    return scn, rec, summarize(scn, "virtual", sw.seed, rec.events, rec.telemetry, separation=sw.separation)
 
 
 @pytest.fixture(scope="module", params=[1, 2, 3])
