@@ -41,6 +41,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--control", default="127.0.0.1:5750", help='control interface HOST:PORT, or "off"')
     p.add_argument("--tlog-dir", type=Path, help="write DIR/vehicle-<sysid>.tlog")
     p.add_argument("--boot-delay", type=float, default=3.0, help="seconds until GPS fix and EKF ready (default 3)")
+    p.add_argument("--ready-after-s", type=float, metavar="S",
+                   help="seconds until the EKF uses GPS and the vehicle arms (default: the boot delay; "
+                        "ArduCopter SITL takes about 40)")
+    p.add_argument("--gps-offset", metavar="S[,S...]",
+                   help="each vehicle's GPS clock against the process's, seconds: one value, or one per vehicle")
+    p.add_argument("--gps-whole-second", action="store_true",
+                   help="GPS time is the start time truncated to the second plus simulated time, as ArduPilot SITL")
+    p.add_argument("--no-mode-heartbeat", action="store_true",
+                   help="no HEARTBEAT at once on a mode change (ArduCopter sends one; default on)")
+    p.add_argument("--position-before-fix", action="store_true",
+                   help="report the true lat/lon before the GPS fix (ArduCopter sends 0, 0; default)")
+    p.add_argument("--boot-banner", action="store_true", help="ArduPilot SITL's boot text on a TCP client's link")
+    p.add_argument("--timesync", action="store_true", help="send TIMESYNC requests every 10 s, as ArduCopter")
+    p.add_argument("--unsolicited-params", action="store_true",
+                   help="send PARAM_VALUE unasked (STAT_RUNTIME every 30 s), as ArduCopter")
+    p.add_argument("--arducopter-like", action="store_true",
+                   help="all of ArduCopter SITL's habits: --ready-after-s 40 (unless given), --gps-whole-second, "
+                        "--boot-banner, --timesync, --unsolicited-params")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="parameter default for every vehicle, repeatable (e.g. FS_GCS_ENABLE=1)")
     p.add_argument("--seed", type=int, help="seed of the loss-fault randomness")
@@ -108,12 +126,38 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
     _parse_ids(",".join(map(str, ids)))
     _check_numbers(args, count)
     params = dict(parse_param_assignment(text) for text in args.param)
-    vehicles = [VehicleConfig(sysid, home, origin, args.boot_delay, params) for sysid, home in zip(ids, homes, strict=True)]
+    offsets = _gps_offsets(args.gps_offset, count)
+    vehicles = [_vehicle(args, sysid, home, origin, params, offset)
+                for sysid, home, offset in zip(ids, homes, offsets, strict=True)]
     return ServerConfig(
         vehicles=vehicles, origin=origin, bind=args.bind, base_port=args.base_port,
         out_host=None if args.no_udp else args.out_host, out_base_port=args.out_base_port,
         rate_hz=args.rate, speedup=args.speedup, control=_parse_control(args.control),
         tlog_dir=args.tlog_dir, seed=args.seed, signing_key=_signing_key(args.signing_key))
+
+
+def _vehicle(args: argparse.Namespace, sysid: int, home: tuple[float, float], origin: Origin,
+             params: dict[str, float], gps_offset_s: float) -> VehicleConfig:
+    """One vehicle's configuration, with the ArduCopter habits the options switch on."""
+    like = args.arducopter_like
+    ready = args.ready_after_s if args.ready_after_s is not None else (40.0 if like else None)
+    return VehicleConfig(
+        sysid, home, origin, args.boot_delay, params, ready_after_s=ready,
+        heartbeat_on_mode_change=not args.no_mode_heartbeat, zero_position_before_fix=not args.position_before_fix,
+        boot_banner=args.boot_banner or like, gps_offset_s=gps_offset_s,
+        gps_whole_second=args.gps_whole_second or like, timesync=args.timesync or like,
+        unsolicited_params=args.unsolicited_params or like)
+
+
+def _gps_offsets(text: str | None, count: int) -> list[float]:
+    if text is None:
+        return [0.0] * count
+    values = _floats(text, len(text.split(",")), "--gps-offset")
+    if len(values) == 1:
+        return list(values) * count
+    if len(values) != count:
+        raise UsageError(f"--gps-offset: one value or {count} (one per vehicle), got {len(values)}")
+    return list(values)
 
 
 def _signing_key(path: Path | None) -> bytes | None:
@@ -133,6 +177,8 @@ def _check_numbers(args: argparse.Namespace, count: int) -> None:
         raise UsageError("--speedup must be in (0, 100]")
     if args.boot_delay < 0.0:
         raise UsageError("--boot-delay must not be negative")
+    if args.ready_after_s is not None and not 0.0 <= args.ready_after_s <= 3600.0:
+        raise UsageError("--ready-after-s must be in [0, 3600]")
     for name, base in (("--base-port", args.base_port), ("--out-base-port", args.out_base_port)):
         if not (base >= 1 and base + 10 * (count - 1) <= 65535):
             raise UsageError(f"{name} {base}: ports {base}..{base + 10 * (count - 1)} must lie in 1..65535")

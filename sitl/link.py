@@ -301,6 +301,9 @@ class TcpClient(asyncio.Protocol):
         # a stream server hands its protocol a stream transport (uvloop's is no asyncio.Transport subclass)
         self.transport = cast(asyncio.Transport, transport)
         self.link.tcp_clients.add(self.transport)
+        banner = self.link.vehicle.banner()
+        if banner:
+            self.transport.write(banner)  # ArduPilot SITL's console text on its first MAVLink port
         log.info("vehicle %d: TCP client %s connected", self.link.vehicle.sysid, transport.get_extra_info("peername"))
 
     def data_received(self, data: bytes) -> None:

@@ -15,9 +15,30 @@ from sitl.model import Limits
 
 _DEFAULT_LIMITS = Limits()
 
-# ArduCopter FS_GCS_ENABLE meanings, mapped to the mode the failsafe switches to.
-# 10 is a simulator-only extension (LOITER), since ArduCopter has no "loiter" choice.
-FS_GCS_ACTIONS: dict[int, str] = {1: "RTL", 3: "RTL", 4: "LAND", 5: "LAND", 6: "RTL", 7: "BRAKE", 10: "LOITER"}
+# ArduCopter's FS_GCS_ENABLE values (Copter::failsafe_gcs_on_event): the action's name, and
+# the mode this simulator enters for it. SmartRTL and AUTO's DO_LAND_START are not simulated,
+# so their fallbacks are taken, as ArduCopter does without a SmartRTL path or a landing
+# sequence in the mission. Any other non-zero value lands, as ArduCopter's default case.
+FS_GCS_ACTIONS: dict[int, tuple[str, str]] = {
+    1: ("RTL", "RTL"),
+    2: ("RTL", "RTL"),  # "continue mission in AUTO": no AUTO here, so RTL
+    3: ("SmartRTL or RTL", "RTL"),
+    4: ("SmartRTL or Land", "LAND"),
+    5: ("Land", "LAND"),
+    6: ("Auto DO_LAND_START or RTL", "RTL"),
+    7: ("Brake or Land", "BRAKE"),
+}
+FS_GCS_DEFAULT_ACTION = ("Land", "LAND")
+FS_OPTION_CONTINUE_IF_LANDING = 1 << 3  # FS_OPTIONS bit 3
+FS_OPTION_GCS_CONTINUE_IF_PILOT_CONTROL = 1 << 4  # FS_OPTIONS bit 4
+
+
+def fs_gcs_action(value: float) -> tuple[str, str] | None:
+    """FS_GCS_ENABLE's action (name, mode), or None when the failsafe is off."""
+    number = int(value)
+    if number == 0:
+        return None
+    return FS_GCS_ACTIONS.get(number, FS_GCS_DEFAULT_ACTION)
 
 
 @dataclass(frozen=True)
@@ -30,7 +51,8 @@ class ParamSpec:
 
 PARAM_SPECS: dict[str, ParamSpec] = {
     "SYSID_THISMAV": ParamSpec(1, mavlink.MAV_PARAM_TYPE_INT16),
-    "SYSID_MYGCS": ParamSpec(255, mavlink.MAV_PARAM_TYPE_INT16),
+    # the GCS whose HEARTBEATs feed the GCS failsafe; SYSID_MYGCS before ArduCopter 4.8
+    "MAV_GCS_SYSID": ParamSpec(255, mavlink.MAV_PARAM_TYPE_INT16),
     "ARMING_CHECK": ParamSpec(1, mavlink.MAV_PARAM_TYPE_INT32),
     "DISARM_DELAY": ParamSpec(10, mavlink.MAV_PARAM_TYPE_INT8),
     "WPNAV_SPEED": ParamSpec(_DEFAULT_LIMITS.max_speed_mps * 100.0),
@@ -49,6 +71,7 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     "FS_GCS_TIMEOUT": ParamSpec(5.0),
     "FS_OPTIONS": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT32),
     "GUID_TIMEOUT": ParamSpec(3.0),
+    "STAT_RUNTIME": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT32),  # s; sent unsolicited, as ArduCopter does
 }
 
 PARAM_NAMES: tuple[str, ...] = tuple(sorted(PARAM_SPECS))

@@ -22,7 +22,14 @@ from mavkit.geo import Origin
 from mavkit.modes import CopterMode
 from sitl import model
 from sitl.model import Command, State
-from sitl.params import FS_GCS_ACTIONS, PARAM_NAMES, ParamError, Params
+from sitl.params import (
+    FS_OPTION_CONTINUE_IF_LANDING,
+    FS_OPTION_GCS_CONTINUE_IF_PILOT_CONTROL,
+    PARAM_NAMES,
+    ParamError,
+    Params,
+    fs_gcs_action,
+)
 
 # The ArduCopter modes this simulator flies, by name.
 MODES: dict[str, int] = {m.name: int(m) for m in (
@@ -80,6 +87,14 @@ CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
 )
 FIRMWARE_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | 255  # reported as ArduCopter 4.5.7 official
+LAND_PAUSE_S = 4.0  # a failsafe's LAND holds this long before descending (ArduCopter's land pause)
+TIMESYNC_PERIOD_S = 10.0  # ArduCopter asks for a TIMESYNC this often
+STAT_RUNTIME_PERIOD_S = 30.0  # and saves (and sends) STAT_RUNTIME this often
+PARAM_INDEX_UNKNOWN = 65535  # ArduCopter's param_index in PARAM_VALUEs it sends by name
+# What ArduCopter SITL prints on its first MAVLink port as it boots (console text before and
+# between the first frames), as ArduCopter V4.8.0-dev SITL printed it.
+BOOT_BANNER = (b"\n\nInit ArduCopter V4.8.0-dev (531699d6)\n\nFree RAM: 524288\nBooting 0/0\n"
+               b"0 0 0 AP_Logger_File: buffer size=204800\n")
 
 POS_IGNORE = 0b111
 VEL_IGNORE = 0b111 << 3
@@ -110,11 +125,31 @@ class Rtl:
 
 @dataclass
 class VehicleConfig:
+    """One vehicle, and which of ArduCopter's habits it shows.
+
+    Those a client can tell apart from a plain simulator are options: on by default where
+    ArduCopter always behaves so (a HEARTBEAT on every mode change, lat = lon = 0 before the
+    GPS fix), off where they belong to SITL or cost test time (the boot banner, the 40 s
+    readiness, the truncated GPS clock, TIMESYNC and unsolicited PARAM_VALUE).
+    """
+
     sysid: int
     home: tuple[float, float] = (0.0, 0.0)
     origin: Origin = field(default_factory=Origin)
-    boot_delay_s: float = 3.0
+    boot_delay_s: float = 3.0  # GPS fix, position and GPS time from here
     params: dict[str, float] = field(default_factory=dict)
+    ready_after_s: float | None = None  # EKF using GPS, armable (None: at the fix); ~40 s in ArduCopter SITL
+    heartbeat_on_mode_change: bool = True
+    zero_position_before_fix: bool = True
+    boot_banner: bool = False
+    gps_offset_s: float = 0.0  # this vehicle's GPS clock against the process's
+    gps_whole_second: bool = False  # GPS time = start time truncated to the second + simulated time
+    timesync: bool = False  # TIMESYNC requests every 10 s
+    unsolicited_params: bool = False  # PARAM_VALUE of STAT_RUNTIME every 30 s
+
+    @property
+    def ready_s(self) -> float:
+        return self.boot_delay_s if self.ready_after_s is None else max(self.ready_after_s, self.boot_delay_s)
 
 
 class Vehicle:
@@ -124,9 +159,11 @@ class Vehicle:
         self.sysid = config.sysid
         self.home = config.home
         self.origin = config.origin
+        self.config = config
         self.boot_delay_s = config.boot_delay_s
         self.gps_clock_us = gps_clock_us
         self.params = Params({"SYSID_THISMAV": config.sysid, **config.params})
+        self._gps_offset_us = round(config.gps_offset_s * 1e6)
         self.mav = mavlink.MAVLink(None, srcSystem=config.sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
         self.state = State(x=config.home[0], y=config.home[1])
         self.accel = (0.0, 0.0)
@@ -135,15 +172,18 @@ class Vehicle:
         self.armed = False
         self.landed = True
         self.landed_since = 0.0
-        self.ready = False
+        self.fixed = False  # GPS fix and position
+        self.ready = False  # EKF using GPS: armable
         self.guided: Command = model.hold()
         self.guided_set_at = 0.0
         self.guided_speed: float | None = None
         self.rtl = Rtl()
         self.land_xy = config.home
-        self.controller: int | None = None  # system ID of the client that commands us
-        self.controller_heard: float | None = None
+        self.gcs_heard: float | None = None  # last HEARTBEAT from MAV_GCS_SYSID
         self.failsafe = False
+        self.land_pause_until = -math.inf
+        self._timesync_at = TIMESYNC_PERIOD_S
+        self._runtime_at = STAT_RUNTIME_PERIOD_S
         self.outbox: list[mavlink.MAVLink_message] = []
         self.streams = {msg_id: Stream(1.0 / hz) for msg_id, hz in DEFAULT_RATES.items()}
         self.next_due = 0.0
@@ -156,9 +196,8 @@ class Vehicle:
     def handle(self, msg: mavlink.MAVLink_message, now: float) -> None:
         """React to one message from a client, as ArduCopter's GCS_MAVLINK would."""
         self.now = now
-        src = msg.get_srcSystem()
-        if src == self.controller:
-            self.controller_heard = now
+        if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == int(self.params["MAV_GCS_SYSID"]):
+            self.gcs_heard = now  # only this feeds the GCS failsafe, as in GCS_MAVLINK::handle_heartbeat
         target = getattr(msg, "target_system", 0)
         if target not in (0, self.sysid):
             return
@@ -166,22 +205,12 @@ class Vehicle:
         if handler is not None:
             handler(self, msg)
 
-    def _take_control(self, msg: mavlink.MAVLink_message) -> None:
-        """The sender of commands is the controlling client the failsafe watches."""
-        self.controller = msg.get_srcSystem()
-        self.controller_heard = self.now
-        if self.failsafe:
-            self.failsafe = False
-            self.say(mavlink.MAV_SEVERITY_INFO, "GCS Failsafe Cleared")
-
     def _on_command_long(self, msg: mavlink.MAVLink_message) -> None:
-        self._take_control(msg)
         p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         at = len(self.outbox)
         self._ack(msg, msg.command, self._run_command(msg.command, p, None), at)
 
     def _on_command_int(self, msg: mavlink.MAVLink_message) -> None:
-        self._take_control(msg)
         p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x / 1e7, msg.y / 1e7, msg.z)
         at = len(self.outbox)
         self._ack(msg, msg.command, self._run_command(msg.command, p, msg.frame), at)
@@ -328,7 +357,6 @@ class Vehicle:
     # ----------------------------------------------------------------- other messages
 
     def _on_set_mode(self, msg: mavlink.MAVLink_message) -> None:
-        self._take_control(msg)
         if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             result = mavlink.MAV_RESULT_UNSUPPORTED
         else:
@@ -336,7 +364,6 @@ class Vehicle:
         self._ack(msg, mavlink.MAVLINK_MSG_ID_SET_MODE, result)  # ArduPilot acks SET_MODE by message id
 
     def _on_target_global(self, msg: mavlink.MAVLink_message) -> None:
-        self._take_control(msg)
         mask = msg.type_mask
         pos = None
         if not mask & POS_IGNORE:
@@ -346,7 +373,6 @@ class Vehicle:
         self._apply_target(pos, mask, (msg.vy, msg.vx, -msg.vz))
 
     def _on_target_local(self, msg: mavlink.MAVLink_message) -> None:
-        self._take_control(msg)
         mask, frame = msg.type_mask, msg.coordinate_frame
         east, north, up = msg.y, msg.x, -msg.z
         ve, vn, vu = msg.vy, msg.vx, -msg.vz
@@ -394,15 +420,19 @@ class Vehicle:
 
     def _on_param_request_list(self, _msg: mavlink.MAVLink_message) -> None:
         for name in PARAM_NAMES:
-            self.emit(self.msg_param(name))
+            self.emit(self.msg_param(name, False))
 
     def _on_param_request_read(self, msg: mavlink.MAVLink_message) -> None:
-        name = msg.param_id if msg.param_index < 0 else (
+        """PARAM_VALUE, or PARAM_ERROR DOES_NOT_EXIST for an unknown name or index, as ArduCopter 4.8 answers."""
+        by_name = msg.param_index < 0
+        name = msg.param_id if by_name else (
             PARAM_NAMES[msg.param_index] if msg.param_index < len(PARAM_NAMES) else None)
         if name in PARAM_NAMES:
-            self.emit(self.msg_param(name))
+            self.emit(self.msg_param(name, by_name))
         else:
-            self.say(mavlink.MAV_SEVERITY_WARNING, f"Unknown parameter {name or msg.param_index}")
+            self.emit(self.mav.param_error_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                  msg.param_id.encode("ascii"), msg.param_index,
+                                                  mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
 
     def _on_param_set(self, msg: mavlink.MAVLink_message) -> None:
         name = msg.param_id.upper()
@@ -412,7 +442,7 @@ class Vehicle:
             self.say(mavlink.MAV_SEVERITY_WARNING, str(exc))
             return
         self._limits = self.params.limits(self.guided_speed or 0.0)
-        self.emit(self.msg_param(name))
+        self.emit(self.msg_param(name, True))
 
     def _on_request_data_stream(self, msg: mavlink.MAVLink_message) -> None:
         rate = msg.req_message_rate
@@ -436,8 +466,16 @@ class Vehicle:
     # ----------------------------------------------------------------- modes
 
     def set_mode(self, name: str) -> None:
-        """Enter a flight mode: set up what the mode flies from here."""
+        """Enter a flight mode: set up what the mode flies from here.
+
+        ArduCopter sends a HEARTBEAT at once on a mode change, so a client sees the new mode
+        within milliseconds, not at the next 1 Hz beat (``heartbeat_on_mode_change``).
+        """
+        changed = name != self.mode
         self.mode = name
+        self.land_pause_until = -math.inf
+        if changed and self.config.heartbeat_on_mode_change:
+            self.emit(self.msg_heartbeat())
         if name == "GUIDED":
             self._set_guided(model.goto(self.state.x, self.state.y, self.state.z) if not self.landed
                              else model.hold())
@@ -450,15 +488,33 @@ class Vehicle:
     def tick(self, now: float, dt: float) -> None:
         """Advance physics and mode logic by ``dt`` seconds ending at ``now``."""
         self.now = now
-        if not self.ready and now >= self.boot_delay_s:
-            self.ready = True
-            self.say(mavlink.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
-            self.emit(self.msg_home_position())
+        self._boot(now)
+        self._housekeep_messages(now)
         self._check_failsafe()
         if self.armed or not self.state.on_ground:
             self._fly(dt)
         if self.armed:
             self._check_ground()
+
+    def _boot(self, now: float) -> None:
+        """The GPS fix (position, GPS time, home) at the boot delay; the EKF using GPS at ``ready_s``."""
+        if not self.fixed and now >= self.boot_delay_s:
+            self.fixed = True
+            self.emit(self.msg_gps_global_origin())
+            self.emit(self.msg_home_position())
+        if self.fixed and not self.ready and now >= self.config.ready_s:
+            self.ready = True
+            self.say(mavlink.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
+
+    def _housekeep_messages(self, now: float) -> None:
+        """What ArduCopter sends unasked: a TIMESYNC request every 10 s, STAT_RUNTIME every 30 s."""
+        if self.config.timesync and now >= self._timesync_at:
+            self._timesync_at += TIMESYNC_PERIOD_S
+            self.emit(self.mav.timesync_encode(0, int(now * 1e9)))
+        if self.config.unsolicited_params and now >= self._runtime_at:
+            self._runtime_at += STAT_RUNTIME_PERIOD_S
+            self.params.set("STAT_RUNTIME", int(now))
+            self.emit(self.msg_param("STAT_RUNTIME"))
 
     def _fly(self, dt: float) -> None:
         before = self.state
@@ -490,6 +546,8 @@ class Vehicle:
         The target height is one second of descent below us, so the position controller asks
         for exactly the landing speed while holding the horizontal point.
         """
+        if self.now < self.land_pause_until:
+            return model.goto(self.land_xy[0], self.land_xy[1], self.state.z)
         low = self.state.z <= self.params["LAND_ALT_LOW"] / 100.0
         fast = self.params["LAND_SPEED_HIGH"] or self.params["WPNAV_SPEED_DN"]
         speed = abs(self.params["LAND_SPEED"] if low else fast) / 100.0
@@ -536,16 +594,50 @@ class Vehicle:
             self.disarm("auto disarm")
 
     def _check_failsafe(self) -> None:
-        """ArduPilot's GCS failsafe: the controlling client went quiet while flying GUIDED."""
-        action = FS_GCS_ACTIONS.get(int(self.params["FS_GCS_ENABLE"]))
-        if action is None or self.failsafe or not self.armed or self.mode != "GUIDED":
+        """ArduCopter's GCS failsafe (Copter::failsafe_gcs_check).
+
+        Only HEARTBEATs from the system ID in MAV_GCS_SYSID count; before the first one the
+        failsafe never triggers. Silence for more than FS_GCS_TIMEOUT s sets it, in any
+        mode, once; a HEARTBEAT heard within the timeout again clears it (the mode stays).
+        """
+        if fs_gcs_action(self.params["FS_GCS_ENABLE"]) is None or self.gcs_heard is None:
             return
-        if self.controller_heard is None or self.landed:
-            return
-        if self.now - self.controller_heard > self.params["FS_GCS_TIMEOUT"]:
+        silent = self.now - self.gcs_heard
+        timeout = max(self.params["FS_GCS_TIMEOUT"], 0.0)
+        if silent < timeout and self.failsafe:
+            self.failsafe = False
+            self.say(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe Cleared")
+        elif silent > timeout and not self.failsafe:
             self.failsafe = True
-            self.say(mavlink.MAV_SEVERITY_CRITICAL, f"GCS Failsafe - {action}")
-            self.set_mode(action)
+            self._failsafe_action()
+
+    def _failsafe_action(self) -> None:
+        """Copter::failsafe_gcs_on_event: disarm on the ground, the FS_OPTIONS exceptions, else the action."""
+        action = fs_gcs_action(self.params["FS_GCS_ENABLE"])
+        assert action is not None
+        options = int(self.params["FS_OPTIONS"])
+        if not self.armed:
+            self.say(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe")
+        elif self.landed:
+            self.say(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe - Disarming")
+            self.disarm("GCS failsafe")
+        elif self._landing() and options & FS_OPTION_CONTINUE_IF_LANDING:
+            self.say(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe - Continuing Landing")
+        elif self.mode in HOLD_MODES - {"BRAKE"} and options & FS_OPTION_GCS_CONTINUE_IF_PILOT_CONTROL:
+            self.say(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe - Continuing Pilot Control")
+        else:
+            self.say(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe")
+            self._enter_failsafe_mode(action[1])
+
+    def _landing(self) -> bool:
+        return self.mode == "LAND" or (self.mode == "RTL" and self.rtl.stage == "land")
+
+    def _enter_failsafe_mode(self, mode: str) -> None:
+        """The failsafe's mode; a LAND it enters pauses first (set_mode_land_with_pause)."""
+        if mode != self.mode:
+            self.set_mode(mode)
+        if mode == "LAND":
+            self.land_pause_until = self.now + LAND_PAUSE_S
 
     # ----------------------------------------------------------------- output
 
@@ -593,7 +685,17 @@ class Vehicle:
                                           100, 0, 0, 0, 0, 0, 0)
 
     def _gps_us(self) -> int:
-        return self.gps_clock_us(self.now) if self.ready else 0
+        """GPS time (UTC µs), 0 before the fix.
+
+        With ``gps_whole_second`` the start time is truncated to the second, as in ArduPilot
+        SITL, whose instances started in different seconds disagree by up to a second.
+        """
+        if not self.fixed:
+            return 0
+        start = self.gps_clock_us(0.0) + self._gps_offset_us
+        if self.config.gps_whole_second:
+            start -= start % 1_000_000
+        return start + self.gps_clock_us(self.now) - self.gps_clock_us(0.0)
 
     def msg_system_time(self) -> mavlink.MAVLink_message:
         return self.mav.system_time_encode(self._gps_us(), self._boot_ms())
@@ -605,14 +707,17 @@ class Vehicle:
         return int(math.degrees(self.yaw) * 100.0) % 36000
 
     def msg_gps_raw_int(self) -> mavlink.MAVLink_message:
-        lat, lon, alt = self.geodetic()
+        lat, lon, alt = self.geodetic() if self.fixed else (0.0, 0.0, 0.0)
         s = self.state
-        fix, sats = (mavlink.GPS_FIX_TYPE_3D_FIX, 10) if self.ready else (mavlink.GPS_FIX_TYPE_NO_GPS, 0)
+        fix, sats = (mavlink.GPS_FIX_TYPE_3D_FIX, 10) if self.fixed else (mavlink.GPS_FIX_TYPE_NO_GPS, 0)
         return self.mav.gps_raw_int_encode(self._gps_us(), fix, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
                                            121, 200, int(math.hypot(s.vx, s.vy) * 100), self._heading_cdeg(), sats)
 
     def msg_global_position_int(self) -> mavlink.MAVLink_message:
+        """Position; before the fix lat = lon = 0 (``zero_position_before_fix``), as ArduCopter sends."""
         lat, lon, alt = self.geodetic()
+        if not self.fixed and self.config.zero_position_before_fix:
+            lat = lon = 0.0
         s = self.state
         return self.mav.global_position_int_encode(
             self._boot_ms(), int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(s.z * 1000),
@@ -665,9 +770,15 @@ class Vehicle:
         return self.mav.autopilot_version_encode(CAPABILITIES, FIRMWARE_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                                  0, 0, self.sysid)
 
-    def msg_param(self, name: str) -> mavlink.MAVLink_message:
+    def msg_param(self, name: str, by_name: bool = True) -> mavlink.MAVLink_message:
+        """PARAM_VALUE; one sent by name (a read by name, a set, unasked) has index 65535, as ArduCopter's."""
+        index = PARAM_INDEX_UNKNOWN if by_name else self.params.index(name)
         return self.mav.param_value_encode(name.encode("ascii"), self.params[name], self.params.ptype(name),
-                                           len(PARAM_NAMES), self.params.index(name))
+                                           len(PARAM_NAMES), index)
+
+    def banner(self) -> bytes:
+        """The console text a TCP client gets on connecting while the vehicle boots (``boot_banner``)."""
+        return BOOT_BANNER if self.config.boot_banner and not self.ready else b""
 
     def status(self) -> dict[str, object]:
         """A JSON-ready summary for the control interface."""
@@ -675,7 +786,7 @@ class Vehicle:
         lat, lon, alt = self.geodetic()
         return {
             "sysid": self.sysid, "mode": self.mode, "armed": self.armed, "ready": self.ready,
-            "landed": self.landed, "failsafe": self.failsafe,
+            "landed": self.landed, "failsafe": self.failsafe, "gcs_sysid": int(self.params["MAV_GCS_SYSID"]),
             "local": {"x": round(s.x, 3), "y": round(s.y, 3), "z": round(s.z, 3)},
             "velocity": {"vx": round(s.vx, 3), "vy": round(s.vy, 3), "vz": round(s.vz, 3)},
             "global": {"lat": round(lat, 8), "lon": round(lon, 8), "alt": round(alt, 3)},

@@ -69,10 +69,12 @@ def test_latency_and_loss(tmp_path):
 
 
 def test_companion_failsafe_lands_after_timeout(tmp_path):
-    """FS_GCS_ENABLE=5 (Land): the controlling client goes silent, the vehicle lands and disarms."""
-    sitl = start_sitl(tmp_path, ids=[31], params={"FS_GCS_ENABLE": 5, "FS_GCS_TIMEOUT": 3})
+    """FS_GCS_ENABLE=5 (Land): the GCS named by MAV_GCS_SYSID goes silent, the vehicle lands and disarms."""
+    sitl = start_sitl(tmp_path, ids=[31], params={"FS_GCS_ENABLE": 5, "FS_GCS_TIMEOUT": 3, "MAV_GCS_SYSID": 250})
     try:
         client = airborne(sitl, 31)
+        client.heartbeat()  # the client is system 250: its HEARTBEATs feed the failsafe
+        time.sleep(0.1)
         assert sitl.control({"op": "fault", "uav": 31, "cut": True})["ok"]
         assert sitl.vehicle_status(31)["mode"] == "GUIDED"
         deadline = time.monotonic() + 5
@@ -94,7 +96,11 @@ def test_failsafe_rtl_via_param_set_and_silent_when_disabled(tmp_path):
         airborne(sitl, 33)  # FS_GCS_ENABLE stays 0 on this one
         assert a.param_set("FS_GCS_ENABLE", 1).param_value == 1
         assert a.param_set("FS_GCS_TIMEOUT", 2).param_value == 2
-        a.recv("HEARTBEAT", 0.5)  # talking keeps the failsafe away
+        time.sleep(0.4)  # 4 simulated seconds: commands are no HEARTBEAT, and 255 is not heard
+        assert sitl.vehicle_status(32)["mode"] == "GUIDED"
+        assert a.param_set("MAV_GCS_SYSID", 250).param_value == 250
+        a.heartbeat()  # the first HEARTBEAT from MAV_GCS_SYSID arms the failsafe
+        time.sleep(0.1)
         assert sitl.vehicle_status(32)["mode"] == "GUIDED"
         sitl.control({"op": "fault", "cut": True})  # every vehicle's link
         time.sleep(0.8)  # 8 simulated seconds

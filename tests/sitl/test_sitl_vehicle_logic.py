@@ -116,21 +116,135 @@ def test_bad_targets_are_ignored():
     assert sim.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float("nan")) == mavlink.MAV_RESULT_FAILED
 
 
-def test_failsafe_waits_for_the_client_to_be_heard_then_fires_once():
-    sim = Sim(FS_GCS_ENABLE=10, FS_GCS_TIMEOUT=2)  # 10: LOITER, this simulator's extension
-    sim.v.controller_heard = None
-    sim.v.armed, sim.v.landed, sim.v.mode = True, False, "GUIDED"
-    sim.v.state = type(sim.v.state)(z=10.0)
+def heartbeat(mav: mavlink.MAVLink = GCS) -> mavlink.MAVLink_message:
+    return mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+
+def test_gcs_failsafe_counts_only_heartbeats_from_mav_gcs_sysid():
+    """ArduCopter's rule: commands and other systems' HEARTBEATs do not feed the failsafe, and
+    before the first HEARTBEAT from MAV_GCS_SYSID it never triggers."""
+    sim = Sim(FS_GCS_ENABLE=1, FS_GCS_TIMEOUT=2)  # MAV_GCS_SYSID 255; GCS is system 250
+    sim.airborne(5)
+    sim.send(heartbeat())
     sim.run(5)
-    assert sim.v.mode == "GUIDED"  # never heard: no failsafe
-    sim.send(GCS.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
-    sim.send(GCS.command_long_encode(5, 1, mavlink.MAV_CMD_DO_CHANGE_SPEED, 0, 1, 3, -1, 0, 0, 0, 0))
-    sim.run(1.5)
-    assert sim.v.mode == "GUIDED"
-    sim.run(1.0)
-    assert sim.v.mode == "LOITER" and sim.v.failsafe
+    assert sim.v.mode == "GUIDED" and not sim.v.failsafe  # 250 is not the GCS: never heard, never fails
+    other = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    sim.v.handle(mavlink.MAVLink(None).parse_buffer(heartbeat(other).pack(other))[0], sim.t)
+    for _ in range(3):  # commands are no HEARTBEAT
+        sim.command(mavlink.MAV_CMD_DO_CHANGE_SPEED, 1, 3, -1)
+        sim.run(0.9)
+    assert sim.v.mode == "RTL" and sim.v.failsafe  # 2 s after the HEARTBEAT, 0.9 s after a command
     texts = [m.text for m in sim.v.outbox if m.get_type() == "STATUSTEXT"]
-    assert "GCS Failsafe - LOITER" in texts
+    assert sim.v.params["MAV_GCS_SYSID"] == 255 and "GCS Failsafe" in texts
+
+
+def test_gcs_failsafe_land_pauses_then_descends_and_a_heartbeat_clears_it_in_that_mode():
+    sim = Sim(FS_GCS_ENABLE=5, FS_GCS_TIMEOUT=2, MAV_GCS_SYSID=250)
+    sim.airborne(10)
+    sim.send(heartbeat())
+    sim.run(1.9)
+    assert sim.v.mode == "GUIDED"
+    sim.run(0.2)
+    assert sim.v.mode == "LAND" and sim.v.failsafe
+    sim.run(3.5)
+    assert sim.v.state.z == pytest.approx(10.0, abs=0.1)  # the land pause: 4 s to let a pilot take over
+    sim.run(1.5)
+    assert sim.v.state.vz < -0.4
+    assert sim.send(heartbeat()) == []
+    sim.run(DT)
+    assert not sim.v.failsafe and sim.v.mode == "LAND"  # cleared at the next check; the mode stays
+    assert [m.text for m in sim.v.outbox if m.get_type() == "STATUSTEXT"] == ["GCS Failsafe Cleared"]
+
+
+@pytest.mark.parametrize("value, mode", [(1, "RTL"), (2, "RTL"), (3, "RTL"), (4, "LAND"), (5, "LAND"), (6, "RTL"),
+                                         (7, "BRAKE"), (99, "LAND")])
+def test_gcs_failsafe_actions_follow_arducopter(value, mode):
+    sim = Sim(FS_GCS_ENABLE=value, FS_GCS_TIMEOUT=1, MAV_GCS_SYSID=250)
+    sim.airborne(5)
+    sim.send(heartbeat())
+    sim.run(1.1)
+    assert sim.v.mode == mode
+
+
+def test_gcs_failsafe_disarms_on_the_ground_and_fs_options_continue_a_landing():
+    ground = Sim(FS_GCS_ENABLE=1, FS_GCS_TIMEOUT=1, MAV_GCS_SYSID=250)
+    assert ground.mode(4) == 0 and ground.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+    ground.send(heartbeat())
+    ground.run(1.1)
+    assert not ground.v.armed and ground.v.mode == "GUIDED"
+    landing = Sim(FS_GCS_ENABLE=1, FS_GCS_TIMEOUT=1, MAV_GCS_SYSID=250, FS_OPTIONS=8)
+    landing.airborne(10)
+    assert landing.command(mavlink.MAV_CMD_NAV_LAND) == 0
+    landing.send(heartbeat())
+    landing.run(1.1)
+    assert landing.v.failsafe and landing.v.mode == "LAND"
+
+
+def test_a_mode_change_sends_a_heartbeat_at_once_unless_switched_off():
+    sim = Sim()
+    out = sim.send(GCS.command_long_encode(5, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0))
+    assert [m.get_type() for m in out] == ["COMMAND_ACK", "HEARTBEAT"] and out[1].custom_mode == 4
+    assert [m.get_type() for m in sim.send(GCS.command_long_encode(5, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4,
+                                                                  0, 0, 0, 0, 0))] == ["COMMAND_ACK"]  # same mode
+    quiet = Vehicle(VehicleConfig(5, heartbeat_on_mode_change=False), lambda t: 0)
+    quiet.set_mode("GUIDED")
+    assert quiet.outbox == []
+
+
+def test_before_the_fix_lat_lon_are_zero_and_gps_time_is_zero():
+    v = Vehicle(VehicleConfig(5, (30.0, 40.0), boot_delay_s=9.0), lambda t: int((1e9 + t) * 1e6))
+    v.tick(1.0, DT)
+    m = v.msg_global_position_int()
+    assert (m.lat, m.lon) == (0, 0) and v.msg_system_time().time_unix_usec == 0
+    v.tick(9.0, DT)
+    m = v.msg_global_position_int()
+    assert m.lat != 0 and m.lon != 0
+    plain = Vehicle(VehicleConfig(5, (30.0, 40.0), boot_delay_s=9.0, zero_position_before_fix=False), lambda t: 0)
+    assert plain.msg_global_position_int().lat != 0
+
+
+def test_readiness_can_come_long_after_the_fix():
+    v = Vehicle(VehicleConfig(5, boot_delay_s=2.0, ready_after_s=40.0), lambda t: int((1e9 + t) * 1e6))
+    v.tick(3.0, DT)
+    assert v.fixed and not v.ready and v.msg_gps_raw_int().fix_type == 3
+    assert v.arming_refusal() == "PreArm: Need Position Estimate"
+    v.tick(40.0, DT)
+    assert v.ready and v.arming_refusal() is None
+
+
+def test_gps_time_offset_and_truncation_to_the_second_of_the_start():
+    start = 1_700_000_000.7
+    clock = lambda t: int((start + t) * 1e6)  # noqa: E731
+    a = Vehicle(VehicleConfig(1, boot_delay_s=0.0, gps_whole_second=True), clock)
+    b = Vehicle(VehicleConfig(2, boot_delay_s=0.0, gps_whole_second=True, gps_offset_s=0.5), clock)
+    for v in (a, b):
+        v.tick(10.0, DT)
+    assert a.msg_system_time().time_unix_usec == 1_700_000_010_000_000  # .7 truncated away
+    assert b.msg_system_time().time_unix_usec == 1_700_000_011_000_000  # started in the next second
+    c = Vehicle(VehicleConfig(3, boot_delay_s=0.0, gps_offset_s=-1.25), clock)
+    c.tick(10.0, DT)
+    assert c.msg_system_time().time_unix_usec == 1_700_000_009_450_000
+
+
+def test_timesync_requests_and_unsolicited_param_values():
+    v = Vehicle(VehicleConfig(5, boot_delay_s=0.0, timesync=True, unsolicited_params=True), lambda t: 0)
+    t = 0.0
+    while t < 31.0:
+        t = round(t + DT, 6)
+        v.tick(t, DT)
+    syncs = [m for m in v.outbox if m.get_type() == "TIMESYNC"]
+    params = [m for m in v.outbox if m.get_type() == "PARAM_VALUE"]
+    assert len(syncs) == 3 and all(m.tc1 == 0 and m.ts1 > 0 for m in syncs)
+    assert [(m.param_id, m.param_value, m.param_index) for m in params] == [("STAT_RUNTIME", 30.0, 65535)]
+
+
+def test_an_unknown_parameter_read_gets_param_error():
+    sim = Sim()
+    out = sim.send(GCS.param_request_read_encode(5, 1, b"SYSID_MYGCS", -1))
+    assert [m.get_type() for m in out] == ["PARAM_ERROR"]
+    assert out[0].param_id == "SYSID_MYGCS" and out[0].error == mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST
+    out = sim.send(GCS.param_request_read_encode(5, 1, b"MAV_GCS_SYSID", -1))
+    assert out[0].param_value == 255 and out[0].param_type == mavlink.MAV_PARAM_TYPE_INT16
 
 
 def test_auto_disarm_on_the_ground_after_disarm_delay():
@@ -145,7 +259,7 @@ def test_auto_disarm_on_the_ground_after_disarm_delay():
 def test_param_index_read_and_set_errors():
     sim = Sim()
     out = sim.send(GCS.param_request_read_encode(5, 1, b"", 0))
-    assert out[0].get_type() == "PARAM_VALUE" and out[0].param_index == 0
+    assert out[0].get_type() == "PARAM_VALUE" and out[0].param_index == 0  # by index: the index
     out = sim.send(GCS.param_set_encode(5, 1, b"NOT_A_PARAM", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
     assert [m.get_type() for m in out] == ["STATUSTEXT"]
     out = sim.send(GCS.param_set_encode(5, 1, b"WPNAV_SPEED", 250.0, mavlink.MAV_PARAM_TYPE_REAL32))
