@@ -506,12 +506,14 @@ class SoakSwarm(VirtualSwarm):
         self._limit = 2 * mf.protocol.safety_radius_m
         super().__init__(scenario)
 
+    def make_agent(self, uav: int) -> Any:
+        """Every core, also a crashed agent's restart, runs on its UAV's skewed clock."""
+        agent = super().make_agent(uav)
+        return SkewedAgent(agent, self._skew[uav]) if uav in self._skew else agent
+
     def _spawn(self, uav: int) -> None:
         super()._spawn(uav)
-        u = self.uavs[uav]
-        if uav in self._skew:
-            u.agent = SkewedAgent(u.agent, self._skew[uav])
-        self.spawn_targets[uav] = (round(getattr(self, "t", 0.0), 6), u.agent.target)
+        self.spawn_targets[uav] = (round(getattr(self, "t", 0.0), 6), self.uavs[uav].agent.target)
 
     def after_physics_step(self, t: float) -> None:
         super().after_physics_step(t)

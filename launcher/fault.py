@@ -4,12 +4,17 @@
     uav-fault latency 200ms --jitter 50ms --uav 514
     uav-fault loss 0.3 [--uav 514]         uav-fault partition 514,515,516 517,520,521
     uav-fault heal                         uav-fault vehicle-link cut|restore 515
+    uav-fault freeze 515                   uav-fault thaw 515
+    uav-fault crash 515 [--restart-after 10]
     uav-fault status
 
-Radio faults go to the medium's control interface, vehicle-link faults to the sitl's. Where
-they are: ``--run RUN_DIR`` (the ``control.json`` that ``uav-launch`` writes there), or
-``--control HOST:PORT`` / ``--sitl-control HOST:PORT``, by default the medium's
-127.0.0.1:47900 and the sitl's 127.0.0.1:5750 (which ``uav-launch`` takes when they are free).
+Radio faults go to the medium's control interface, vehicle-link faults to the sitl's, and
+companion-computer faults (freeze, thaw, crash: signals to an agent process) to the
+launcher's, which owns the agent processes. Where they are: ``--run RUN_DIR`` (the
+``control.json`` that ``uav-launch`` writes there), or ``--control HOST:PORT`` /
+``--sitl-control HOST:PORT`` / ``--launcher-control HOST:PORT``, by default the medium's
+127.0.0.1:47900, the sitl's 127.0.0.1:5750 and the launcher's 127.0.0.1:47901 (which
+``uav-launch`` takes when they are free).
 
 The scenario files' events are these same actions; ``event_request`` and ``event_record``
 turn one into its control request and its record in ``events.jsonl``, for the launcher and
@@ -27,8 +32,19 @@ import time
 from pathlib import Path
 from typing import Any
 
+from launcher.control import DEFAULT_CONTROL as LAUNCHER_DEFAULT
 from launcher.medium import DEFAULT_CONTROL, sysid_map
-from launcher.scenario import CutEvent, HealEvent, InsertEvent, LatencyEvent, LossEvent, PartitionEvent, VehicleLinkEvent
+from launcher.scenario import (
+    CrashEvent,
+    CutEvent,
+    FreezeEvent,
+    HealEvent,
+    InsertEvent,
+    LatencyEvent,
+    LossEvent,
+    PartitionEvent,
+    VehicleLinkEvent,
+)
 from mavkit.errors import UsageError
 from sitl.control import request_sync
 
@@ -39,7 +55,7 @@ SITL_DEFAULT = ("127.0.0.1", 5750)
 
 # -- shared with the launcher: one event, one request, one record -----------------------
 def event_request(e: Any, sysids: dict[int, int]) -> tuple[str, dict]:
-    """("medium" | "sitl", the JSON request) that carries out a fault event."""
+    """("medium" | "sitl" | "launcher", the JSON request) that carries out a fault event."""
     if isinstance(e, CutEvent):
         return "medium", {"op": e.action, "uav": e.uav}
     if isinstance(e, LatencyEvent):
@@ -54,14 +70,22 @@ def event_request(e: Any, sysids: dict[int, int]) -> tuple[str, dict]:
         req: dict[str, Any] = {"op": "fault", "uav": sysids[e.uav]}
         req.update({"cut": True} if e.state == "cut" else {"restore": True})
         return "sitl", req
+    if isinstance(e, FreezeEvent):
+        return "launcher", {"op": e.action, "uav": e.uav}
+    if isinstance(e, CrashEvent):
+        return "launcher", {"op": "crash", "uav": e.uav, "restart_after_s": e.restart_after_s}
     raise ValueError(f"{e.action} is not a fault")
 
 
 def event_record(e: Any) -> dict[str, Any]:
     """The ``events.jsonl`` record of an event, with the fields the virtual swarm writes."""
     rec: dict[str, Any] = {"t": 0.0, "kind": "fault", "action": e.action}
-    if isinstance(e, (CutEvent, InsertEvent)):
+    if isinstance(e, CutEvent | InsertEvent | FreezeEvent):
         rec["uav"] = e.uav
+    elif isinstance(e, CrashEvent):
+        rec["uav"] = e.uav
+        if e.restart_after_s is not None:
+            rec["restart_after_s"] = e.restart_after_s
     elif isinstance(e, LatencyEvent):
         rec.update(latency_s=e.latency_s, jitter_s=e.jitter_s, uav=e.uav)
     elif isinstance(e, LossEvent):
@@ -92,6 +116,17 @@ def probability(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not (math.isfinite(v) and 0.0 <= v <= 1.0):
         raise argparse.ArgumentTypeError(f"{text!r} must be within [0, 1]")
+    return v
+
+
+def seconds(text: str) -> float:
+    """A delay in seconds (``10``, ``10s``, ``500ms``), at most an hour."""
+    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*(ms|s)?\s*", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a delay (e.g. 10, 10s)")
+    v = float(m.group(1)) / (1000.0 if m.group(2) == "ms" else 1.0)
+    if v > 3600:
+        raise argparse.ArgumentTypeError(f"{text!r}: at most 3600 s")
     return v
 
 
@@ -129,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--run", type=Path, default=argparse.SUPPRESS, metavar="RUN_DIR", help="a uav-launch run directory (its control.json)")
     where.add_argument("--control", type=hostport, default=argparse.SUPPRESS, metavar="HOST:PORT", help="the medium's control interface")
     where.add_argument("--sitl-control", type=hostport, default=argparse.SUPPRESS, metavar="HOST:PORT", help="the sitl's control interface")
+    where.add_argument("--launcher-control", type=hostport, default=argparse.SUPPRESS, metavar="HOST:PORT",
+                       help="uav-launch's control interface (freeze, thaw, crash)")
     where.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print the reply as JSON")
     p = _Parser(prog="uav-fault", description="Inject radio and vehicle-link faults into a running swarm.", parents=[where])
     sub = p.add_subparsers(dest="action", required=True, parser_class=_Parser)
@@ -148,13 +185,26 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("vehicle-link", parents=[where], help="cut or restore the link between a UAV's agent and its vehicle")
     s.add_argument("state", choices=("cut", "restore"))
     s.add_argument("uav", type=uav_id)
+    for name, what in (("freeze", "pause one UAV's agent (SIGSTOP), as a hung companion computer"),
+                       ("thaw", "resume a frozen agent (SIGCONT)")):
+        s = sub.add_parser(name, parents=[where], help=what)
+        s.add_argument("uav", type=uav_id)
+    s = sub.add_parser("crash", parents=[where], help="kill one UAV's agent (SIGKILL), optionally starting it again")
+    s.add_argument("uav", type=uav_id)
+    s.add_argument("--restart-after", dest="restart_after_s", type=seconds, default=None, metavar="S",
+                   help="start the same agent again S seconds later")
     sub.add_parser("status", parents=[where], help="what is in force")
     return p
 
 
 # -- the command ------------------------------------------------------------------------
-def _endpoints(args: argparse.Namespace) -> tuple[tuple[str, int], tuple[str, int], Path | None]:
-    medium, sitl = getattr(args, "control", None), getattr(args, "sitl_control", None)
+Address = tuple[str, int]
+
+
+def _endpoints(args: argparse.Namespace) -> tuple[dict[str, Address], Path | None]:
+    """Where the medium, the sitl and the launcher listen: flags, else control.json, else defaults."""
+    given = {"medium": getattr(args, "control", None), "sitl": getattr(args, "sitl_control", None),
+             "launcher": getattr(args, "launcher_control", None)}
     run = getattr(args, "run", None)
     if run is not None:
         f = run / "control.json"
@@ -162,9 +212,11 @@ def _endpoints(args: argparse.Namespace) -> tuple[tuple[str, int], tuple[str, in
             info = json.loads(f.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise UsageError(f"--run {run}: cannot read {f}: {exc}") from None
-        medium = medium or tuple(info["medium"]["control"])
-        sitl = sitl or tuple(info["sitl"]["control"])
-    return medium or DEFAULT_CONTROL, sitl or SITL_DEFAULT, run
+        for part in given:
+            if given[part] is None and part in info:
+                given[part] = tuple(info[part]["control"])
+    defaults = {"medium": DEFAULT_CONTROL, "sitl": SITL_DEFAULT, "launcher": LAUNCHER_DEFAULT}
+    return {part: given[part] or defaults[part] for part in given}, run
 
 
 def _call(where: tuple[str, int], what: str, req: dict) -> dict:
@@ -200,6 +252,10 @@ def _event(args: argparse.Namespace):
         return PartitionEvent(at_s=0, action=a, groups=args.groups)
     if a == "heal":
         return HealEvent(at_s=0, action=a)
+    if a in ("freeze", "thaw"):
+        return FreezeEvent(at_s=0, action=a, uav=args.uav)
+    if a == "crash":
+        return CrashEvent(at_s=0, action=a, uav=args.uav, restart_after_s=args.restart_after_s)
     return VehicleLinkEvent(at_s=0, action=a, state=args.state, uav=args.uav)
 
 
@@ -235,7 +291,8 @@ def _journal(run: Path | None, e: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> str:
-    medium_at, sitl_at, run_dir = _endpoints(args)
+    at, run_dir = _endpoints(args)
+    medium_at, sitl_at = at["medium"], at["sitl"]
     status = _call(medium_at, "medium", {"op": "status"})
     uavs = [int(u) for u in status["uavs"]]
     if args.action == "status":
@@ -247,11 +304,15 @@ def run(args: argparse.Namespace) -> str:
     _check_uavs(args, uavs)
     e = _event(args)
     target, req = event_request(e, sysid_map(uavs))
-    reply = _call(medium_at, "medium", req) if target == "medium" else _call(sitl_at, "sitl", req)
+    reply = _call(at[target], target, req)
     _journal(run_dir, e)
     if getattr(args, "json", False):
         return json.dumps(reply)
-    return _status(reply, None, uavs) if target == "medium" else f"vehicle link of UAV {e.uav}: {e.state}"
+    if target == "medium":
+        return _status(reply, None, uavs)
+    if target == "launcher":
+        return f"agent of UAV {e.uav}: {e.action}" + (f", restart in {e.restart_after_s:g} s" if getattr(e, "restart_after_s", None) is not None else "")
+    return f"vehicle link of UAV {e.uav}: {e.state}"
 
 
 def main(argv: list[str] | None = None) -> int:

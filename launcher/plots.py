@@ -396,7 +396,7 @@ def _mode_spans(tr: _Track, t_end: float) -> dict[str, list[tuple[float, float]]
     starts = np.concatenate([[0], change])
     ends = np.concatenate([change, [len(tr.t)]])
     dt = float(np.median(np.diff(tr.t))) if len(tr.t) > 1 else 1.0
-    for s, e in zip(starts, ends):
+    for s, e in zip(starts, ends, strict=True):
         t0 = float(tr.t[s])
         t1 = float(tr.t[e]) if e < len(tr.t) else min(float(tr.t[-1]) + dt, max(t_end, float(tr.t[-1])))
         out[str(tr.mode[s])].append((t0, max(t1 - t0, 1e-6)))
@@ -471,6 +471,9 @@ def _timeline(run: _Run, scenario: Scenario | None, out: Path) -> Path:
             mark(int(u), t, "s", "#8c564b", 40, f"vehicle link {e.get('state', '')}".strip() if e.get("state") else "vehicle link fault", 0.0, 6)
         elif act == "insert" and u is not None:
             mark(int(u), t, "$+$", "k", 80, "inserted (fault)", 0.0, 6)
+        elif act in ("freeze", "thaw", "crash", "restart") and u is not None:
+            marker, color = {"freeze": ("$F$", "#1f77b4"), "thaw": ("$T$", "#1f77b4"), "crash": ("X", "#d62728"), "restart": ("P", "#2ca02c")}[act]
+            mark(int(u), t, marker, color, 70, f"agent {act} (companion fault)", 0.0, 6)
         elif u is not None and act in ("latency", "loss"):
             mark(int(u), t, "$\\sim$", "#8c564b", 80, f"{act} change (fault)", 0.0, 6)
         else:

@@ -17,7 +17,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 # Linux: a child asks the kernel for SIGTERM when the launcher dies, even by SIGKILL (which no
@@ -36,6 +36,9 @@ class Child:
     name: str
     proc: subprocess.Popen[bytes]
     expected_exit: bool = False
+    argv: list[str] = field(default_factory=list)  # the command line as asked for (before the shim), to restart it
+    log_path: Path | None = None
+    env: dict | None = None
 
     @property
     def pid(self) -> int:
@@ -56,14 +59,31 @@ class Supervisor:
 
     def spawn(self, name: str, argv: list[str], log_path: Path | None = None, env: dict | None = None) -> Child:
         """Start ``argv`` in a new session with stdout/stderr to ``log_path`` (or /dev/null)."""
-        if sys.platform.startswith("linux"):
-            argv = [sys.executable, "-c", _DEATH_SIGNAL_SHIM, str(os.getpid()), *argv]
+        run = [sys.executable, "-c", _DEATH_SIGNAL_SHIM, str(os.getpid()), *argv] if sys.platform.startswith("linux") else argv
         # the child writes to its own copy of the descriptor: ours is closed once it has started
         with open(log_path or os.devnull, "ab", buffering=0) as out:
-            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=out, start_new_session=True, env=env)
-        child = Child(name, proc)
+            proc = subprocess.Popen(run, stdin=subprocess.DEVNULL, stdout=out, stderr=out, start_new_session=True, env=env)
+        child = Child(name, proc, argv=list(argv), log_path=log_path, env=env)
         self.children.append(child)
         return child
+
+    def pause(self, child: Child) -> None:
+        """SIGSTOP to the child's group: a hung process, whose sockets still queue what arrives."""
+        _signal_group(child.proc, signal.SIGSTOP)
+
+    def resume(self, child: Child) -> None:
+        _signal_group(child.proc, signal.SIGCONT)
+
+    def kill(self, child: Child) -> None:
+        """SIGKILL to the child's group, as a crash: no handler runs, nothing is cleaned up."""
+        child.expected_exit = True
+        _signal_group(child.proc, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            child.proc.wait(5.0)
+
+    def restart(self, child: Child) -> Child:
+        """The same command line again (same log, appended to), as a new child."""
+        return self.spawn(child.name, child.argv, child.log_path, child.env)
 
     def crashed(self) -> list[Child]:
         """Children that have exited although nobody asked them to."""
@@ -80,6 +100,7 @@ class Supervisor:
         for c in children:
             c.expected_exit = True
             _signal_group(c.proc, signal.SIGTERM)
+            _signal_group(c.proc, signal.SIGCONT)  # a paused (frozen) child can only act on SIGTERM once it runs
         deadline = time.monotonic() + self.term_timeout_s
         for c in children:
             with contextlib.suppress(subprocess.TimeoutExpired):

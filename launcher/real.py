@@ -31,13 +31,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from launcher.control import DEFAULT_CONTROL as LAUNCHER_CONTROL
+from launcher.control import LauncherControl
 from launcher.fault import event_record, event_request
 from launcher.live import LiveView
 from launcher.medium import DEFAULT_CONTROL as MEDIUM_CONTROL
 from launcher.medium import sysid_map
 from launcher.procs import Child, ChildCrashed, Supervisor, free_port, free_port_block, prefer_port
 from launcher.rundir import TelemetryRow, write_run
-from launcher.scenario import EndEvent, InsertEvent, Scenario, load_scenario
+from launcher.scenario import CrashEvent, EndEvent, FreezeEvent, InsertEvent, Scenario, load_scenario
 from launcher.separation import REAL_RATE_HZ, SeparationMeter
 from launcher.summary import summarize
 from sitl.control import request_sync
@@ -71,6 +73,7 @@ class Ports:
     medium_control: int
     heartbeat: dict[int, int]
     status: dict[int, int]
+    launcher_control: int
 
     taken: set[int] = field(default_factory=set)
 
@@ -85,6 +88,7 @@ class Ports:
             medium_control=prefer_port(MEDIUM_CONTROL[1], taken),
             heartbeat={u: free_port(taken=taken) for u in uavs},
             status={u: free_port(taken=taken) for u in uavs},
+            launcher_control=prefer_port(LAUNCHER_CONTROL[1], taken),
             taken=taken,
         )
 
@@ -171,6 +175,11 @@ class RealRun:
         self.ended = False
         self.separation = SeparationMeter(self.uavs, self.mf.protocol.layer_separation_m)
         self.sampler: SeparationSampler | None = None
+        self.control: LauncherControl | None = None
+        self.frozen: set[int] = set()  # agents stopped with SIGSTOP
+        self.crashed: set[int] = set()  # agents killed, maybe to be started again
+        self.restarts: list[tuple[float, int]] = []  # (scenario s, uav)
+        self.rtl_pending: set[int] = set()  # restarted after the end: still to be sent home
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((HOST, 0))
 
@@ -182,6 +191,7 @@ class RealRun:
         (self.out / "faults.jsonl").unlink(missing_ok=True)
         self._retry(self._start_sitl, lambda: self.ports.move_sitl(len(self.uavs)))
         self._retry(self._start_medium, self.ports.move_medium)
+        self._start_control()
         self._write_control()
         for u in self.uavs:
             if u not in self.scn.inserted:
@@ -219,9 +229,19 @@ class RealRun:
             "uavs": self.uavs,
             "sysids": {str(u): s for u, s in self.sysids.items()},
             "agents": {str(u): {"heartbeat": [HOST, p.heartbeat[u]], "status": [HOST, p.status[u]]} for u in self.uavs},
+            "launcher": {"control": [HOST, p.launcher_control]},
             "launcher_pid": os.getpid(),
         }
         (self.out / "control.json").write_text(json.dumps(info, indent=2) + "\n")
+
+    def _start_control(self) -> None:
+        """The launcher's control socket (uav-fault freeze/thaw/crash); another port if ours was taken meanwhile."""
+        try:
+            self.control = LauncherControl(HOST, self.ports.launcher_control)
+        except OSError:
+            self.control = LauncherControl(HOST, 0)
+            self.ports.launcher_control = int(self.control.address[1])
+        self.control.start()
 
     def _start_sitl(self) -> None:
         o = self.mf.origin
@@ -285,8 +305,9 @@ class RealRun:
         return _request(self.ports.medium_control, req)
 
     def agent_statuses(self) -> dict[int, dict | None]:
-        """One status request to every running agent, replies collected together."""
-        running = [u for u in self.agents]
+        """One status request to every running agent, replies collected together (a frozen or
+        dead agent is not asked: it cannot answer, and waiting for it would stall the clock)."""
+        running = [u for u in self.agents if u not in self.frozen | self.crashed]
         for u in running:
             self._sock.sendto(b'{"op":"status"}', (HOST, self.ports.status[u]))
         out: dict[int, dict | None] = {u: None for u in running}
@@ -328,12 +349,17 @@ class RealRun:
         t = self.now()
         if isinstance(e, EndEvent):
             self.ended = True
-            failed = [u for u in self.agents if not self.command_rtl(u)]
+            for u in self.frozen:  # queued in its socket: it goes home once thawed
+                self._sock.sendto(b'{"op":"rtl"}', (HOST, self.ports.status[u]))
+            failed = [u for u in self.agents if u not in self.frozen | self.crashed and not self.command_rtl(u)]
             if failed:
                 self._log(f"end: no reply to rtl from {failed}")
         elif isinstance(e, InsertEvent):
             if e.uav not in self.agents:
                 self.start_agent(e.uav)
+        elif isinstance(e, FreezeEvent | CrashEvent):
+            restart = e.restart_after_s if isinstance(e, CrashEvent) else None
+            self.companion(e.action, e.uav, restart)
         else:
             target, req = event_request(e, self.sysids)
             reply = self.medium(req) if target == "medium" else _request(self.ports.sitl_control, req)
@@ -344,6 +370,68 @@ class RealRun:
         self.rec.events.append(rec)
         self._log(f"t={t:.1f}s {e.action} " + " ".join(f"{k}={v}" for k, v in rec.items() if k not in ("t", "kind", "action")))
 
+    def companion(self, action: str, uav: int, restart_after_s: float | None = None) -> None:
+        """A companion-computer fault on the agent process: SIGSTOP, SIGCONT, or SIGKILL and,
+        after ``restart_after_s``, the same command line again. Its vehicle flies on under the
+        sitl's autopilot (the last setpoint, then the GCS failsafe)."""
+        child = self.agents.get(uav)
+        if child is None or uav in self.crashed:
+            raise ValueError(f"{action}: UAV {uav} has no running agent")
+        if action == "freeze":
+            self.sup.pause(child)
+            self.frozen.add(uav)
+        elif action == "thaw":
+            self.sup.resume(child)
+            self.frozen.discard(uav)
+        elif action == "crash":
+            self.sup.kill(child)
+            self.frozen.discard(uav)
+            self.crashed.add(uav)
+            if restart_after_s is not None:
+                self.restarts.append((self.now() + restart_after_s, uav))
+                self.restarts.sort()
+        else:
+            raise ValueError(f"unknown companion fault {action!r}")
+
+    def _restart_due(self) -> None:
+        """Start the crashed agents whose delay has passed, and record it."""
+        while self.restarts and self.restarts[0][0] <= self.now():
+            uav = self.restarts.pop(0)[1]
+            self.agents[uav] = self.sup.restart(self.agents[uav])
+            self.crashed.discard(uav)
+            if self.ended:
+                self.rtl_pending.add(uav)
+            self.rec.events.append({"t": round(self.now(), 6), "kind": "fault", "action": "restart", "uav": uav})
+            self._log(f"t={self.now():.1f}s restart uav={uav}")
+
+    def _control_request(self, req: dict) -> dict:
+        """One request of the launcher's control socket (see launcher.control), in the loop's thread."""
+        op = req.get("op")
+        if op == "ping":
+            return {"ok": True}
+        if op == "status":
+            return {"ok": True, "uavs": self.uavs, "frozen": sorted(self.frozen), "crashed": sorted(self.crashed),
+                    "pids": {str(u): c.pid for u, c in self.agents.items()},
+                    "t": round(self.now(), 3) if self.t0 is not None else None}
+        if op not in ("freeze", "thaw", "crash"):
+            raise ValueError(f"unknown op {op!r} (expected freeze, thaw, crash, status or ping)")
+        uav = req.get("uav")
+        if uav not in self.uavs:
+            raise ValueError(f"unknown UAV {uav!r}")
+        restart = req.get("restart_after_s")
+        if restart is not None and (not isinstance(restart, int | float) or not 0 <= restart <= 3600):
+            raise ValueError("restart_after_s must be a number of seconds in [0, 3600]")
+        self.companion(op, uav, restart)
+        t = self.now()
+        self._log(f"t={t:.1f}s {op} uav={uav} (uav-fault)")
+        return {"ok": True, "t": round(t, 3), "frozen": sorted(self.frozen), "crashed": sorted(self.crashed)}
+
+    def housekeeping(self) -> None:
+        """What the loop does every pass besides events: control requests, restarts, pending RTLs."""
+        if self.control is not None:
+            self.control.serve(self._control_request)
+        self._restart_due()
+
     def sample(self) -> dict | None:
         """One telemetry row per running UAV at the sitl's instant, and the live view; the sitl's status."""
         st = self.sitl_status()
@@ -353,6 +441,8 @@ class RealRun:
         for u, s in agents.items():
             if s is not None:
                 self.last_status[u] = s
+                if u in self.rtl_pending and self.command_rtl(u):
+                    self.rtl_pending.discard(u)
         if st is not None:
             gps = st["time_unix_us"] / 1e6
             self.rec.clock_offsets.append(round(gps - time.time(), 4))
@@ -379,6 +469,7 @@ class RealRun:
         next_tel = 0.0
         while (t := self.now()) < duration:
             self.sup.check()
+            self.housekeeping()
             while events and events[0].at_s <= t:
                 self.apply(events.pop(0))
             if t >= next_tel:
@@ -399,6 +490,7 @@ class RealRun:
         deadline = time.monotonic() + LAND_WAIT_S
         while time.monotonic() < deadline:
             self.sup.check()
+            self.housekeeping()
             st = self.sitl_status()
             if st is not None and self._all_down(st):
                 self.sample()
@@ -420,6 +512,8 @@ class RealRun:
         try:
             if self.sampler is not None:
                 self.sampler.stop()
+            if self.control is not None:
+                self.control.close()
             self.sup.stop_all()
             self._sock.close()
         finally:

@@ -67,6 +67,21 @@ class VehicleLinkEvent(_At):
     uav: int
 
 
+class FreezeEvent(_At):
+    """The UAV's companion computer hangs (freeze) or resumes (thaw): SIGSTOP / SIGCONT of its agent."""
+
+    action: Literal["freeze", "thaw"]
+    uav: int
+
+
+class CrashEvent(_At):
+    """The UAV's agent dies (SIGKILL); with ``restart_after_s`` the same agent is started again that much later."""
+
+    action: Literal["crash"]
+    uav: int
+    restart_after_s: float | None = Field(None, ge=0, le=3600)
+
+
 class EndEvent(_At):
     action: Literal["end"]
 
@@ -77,7 +92,8 @@ class InsertEvent(_At):
 
 
 ScenarioEvent = Annotated[
-    CutEvent | LatencyEvent | LossEvent | PartitionEvent | HealEvent | VehicleLinkEvent | EndEvent | InsertEvent,
+    CutEvent | LatencyEvent | LossEvent | PartitionEvent | HealEvent | VehicleLinkEvent | FreezeEvent | CrashEvent
+    | EndEvent | InsertEvent,
     Field(discriminator="action"),
 ]
 _events = TypeAdapter(list[ScenarioEvent])

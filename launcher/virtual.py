@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -17,11 +18,14 @@ from agent.protocol import heartbeat as hb
 from agent.protocol.core import Agent, Setpoint, VehicleSample
 from agent.protocol.events import SetpointKind
 from agent.protocol.mission import Mission
+from launcher.autopilot import VirtualAutopilot
 from launcher.radio import LinkConditions, RadioModel
 from launcher.rundir import TelemetryRow
 from launcher.scenario import (
+    CrashEvent,
     CutEvent,
     EndEvent,
+    FreezeEvent,
     HealEvent,
     InsertEvent,
     LatencyEvent,
@@ -35,6 +39,15 @@ from sitl import model
 
 GPS_START_S = 1_700_000_000.0  # the swarm's GPS clock at scenario time 0 (any fixed UTC instant)
 PHYSICS_DT_S = 0.1
+SOCKET_BUFFER_DATAGRAMS = 256  # a frozen agent's UDP socket keeps about this many datagrams (rmem ≈ 208 KiB)
+
+
+class AgentProcess(StrEnum):
+    """The companion computer's agent: running, paused (SIGSTOP) or dead (SIGKILL)."""
+
+    RUNNING = "running"
+    FROZEN = "frozen"
+    CRASHED = "crashed"
 
 
 @dataclass
@@ -47,6 +60,8 @@ class SimUav:
     airborne_once: bool = False
     vehicle_link: bool = True
     landed: bool = False
+    process: AgentProcess = AgentProcess.RUNNING
+    autopilot: VirtualAutopilot = field(default_factory=VirtualAutopilot)
 
 
 @dataclass
@@ -83,10 +98,18 @@ class VirtualSwarm:
         self.record = RunRecord()
         self.telemetry_period_s = telemetry_period_s
         self._events = list(scenario.events)
+        self._restarts: list[tuple[float, int]] = []  # (scenario s, uav): crashed agents to start again
+        self._ended = False
+        self.step_t = 0.0  # scenario time at the start of the physics step being flown
+
+    def make_agent(self, uav: int) -> Agent:
+        """A new protocol core for ``uav``: at spawn and at a crashed agent's restart (the hook
+        a subclass overrides to wrap or instrument every agent)."""
+        return Agent(uav, self.mission, self.cfg)
 
     def _spawn(self, uav: int) -> None:
         hx, hy = self.mission.homes[uav]
-        self.uavs[uav] = SimUav(uav, Agent(uav, self.mission, self.cfg), model.State(hx, hy, 0.0))
+        self.uavs[uav] = SimUav(uav, self.make_agent(uav), model.State(hx, hy, 0.0))
 
     # -- scenario events -----------------------------------------------------
     def _apply(self, e) -> None:
@@ -112,14 +135,55 @@ class VirtualSwarm:
                 if not u.vehicle_link:
                     u.agent.set_vehicle_link(self._gps(e.uav), False)
             rec.update(uav=e.uav, state=e.state)
+        elif isinstance(e, FreezeEvent | CrashEvent):
+            self._companion_fault(e)
+            rec["uav"] = e.uav
+            if isinstance(e, CrashEvent) and e.restart_after_s is not None:
+                rec["restart_after_s"] = e.restart_after_s
         elif isinstance(e, EndEvent):
+            self._ended = True
             for u in self.uavs.values():
-                u.agent.end_mission(self._gps(u.uav))
+                if u.process is not AgentProcess.CRASHED:  # a frozen agent finds the request when thawed
+                    u.agent.end_mission(self._gps(u.uav))
         elif isinstance(e, InsertEvent):
             if e.uav not in self.uavs:
                 self._spawn(e.uav)
             rec["uav"] = e.uav
         self.record.events.append(rec)
+
+    def _companion_fault(self, e: FreezeEvent | CrashEvent) -> None:
+        """Pause, resume or kill an agent; its vehicle flies on under its own autopilot."""
+        u = self.uavs.get(e.uav)
+        if u is None or u.process is AgentProcess.CRASHED:
+            return  # not flying yet, or dead: nothing to pause, resume or kill
+        if e.action == "thaw":
+            if u.process is AgentProcess.FROZEN:
+                u.process = AgentProcess.RUNNING
+                u.autopilot.agent_back(restarted=False)
+            return
+        u.autopilot.agent_stopped(self.t)
+        if e.action == "freeze":
+            u.process = AgentProcess.FROZEN
+            return
+        u.process = AgentProcess.CRASHED
+        u.inbox = []
+        if isinstance(e, CrashEvent) and e.restart_after_s is not None:
+            self._restarts.append((self.t + e.restart_after_s, e.uav))
+            self._restarts.sort()
+
+    def _restart(self, uav: int) -> None:
+        """The crashed agent's command line again: a fresh core that finds its vehicle as it is
+        (airborne or not) through its first vehicle sample, before its first tick."""
+        u = self.uavs[uav]
+        u.agent = self.make_agent(uav)
+        u.process = AgentProcess.RUNNING
+        u.inbox = []
+        u.autopilot.agent_back(restarted=True)
+        u.airborne_once = u.state.z > 0.5
+        u.landed = False
+        if self._ended:
+            u.agent.end_mission(self._gps(uav))
+        self.record.events.append({"t": round(self.t, 6), "kind": "fault", "action": "restart", "uav": uav})
 
     # -- the loop --------------------------------------------------------------
     def _gps(self, uav: int | None = None) -> float:
@@ -139,6 +203,8 @@ class VirtualSwarm:
             self._k = k
             while self._events and self._events[0].at_s <= self.t + 1e-9:
                 self._apply(self._events.pop(0))
+            while self._restarts and self._restarts[0][0] <= self.t + 1e-9:
+                self._restart(self._restarts.pop(0)[1])
             self._deliver()
             self._tick_agents()
             if on_tick is not None:
@@ -148,6 +214,7 @@ class VirtualSwarm:
                 next_tel += self.telemetry_period_s
             if k < n_ticks:
                 for i in range(steps_per_tick):
+                    self.step_t = self.t + i * dt
                     self._physics(dt)
                     self.after_physics_step(self.t + (i + 1) * dt)
         return self.record
@@ -156,8 +223,11 @@ class VirtualSwarm:
         for receivers, dg in self.in_flight.pop(self._k, ()):
             for r in receivers.tolist():
                 u = self.uavs.get(r)
-                if u is not None:
-                    u.inbox.append(dg)
+                if u is None or u.process is AgentProcess.CRASHED:
+                    continue
+                u.inbox.append(dg)
+                if u.process is AgentProcess.FROZEN and len(u.inbox) > SOCKET_BUFFER_DATAGRAMS:
+                    del u.inbox[0]  # a full socket buffer drops what arrives; the newest matter here
 
     def _tick_agents(self) -> None:
         ids = sorted(self.uavs)
@@ -165,6 +235,8 @@ class VirtualSwarm:
         tick = self.cfg.control_period_s
         for uav in ids:
             u = self.uavs[uav]
+            if u.process is not AgentProcess.RUNNING:
+                continue  # a frozen or dead core neither fuses, ticks nor sends
             a = u.agent
             now = self._gps(uav)
             if u.inbox and a.fusion_due(now):  # the core's cadence, as in the daemon
@@ -178,8 +250,9 @@ class VirtualSwarm:
                 d = ev.to_dict()
                 d["t"] = round(ev.t - GPS_START_S - self.clock_offset_s.get(uav, 0.0), 6)  # scenario time
                 self.record.events.append(d)
-            if out.setpoint is not None and u.vehicle_link:
+            if out.setpoint is not None and u.vehicle_link and u.autopilot.accepts_setpoints():
                 u.command = self._command(u, out.setpoint)
+                u.autopilot.setpoint(self.t)
             for data in out.datagrams:
                 dg = hb.decode(data, self.cfg.datagram_budget_bytes)  # once per datagram, shared by all receivers
                 got, delays = self.radio.deliveries_array(uav, id_array, self.rng)
@@ -206,8 +279,10 @@ class VirtualSwarm:
         return model.goto(sp.x, sp.y, sp.z, sp.speed)
 
     def _physics(self, dt: float) -> None:
+        """One step of every vehicle: the agent's last command, as its autopilot flies it."""
         for u in self.uavs.values():
-            u.state = model.step(u.state, u.command, dt, self.limits)
+            cmd = u.autopilot.command(self.step_t, u.command, u.state)
+            u.state = model.step(u.state, cmd, dt, self.limits)
 
     def vehicle_positions(self) -> np.ndarray:
         """Every vehicle's true position now, one row per mission UAV in ``separation.uavs`` order (NaN: not spawned)."""
