@@ -78,9 +78,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     """Schedule for two workers (addopts: -n auto --dist loadgroup --no-loadscope-reorder).
 
     Modules holding the longest tests go first, each module kept in one piece and in file
-    order, so the longest run starts at once and the short tests fill the other worker.
-    The tests of a module that share a module-scoped fixture run on one worker, so the
-    fixture (a whole swarm, a launcher run) is built once.
+    order, so the longest run starts at once; then the unit tests, some of them long
+    property searches; the short process tests of tests/sitl and tests/integration last,
+    where they fill whichever worker frees first. The tests of a module that share a
+    module-scoped fixture run on one worker, so the fixture (a swarm, a launcher run) is
+    built once.
     """
     modules: dict[str, float] = {}
     for item in items:
@@ -89,7 +91,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if _shares_a_fixture(item):
             item.add_marker(pytest.mark.xdist_group(module))
     position = {module: i for i, module in enumerate(modules)}
-    items.sort(key=lambda item: (-modules[item.nodeid.split("::", 1)[0]], position[item.nodeid.split("::", 1)[0]]))
+
+    def order(module: str) -> tuple[float, bool, int]:
+        return -modules[module], not module.startswith("tests/unit/"), position[module]
+
+    items.sort(key=lambda item: order(item.nodeid.split("::", 1)[0]))
 
 
 def _skip_reason(report: pytest.TestReport | pytest.CollectReport) -> str:
