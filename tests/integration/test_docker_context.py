@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.integration
 
 
+@pytest.mark.allow_skip("pip fetches the build backend from the package index, which may be unreachable")
 def test_docker_build_context_installs(tmp_path: Path) -> None:
     """The files the Dockerfile copies (minus .dockerignore) are enough to build the package."""
     copies = [line.split()[1:-1] for line in (ROOT / "Dockerfile").read_text().splitlines() if line.startswith("COPY ")]
