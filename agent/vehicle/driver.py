@@ -69,6 +69,7 @@ class VehicleDriver:
         takeoff_timeout_s: float = 120.0,
         max_backoff_s: float = 5.0,
         signing_key: bytes | None = None,
+        configure_failsafe: bool = True,
     ) -> None:
         self.conn = conn
         self.on_sample = on_sample or (lambda s: None)
@@ -76,15 +77,18 @@ class VehicleDriver:
         self.on_time = on_time or (lambda gps, mono: None)
         self.log: Log = log if log is not None else NullLog()
         self.max_backoff_s = max_backoff_s
+        # with neither ID given, the agent speaks as the system it found
+        self._adopt_system = source_system is None and target_system is None
         settings = DriverSettings(
             takeoff_altitude_m=takeoff_altitude_m, setpoint_period_s=setpoint_period_s,
             position_rate_hz=position_rate_hz, target_system=target_system, command_timeout_s=command_timeout_s,
             command_retries=command_retries, link_timeout_s=link_timeout_s, ready_timeout_s=ready_timeout_s,
             takeoff_timeout_s=takeoff_timeout_s, max_backoff_s=max_backoff_s,
+            # our HEARTBEAT's system ID, which the vehicle's GCS failsafe is pointed at
+            source_system=None if self._adopt_system else (source_system or 1),
+            configure_failsafe=configure_failsafe,
         )
         self.state = VehicleState(origin, settings, log=self.log, now=time.monotonic())
-        # with neither ID given, the agent speaks as the system it found
-        self._adopt_system = source_system is None and target_system is None
         self.mav = mavlink.MAVLink(self, srcSystem=source_system or 1, srcComponent=source_component)
         self.mav.robust_parsing = True
         if signing_key is not None:  # MAVLink 2 signing: sign every frame, refuse unsigned or badly signed ones

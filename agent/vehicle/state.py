@@ -14,6 +14,9 @@ Bring-up, with every command waiting for its COMMAND_ACK (timeout, retries):
 1. wait for the autopilot's HEARTBEAT (learns its system and component IDs);
 2. request the telemetry streams (MAV_CMD_SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM as a
    fallback for autopilots that do not support it);
+   configure the GCS failsafe and read it back (:meth:`VehicleState._configure_failsafe`):
+   the vehicle is to land by itself when our HEARTBEATs stop; it is not armed until the
+   parameters read back as set;
 3. wait until the vehicle is ready: a 3D GPS fix and EKF_STATUS_REPORT flags for attitude,
    velocity and absolute position (ArduCopter refuses a GUIDED take-off before);
 4. set GUIDED and confirm it in the HEARTBEAT's custom_mode;
@@ -70,6 +73,13 @@ BEAT_PERIOD_S = 1.0  # our HEARTBEAT to the vehicle
 CONFIRM_S = 3.0  # how long an accepted mode change or arming has to show in the HEARTBEAT
 FIRST_SAMPLE_S = 10.0  # how long the bring-up waits for the first position report
 STREAM_TIMEOUT_S, STREAM_TRIES = 1.0, 2  # per SET_MESSAGE_INTERVAL: optional, so tried briefly
+# The GCS failsafe the agent sets (docs/agent.md, "Vehicle failsafe"): the GCS system ID is
+# ours, so the failsafe watches our HEARTBEAT; Land, so a vehicle whose agent froze comes
+# down where it is, the path the swarm can predict; ArduCopter's default 5 s timeout.
+GCS_SYSID_NAMES = ("MAV_GCS_SYSID", "SYSID_MYGCS")  # ArduCopter 4.8's name first, then the older one
+FS_GCS_ENABLE_LAND = 5
+FS_GCS_TIMEOUT_S = 5.0
+PARAM_TOLERANCE = 1e-3
 _AIRBORNE_STATES = (
     mavlink.MAV_LANDED_STATE_IN_AIR,
     mavlink.MAV_LANDED_STATE_TAKEOFF,
@@ -86,11 +96,13 @@ class DriverPhase(StrEnum):
     STARTING = "starting"
     WAITING_HEARTBEAT = "waiting_heartbeat"
     REQUESTING_STREAMS = "requesting_streams"
+    CONFIGURING_FAILSAFE = "configuring_failsafe"
     WAITING_READY = "waiting_ready"
     SETTING_GUIDED = "setting_guided"
     ARMING = "arming"
     TAKING_OFF = "taking_off"
     FLYING = "flying"
+    STOPPED = "stopped"  # the safe stop handed the vehicle over: nothing more is commanded
 
 
 class CommandFailed(AgentError):
@@ -113,6 +125,10 @@ class CommandRefused(CommandFailed):
 
 class CommandTimeout(CommandFailed):
     """No COMMAND_ACK after every try."""
+
+
+class ParameterFailed(CommandFailed):
+    """A parameter the vehicle lacks, refuses, or does not echo: its name and why."""
 
 
 class _SessionOver(Exception):
@@ -183,6 +199,8 @@ class VehicleCounters:
     bytes_in: int = 0
     bytes_out: int = 0
     bad_frames: int = 0
+    boot_text_bytes: int = 0  # console text between frames (ArduPilot SITL's boot banner): no MAVLink, no fault
+    positions_without_fix: int = 0  # GLOBAL_POSITION_INT with lat = lon = 0, ignored
     foreign_frames: int = 0
     truncated_datagrams: int = 0
     link_losses: int = 0
@@ -243,6 +261,8 @@ class DriverSettings:
     ready_timeout_s: float | None = None  # None: wait for GPS and EKF as long as it takes
     takeoff_timeout_s: float = 120.0
     max_backoff_s: float = 5.0
+    source_system: int | None = None  # the system ID of our HEARTBEAT; None: the vehicle's own
+    configure_failsafe: bool = True  # False: the operator set the vehicle's GCS failsafe by hand
 
     @property
     def housekeeping_s(self) -> float:
@@ -308,6 +328,11 @@ class VehicleState:
         self._beat_at = -math.inf
         self._last_heartbeat: float | None = None
         self._reported = False  # a position report came since the last poll
+        self._params: dict[str, tuple[float, int]] = {}  # PARAM_VALUEs heard: value, type
+        self._param_errors: dict[str, int] = {}  # PARAM_ERRORs heard
+        self.failsafe: dict[str, Any] | None = None  # what the failsafe set-up found and set
+        self._caused: CopterMode | None = None  # the mode we last put the vehicle in
+        self._released = False  # the safe stop ran: no more commands
 
     # -- inputs ------------------------------------------------------------------------
 
@@ -330,7 +355,8 @@ class VehicleState:
         self.now = now
         self.link_open = True
         self._end_session()
-        self._session = self._start(Procedure("session", self._run_session()))
+        if not self._released:
+            self._session = self._start(Procedure("session", self._run_session()))
 
     def link_dropped(self, now: float) -> None:
         """The link is closed: the bring-up stops; a reopened link starts it again."""
@@ -359,7 +385,7 @@ class VehicleState:
         """
         self.now = now
         self.setpoint = setpoint
-        if self.phase is not DriverPhase.FLYING:
+        if self.phase is not DriverPhase.FLYING or self._released:
             return
         want = self._desired_mode()
         if want == CopterMode.GUIDED and self.custom_mode == CopterMode.GUIDED:
@@ -382,9 +408,26 @@ class VehicleState:
 
         The procedure's result says what happened: the mode's name, 'not flying',
         'already' or 'failed: ...'.
+
+        It ends all commanding first: the bring-up and fly loop stop, and no setpoint or
+        mode change goes out any more. ArduCopter reports the new mode in a HEARTBEAT at
+        once; a fly loop still running would take that for a fallback and set GUIDED again
+        within milliseconds, leaving the vehicle flying where the operator asked it to hold
+        or return.
         """
         self.now = now
+        self._release()
         return self._start(Procedure("safe-stop", self._run_safe_stop(mode, timeout_s)))
+
+    def _release(self) -> None:
+        self._released = True
+        self._end_session()
+        if self._speed is not None:
+            self._speed.cancel()
+            if self._speed in self._procedures:
+                self._procedures.remove(self._speed)
+            self._speed = None
+        self.phase = DriverPhase.STOPPED
 
     def record_error(self, what: str, detail: str) -> None:
         """Log an error and keep it as ``last_error`` for the status."""
@@ -432,6 +475,7 @@ class VehicleState:
             "airborne": None if s is None else s.airborne,
             "last_error": self.last_error,
             "last_statustext": self.last_statustext,
+            "failsafe": self.failsafe,
             **asdict(self.counters),
         }
 
@@ -440,7 +484,10 @@ class VehicleState:
     def _receive(self, m: Any) -> None:
         mtype = m.get_type()
         if mtype == "BAD_DATA":
-            self.counters.bad_frames += 1
+            if _is_text(m.data):
+                self.counters.boot_text_bytes += len(m.data)  # console text, e.g. ArduPilot SITL's banner
+            else:
+                self.counters.bad_frames += 1
             return
         if not self._from_vehicle(m, mtype):
             self.counters.foreign_frames += 1
@@ -476,6 +523,10 @@ class VehicleState:
         self._set_link(True)
 
     def _on_position(self, m: Any) -> None:
+        if m.lat == 0 and m.lon == 0:
+            # ArduCopter before its EKF origin is set: not a position (it would map thousands of km away)
+            self.counters.positions_without_fix += 1
+            return
         x, y, z = self.origin.to_local(m.lat / 1e7, m.lon / 1e7, m.alt / 1000.0)
         self.relative_alt_m = m.relative_alt / 1000.0
         if self.landed_state is not None and self.landed_state != mavlink.MAV_LANDED_STATE_UNDEFINED:
@@ -506,6 +557,12 @@ class VehicleState:
         text = m.text.rstrip("\x00") if isinstance(m.text, str) else str(m.text)
         self.last_statustext = text
         self.log.info("vehicle_statustext", text=text, severity=m.severity)
+
+    def _on_param_value(self, m: Any) -> None:
+        self._params[_param_name(m.param_id)] = (float(m.param_value), int(m.param_type))
+
+    def _on_param_error(self, m: Any) -> None:
+        self._param_errors[_param_name(m.param_id)] = int(m.error)
 
     def _on_ack(self, m: Any) -> None:
         pending = self._pending.get(m.command)
@@ -613,6 +670,7 @@ class VehicleState:
                 raise
             # older autopilots: the SET_MODE message, confirmed by heartbeat only
             self._send(mavlink.MAVLink_set_mode_message(self.target_system, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode))
+        self._caused = mode
         if not (yield from self._wait(lambda: self.custom_mode == mode, CONFIRM_S)):
             raise CommandFailed("DO_SET_MODE", f"accepted but heartbeat still shows {self.mode_label()}, not {mode.name}")
         self.log.info("vehicle_mode", mode=mode.name)
@@ -623,6 +681,7 @@ class VehicleState:
         want = CopterMode.RTL if mode == "rtl" else CopterMode.LOITER
         if self.custom_mode == want:
             return "already"
+        self._caused = want
         try:
             yield from self._command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, want,
                                      timeout_s=timeout_s, retries=1)
@@ -643,11 +702,16 @@ class VehicleState:
         if self.airborne():
             assert self.sample is not None
             self.log.info("vehicle_already_flying", z=round(self.sample.z, 1))
+            yield from self._check_failsafe_in_flight()
             yield from self._step(DriverPhase.SETTING_GUIDED, lambda: self._set_mode(CopterMode.GUIDED))
         else:
+            if self.settings.configure_failsafe:
+                yield from self._step(DriverPhase.CONFIGURING_FAILSAFE, self._configure_failsafe)
             self.phase = DriverPhase.WAITING_READY
-            yield from self._wait(lambda: self.sample is not None, FIRST_SAMPLE_S)
-            if not (yield from self._wait(self.ready, self.settings.ready_timeout_s)):
+            since, timeout = self.now, self.settings.ready_timeout_s
+            # no position before the fix (lat = lon = 0 is ignored): the ready timeout counts from here
+            yield from self._wait(lambda: self.sample is not None, min(FIRST_SAMPLE_S, timeout or FIRST_SAMPLE_S))
+            if not (yield from self._wait(self.ready, None if timeout is None else max(0.0, since + timeout - self.now))):
                 self.record_error("vehicle_not_ready", f"gps_fix={self.gps_fix} ekf_flags={self.ekf_flags}")
                 raise _SessionOver("vehicle not ready")
             self.log.info("vehicle_ready", gps_fix=self.gps_fix, ekf_flags=self.ekf_flags)
@@ -674,6 +738,86 @@ class VehicleState:
             rate = int(max(hz for hz in self.streams.values() if hz is not None))
             self._send(mavlink.MAVLink_request_data_stream_message(
                 self.target_system, self.target_component, mavlink.MAV_DATA_STREAM_ALL, rate, 1))
+
+    # -- the GCS failsafe ----------------------------------------------------------------
+
+    def _configure_failsafe(self) -> Steps[None]:
+        """Point the vehicle's GCS failsafe at our HEARTBEAT and make it land; read each back.
+
+        The parameter that names the GCS is found by reading it: MAV_GCS_SYSID (ArduCopter
+        4.8), else SYSID_MYGCS (before). A parameter the vehicle lacks, refuses or does not
+        echo raises ParameterFailed naming it, and the bring-up does not go on to arming.
+        """
+        own = self.settings.source_system if self.settings.source_system is not None else self.target_system
+        if own is None:
+            raise ParameterFailed("failsafe", "no vehicle")
+        name, found = yield from self._gcs_sysid_param()
+        wanted = {name: float(own), "FS_GCS_ENABLE": float(FS_GCS_ENABLE_LAND), "FS_GCS_TIMEOUT": FS_GCS_TIMEOUT_S}
+        before: dict[str, float] = {}
+        for param, value in wanted.items():
+            before[param] = yield from self._ensure_param(param, value, found if param == name else None)
+        changed = [p for p, v in wanted.items() if abs(before[p] - v) > PARAM_TOLERANCE]
+        self.failsafe = {"params": wanted, "changed": changed, "before": before}
+        self.log.info("vehicle_failsafe_configured", params=wanted, changed=changed)
+
+    def _check_failsafe_in_flight(self) -> Steps[None]:
+        """Found flying (a reconnect, a restarted agent): set the failsafe up once, never hold the flight for it."""
+        if not self.settings.configure_failsafe:
+            return
+        self.phase = DriverPhase.CONFIGURING_FAILSAFE
+        try:
+            yield from self._configure_failsafe()
+        except CommandFailed as exc:
+            self.record_error("parameter_failed", f"in flight: {exc}")
+
+    def _gcs_sysid_param(self) -> Steps[tuple[str, tuple[float, int]]]:
+        """The name this firmware gives the GCS system ID, found by reading it, and its value."""
+        for name in GCS_SYSID_NAMES:
+            found = yield from self._read_param(name)
+            if found is not None:
+                return name, found
+        raise ParameterFailed("/".join(GCS_SYSID_NAMES), "the vehicle has neither parameter")
+
+    def _ensure_param(self, name: str, value: float, found: tuple[float, int] | None = None) -> Steps[float]:
+        """Read ``name`` (unless ``found``), set it to ``value`` if it differs, read it back; returns the value found first."""
+        if found is None:
+            found = yield from self._read_param(name)
+        if found is None:
+            raise ParameterFailed(name, "the vehicle has no such parameter")
+        current, ptype = found
+        if abs(current - value) > PARAM_TOLERANCE:
+            yield from self._set_param(name, value, ptype)
+            back = yield from self._read_param(name)
+            if back is None or abs(back[0] - value) > PARAM_TOLERANCE:
+                raise ParameterFailed(name, f"set to {value:g} but reads back {None if back is None else back[0]}")
+        return current
+
+    def _param_request(self, name: str, send: Callable[[], None]) -> Steps[tuple[float, int] | None]:
+        """Send a parameter request and wait for the PARAM_VALUE of ``name`` (None: PARAM_ERROR or none)."""
+        for _ in range(self.settings.command_retries):
+            self._params.pop(name, None)
+            self._param_errors.pop(name, None)
+            send()
+            answered = yield from self._wait(lambda: name in self._params or name in self._param_errors,
+                                             self.settings.command_timeout_s)
+            if answered:
+                return self._params.get(name)
+        return None
+
+    def _read_param(self, name: str) -> Steps[tuple[float, int] | None]:
+        return (yield from self._param_request(name, lambda: self._send(mavlink.MAVLink_param_request_read_message(
+            self.target_system, self.target_component, name.encode("ascii"), -1))))
+
+    def _set_param(self, name: str, value: float, ptype: int) -> Steps[None]:
+        echo = yield from self._param_request(name, lambda: self._send(mavlink.MAVLink_param_set_message(
+            self.target_system, self.target_component, name.encode("ascii"), value, ptype)))
+        if echo is None:
+            error = self._param_errors.get(name)
+            raise ParameterFailed(name, f"refused (PARAM_ERROR {error})" if error is not None
+                                  else f"no PARAM_VALUE after {self.settings.command_retries} tries")
+        if abs(echo[0] - value) > PARAM_TOLERANCE:
+            raise ParameterFailed(name, f"refused: set to {value:g}, the vehicle keeps {echo[0]:g}")
+        self.log.info("vehicle_param_set", name=name, value=value)
 
     def _step(self, phase: DriverPhase, attempt: Callable[[], Steps[None]]) -> Steps[None]:
         """Run one bring-up step until it succeeds, logging each failure, with back-off."""
@@ -772,8 +916,9 @@ class VehicleState:
                 yield from self._bring_up()
                 self.phase = DriverPhase.FLYING
                 return
-            self.counters.mode_fallbacks += 1
-            self.log.warning("vehicle_mode_fallback", mode=self.mode_label(), want="GUIDED")
+            if self._caused == CopterMode.GUIDED:  # it left the GUIDED we set: the pilot or a failsafe
+                self.counters.mode_fallbacks += 1
+                self.log.warning("vehicle_mode_fallback", mode=self.mode_label(), want="GUIDED")
         try:
             yield from self._set_mode(want)
         except CommandFailed as exc:
@@ -860,7 +1005,20 @@ class VehicleState:
 
 
 def _failure_kind(exc: CommandFailed) -> str:
+    if isinstance(exc, ParameterFailed):
+        return "parameter_failed"
     return "command_refused" if isinstance(exc, CommandRefused) else "command_failed"
+
+
+def _param_name(param_id: Any) -> str:
+    text = param_id.decode("ascii", "replace") if isinstance(param_id, bytes | bytearray) else str(param_id)
+    return text.rstrip("\x00")
+
+
+def _is_text(data: Any) -> bool:
+    """Whether undecodable bytes are console text (printable ASCII, tabs, newlines): no damaged frame."""
+    raw = bytes(data)
+    return bool(raw) and all(32 <= b < 127 or b in (9, 10, 13) for b in raw)
 
 
 _HANDLERS: dict[str, Callable[[VehicleState, Any], None]] = {
@@ -872,4 +1030,6 @@ _HANDLERS: dict[str, Callable[[VehicleState, Any], None]] = {
     "EXTENDED_SYS_STATE": VehicleState._on_extended_sys_state,
     "STATUSTEXT": VehicleState._on_statustext,
     "COMMAND_ACK": VehicleState._on_ack,
+    "PARAM_VALUE": VehicleState._on_param_value,
+    "PARAM_ERROR": VehicleState._on_param_error,
 }

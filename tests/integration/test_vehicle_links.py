@@ -85,9 +85,9 @@ class Watched:
 
 
 @contextlib.asynccontextmanager
-async def sitl(udp_to: int | None = None) -> AsyncIterator[Swarm]:
+async def sitl(udp_to: int | None = None, **habits: Any) -> AsyncIterator[Swarm]:
     config = ServerConfig(
-        vehicles=[VehicleConfig(1, (5.0, -3.0), ORIGIN, boot_delay_s=0.5, params=FAST)], origin=ORIGIN,
+        vehicles=[VehicleConfig(1, (5.0, -3.0), ORIGIN, boot_delay_s=0.5, params=FAST, **habits)], origin=ORIGIN,
         base_port=0, out_host="127.0.0.1" if udp_to else None, out_base_port=udp_to or 0, speedup=10.0, control=None,
     )
     swarm = Swarm(config)
@@ -189,6 +189,18 @@ async def test_malformed_frames_in_the_tcp_stream_are_dropped_and_counted() -> N
             await w.until(lambda: w.driver.counters.bad_frames >= 3, "bad frames counted")
             await w.until(w.flying, "flying all the same")
             assert not task.done()
+
+
+async def test_the_boot_banner_on_the_tcp_port_is_text_not_bad_frames() -> None:
+    from sitl.vehicle import BOOT_BANNER
+
+    async with sitl(boot_banner=True, ready_after_s=1.0) as swarm:
+        w = Watched(f"tcp:127.0.0.1:{swarm.links[0].tcp_port}")
+        async with running(w):
+            await w.until(w.flying, "flying")
+            c = w.driver.counters
+            assert c.bad_frames == 0 and c.boot_text_bytes == len(BOOT_BANNER)
+            assert w.driver.status()["failsafe"]["params"]["FS_GCS_ENABLE"] == 5.0
 
 
 async def test_udpin_answers_the_sender_and_drops_a_truncated_datagram() -> None:

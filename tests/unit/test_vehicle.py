@@ -41,7 +41,7 @@ ORIGIN = Origin(1.2966, 103.7764, 10.0)
 HOME = (5.0, -3.0)
 DT = 0.02  # the simulator's physics step
 GPS_EPOCH_S = 1_700_000_000
-AGENT_SYSID, AGENT_COMPID = 7, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+AGENT_COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 KEY = bytes(range(32))
 FAST = {"WPNAV_SPEED_UP": 1000, "WPNAV_SPEED": 1500, "WPNAV_ACCEL": 800, "WPNAV_SPEED_DN": 600, "LAND_SPEED": 400}
 
@@ -88,12 +88,18 @@ class Bench:
     params: dict[str, float] = field(default_factory=lambda: dict(FAST))
     signed_vehicle: bool = False
     signed_agent: bool = False
+    habits: dict[str, Any] = field(default_factory=dict)  # VehicleConfig's ArduCopter options
+    hidden_params: set[str] = field(default_factory=set)  # names the vehicle never answers (an old firmware)
+    renamed_params: dict[str, str] = field(default_factory=dict)  # the agent's name -> the simulator's
+    refused_params: set[str] = field(default_factory=set)  # PARAM_SET is ignored: the echo keeps the old value
 
     def __post_init__(self) -> None:
         self.t = 0.0
-        self.vehicle = Vehicle(VehicleConfig(1, HOME, ORIGIN, self.boot_delay_s, self.params),
+        self.vehicle = Vehicle(VehicleConfig(1, HOME, ORIGIN, self.boot_delay_s, self.params, **self.habits),
                                lambda t: int((GPS_EPOCH_S + t) * 1e6))
-        self.agent_mav = mavlink.MAVLink(None, srcSystem=AGENT_SYSID, srcComponent=AGENT_COMPID)
+        # our HEARTBEAT's system ID, as the driver sends it: the vehicle's own unless one is set
+        own = getattr(self.settings, "source_system", None) or 1
+        self.agent_mav = mavlink.MAVLink(None, srcSystem=own, srcComponent=AGENT_COMPID)
         self.agent_mav.robust_parsing = True
         self.sitl_rx = mavlink.MAVLink(None)
         self.sitl_rx.robust_parsing = True
@@ -107,6 +113,7 @@ class Bench:
         self.answers: dict[int, Answer] = {}  # by command ID
         self.cut = False  # nothing passes either way
         self.silent = False  # the vehicle sends nothing, the link stays open
+        self.frozen = False  # the agent is stopped (SIGSTOP): it reads, runs and sends nothing
         self.received: list[tuple[float, Any]] = []  # what reached the vehicle
         self.sent_at: dict[str, list[float]] = {}  # when the vehicle sent each message type
         self.samples: list[VehicleSample] = []
@@ -136,6 +143,9 @@ class Bench:
         self.t = round(self.t + DT, 9)
         self.vehicle.tick(self.t, DT)
         self.vehicle.due(self.t)
+        if self.frozen:
+            self.vehicle.outbox = []
+            return
         got = self._vehicle_output()
         for m in got:
             self.state.receive(m, self.t)
@@ -159,8 +169,12 @@ class Bench:
         out, self.vehicle.outbox = self.vehicle.outbox, []
         if self.cut or self.silent or not self.link_open:
             return []
-        for m in out:
+        back = {v: k for k, v in self.renamed_params.items()}
+        for i, m in enumerate(out):
             self.sent_at.setdefault(m.get_type(), []).append(self.t)
+            if m.get_type() == "PARAM_VALUE" and m.param_id in back:  # a new message: pymavlink caches the packed name
+                out[i] = self.vehicle.mav.param_value_encode(back[m.param_id].encode(), m.param_value, m.param_type,
+                                                             m.param_count, m.param_index)
         data = b"".join(m.pack(self.vehicle.mav) for m in out)
         return list(self.agent_mav.parse_buffer(data) or [])
 
@@ -188,15 +202,40 @@ class Bench:
             if m.get_type() == "BAD_DATA":
                 continue
             self.received.append((self.t, m))
+            if not self._param_passes(m):
+                continue
             answer = self.answers.get(m.command) if m.get_type() == "COMMAND_LONG" else None
+            own_system = self.agent_mav.srcSystem
             if answer is None:
                 self.vehicle.handle(m, self.t)
             elif answer.result is not None:
                 if answer.text:
                     self.vehicle.say(mavlink.MAV_SEVERITY_CRITICAL, answer.text)
-                self.vehicle.emit(self.vehicle.mav.command_ack_encode(m.command, answer.result, 0, 0, AGENT_SYSID, AGENT_COMPID))
+                self.vehicle.emit(self.vehicle.mav.command_ack_encode(m.command, answer.result, 0, 0, own_system, AGENT_COMPID))
+
+    def _param_passes(self, m: Any) -> bool:
+        """Play an autopilot with other parameter names, or one that ignores or refuses some."""
+        if m.get_type() not in ("PARAM_REQUEST_READ", "PARAM_SET"):
+            return True
+        if m.param_id in self.hidden_params:
+            return False
+        if m.param_id in self.refused_params and m.get_type() == "PARAM_SET":
+            self.vehicle.emit(self.vehicle.msg_param(m.param_id))
+            return False
+        name = self.renamed_params.get(m.param_id)
+        if name is None:
+            return True
+        mav = self.agent_mav
+        renamed = (mav.param_request_read_encode(m.target_system, m.target_component, name.encode(), m.param_index)
+                   if m.get_type() == "PARAM_REQUEST_READ" else
+                   mav.param_set_encode(m.target_system, m.target_component, name.encode(), m.param_value, m.param_type))
+        self.vehicle.handle(self.sitl_rx.parse_buffer(renamed.pack(mav))[0], self.t)
+        return False
 
     # -- what happened -------------------------------------------------------------------
+
+    def sent(self, mtype: str) -> list[Any]:
+        return [m for _, m in self.received if m.get_type() == mtype]
 
     def commands(self, command: int) -> list[Any]:
         return [m for _, m in self.received if m.get_type() == "COMMAND_LONG" and m.command == command]
@@ -435,11 +474,17 @@ def test_a_cut_link_is_reopened_until_the_vehicle_answers_again() -> None:
     assert math.isclose(x, 20.0, abs_tol=0.05)
 
 
-def test_safe_stop_holds_in_loiter_and_says_when_there_is_nothing_to_do() -> None:
+def test_safe_stop_before_flight_says_so_and_ends_the_bring_up() -> None:
     bench = Bench()
     early = bench.state.safe_stop("hold", 0.5, bench.t)
     assert early.done and early.result == "not flying"
-    bench.fly_until(bench.flying)
+    bench.run(10.0)
+    assert not bench.vehicle.armed and bench.state.phase is DriverPhase.STOPPED
+    assert not bench.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+
+
+def test_safe_stop_holds_in_loiter_and_says_when_there_is_nothing_to_do() -> None:
+    bench = flying_bench()
     stop = bench.state.safe_stop("hold", 0.5, bench.t)
     bench.fly_until(lambda: stop.done, 1.0, "safe stop")
     assert stop.result == "LOITER"
@@ -453,6 +498,124 @@ def test_safe_stop_without_an_answer_fails_in_bounded_time() -> None:
     stop = bench.state.safe_stop("rtl", 0.5, bench.t)
     bench.fly_until(lambda: stop.done, 0.6, "safe stop")
     assert str(stop.result).startswith("failed: DO_SET_MODE") and bench.log.events("safe_state_failed")
+
+
+@pytest.mark.parametrize("mode, want", [("rtl", "RTL"), ("hold", "LOITER")])
+def test_the_safe_state_sticks_when_the_vehicle_reports_its_mode_at_once(mode: str, want: str) -> None:
+    """ArduCopter sends a HEARTBEAT with the new mode right after the ACK: the agent must not
+    take that for a fallback and set GUIDED again (issue 19, item 1)."""
+    bench = flying_bench(habits={"heartbeat_on_mode_change": True})
+    bench.set_setpoint(goto(20.0, 0.0, 30.0))
+    bench.run(1.0)
+    commanded = len(bench.commands(mavlink.MAV_CMD_DO_SET_MODE))
+    stop = bench.state.safe_stop(mode, 0.5, bench.t)
+    bench.fly_until(lambda: stop.done, 1.0, "safe stop")
+    bench.state.stop()  # the daemon cancels the driver once the safe stop is done
+    bench.run(3.0)
+    assert stop.result == want and bench.vehicle.mode == want
+    modes = [m.param2 for m in bench.commands(mavlink.MAV_CMD_DO_SET_MODE)[commanded:]]
+    assert modes == [CopterMode[want]]  # the safe state's command, and nothing after it
+    assert bench.state.counters.mode_fallbacks == 0 and not bench.log.events("vehicle_mode_fallback")
+    assert bench.state.phase is DriverPhase.STOPPED
+
+
+def test_after_the_safe_stop_nothing_more_is_commanded() -> None:
+    bench = flying_bench()
+    bench.set_setpoint(goto(20.0, 0.0, 30.0))
+    stop = bench.state.safe_stop("rtl", 0.5, bench.t)
+    bench.fly_until(lambda: stop.done, 1.0, "safe stop")
+    before = len(bench.received)
+    bench.set_setpoint(goto(-20.0, 0.0, 30.0))  # a late tick of the core
+    bench.run(3.0)  # the state still runs (no stop()): the housekeeping keeps its HEARTBEAT going
+    later = {m.get_type() for _, m in bench.received[before:]}
+    assert later == {"HEARTBEAT"} and bench.vehicle.mode == "RTL"
+
+
+# -- the vehicle's GCS failsafe --------------------------------------------------------------
+
+
+def test_bring_up_points_the_gcs_failsafe_at_our_heartbeat_and_lands_when_the_agent_freezes() -> None:
+    bench = flying_bench(settings=DriverSettings(takeoff_altitude_m=30.0, command_timeout_s=0.5, source_system=7))
+    v, st = bench.vehicle, bench.state
+    assert (v.params["MAV_GCS_SYSID"], v.params["FS_GCS_ENABLE"], v.params["FS_GCS_TIMEOUT"]) == (7, 5, 5)
+    assert st.status()["failsafe"]["params"] == {"MAV_GCS_SYSID": 7.0, "FS_GCS_ENABLE": 5.0, "FS_GCS_TIMEOUT": 5.0}
+    assert st.status()["failsafe"]["changed"] == ["MAV_GCS_SYSID", "FS_GCS_ENABLE"]
+    order = [m.get_type() if m.get_type() != "COMMAND_LONG" else m.command for _, m in bench.received]
+    assert order.index("PARAM_SET") < order.index(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)  # before arming
+    reads = [m.param_id for m in bench.sent("PARAM_REQUEST_READ")]
+    assert reads.count("MAV_GCS_SYSID") == 2 and "SYSID_MYGCS" not in reads  # read, then read back
+    assert bench.log.events("vehicle_failsafe_configured")
+    bench.set_setpoint(goto(5.0, -3.0, 30.0))
+    bench.run(2.0)
+    bench.frozen = True  # SIGSTOP: our HEARTBEATs stop
+    frozen_at = bench.t
+    bench.run(7.0, lambda: v.mode == "LAND")
+    assert v.mode == "LAND" and v.failsafe and 4.0 <= bench.t - frozen_at <= 5.0 + 0.1
+
+
+def test_an_older_autopilot_gets_sysid_mygcs() -> None:
+    bench = flying_bench(hidden_params={"MAV_GCS_SYSID"}, renamed_params={"SYSID_MYGCS": "MAV_GCS_SYSID"})
+    assert bench.vehicle.params["MAV_GCS_SYSID"] == 1  # the vehicle's own ID, which our HEARTBEAT carries
+    assert bench.state.status()["failsafe"]["params"]["SYSID_MYGCS"] == 1.0
+    assert next(m.param_id for m in bench.sent("PARAM_SET")) == "SYSID_MYGCS"
+
+
+@pytest.mark.parametrize("fault, detail", [
+    ({"hidden_params": {"FS_GCS_ENABLE"}}, "FS_GCS_ENABLE: the vehicle has no such parameter"),
+    ({"refused_params": {"FS_GCS_ENABLE"}}, "FS_GCS_ENABLE: refused: set to 5, the vehicle keeps 0"),
+    ({"hidden_params": {"MAV_GCS_SYSID", "SYSID_MYGCS"}}, "MAV_GCS_SYSID/SYSID_MYGCS: the vehicle has neither"),
+])
+def test_a_failsafe_parameter_missing_or_refused_keeps_the_vehicle_on_the_ground(fault: dict[str, Any],
+                                                                                 detail: str) -> None:
+    bench = Bench(**fault)
+    bench.run(20.0)
+    st = bench.state
+    assert st.phase is DriverPhase.CONFIGURING_FAILSAFE and not bench.vehicle.armed
+    assert not bench.commands(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+    errors = bench.log.events("parameter_failed")
+    assert errors and detail in errors[-1]["detail"] and detail in str(st.status()["last_error"])
+    assert st.status()["failsafe"] is None
+
+
+def test_a_hand_configured_vehicle_is_left_alone() -> None:
+    bench = flying_bench(settings=DriverSettings(takeoff_altitude_m=30.0, command_timeout_s=0.5,
+                                                 configure_failsafe=False))
+    assert not bench.sent("PARAM_SET") and not bench.sent("PARAM_REQUEST_READ")
+    assert bench.vehicle.params["FS_GCS_ENABLE"] == 0 and bench.state.status()["failsafe"] is None
+
+
+def test_unsolicited_param_values_and_timesync_do_not_confuse_the_read_back() -> None:
+    bench = flying_bench(habits={"timesync": True, "unsolicited_params": True})
+    bench.run(35.0)
+    assert bench.vehicle.params["FS_GCS_ENABLE"] == 5 and bench.state.counters.bad_frames == 0
+    assert bench.sent_at["TIMESYNC"] and bench.flying()
+
+
+# -- boot-time data ---------------------------------------------------------------------------
+
+
+def test_positions_before_the_fix_are_ignored() -> None:
+    bench = flying_bench(boot_delay_s=3.0, habits={"zero_position_before_fix": True})
+    assert all(math.hypot(s.x, s.y) < 100.0 for s in bench.samples)  # never ~11,550 km away
+    assert bench.state.counters.positions_without_fix >= 10  # 10 Hz for 3 s, less the start
+
+
+def test_console_text_between_frames_is_counted_apart_from_bad_frames() -> None:
+    """ArduPilot SITL prints its banner on its first MAVLink port, before and between frames."""
+    from sitl.vehicle import BOOT_BANNER
+
+    bench = Bench()
+    v = bench.vehicle
+    frame = v.msg_heartbeat().pack(v.mav)
+    data = BOOT_BANNER + frame + b"Init Gyro*" + v.msg_heartbeat().pack(v.mav) + b"*\n"
+    for m in bench.agent_mav.parse_buffer(data) or []:
+        bench.state.receive(m, bench.t)
+    c = bench.state.counters
+    assert c.bad_frames == 0 and c.boot_text_bytes == len(BOOT_BANNER) + len(b"Init Gyro*") + 2
+    assert c.frames_in == 2
+    for m in bench.agent_mav.parse_buffer(b"\x00\x81garbage") or []:
+        bench.state.receive(m, bench.t)
+    assert c.bad_frames == 1
 
 
 # -- who the vehicle is -------------------------------------------------------------------
