@@ -180,6 +180,7 @@ class RealRun:
         self.crashed: set[int] = set()  # agents killed, maybe to be started again
         self.restarts: list[tuple[float, int]] = []  # (scenario s, uav)
         self.rtl_pending: set[int] = set()  # restarted after the end: still to be sent home
+        self.awaiting_start: dict[int, float] = {}  # agents started mid-run (scenario s), until their first status
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((HOST, 0))
 
@@ -286,6 +287,8 @@ class RealRun:
                 "--bind", f"{HOST}:{self.ports.heartbeat[uav]}", "--status", f"{HOST}:{self.ports.status[uav]}",
                 "--log-format", "json", "--log-file", str(self.out / f"agent-{uav}.log")]
         self.agents[uav] = self.sup.spawn(f"uav-agent {uav}", argv, self.out / f"agent-{uav}.stderr")
+        if self.t0 is not None:
+            self.awaiting_start[uav] = self.now()
 
     def _wait(self, what: str, pred, children: list[Child]) -> None:
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -398,6 +401,7 @@ class RealRun:
         while self.restarts and self.restarts[0][0] <= self.now():
             uav = self.restarts.pop(0)[1]
             self.agents[uav] = self.sup.restart(self.agents[uav])
+            self.awaiting_start[uav] = self.now()
             self.crashed.discard(uav)
             if self.ended:
                 self.rtl_pending.add(uav)
@@ -443,6 +447,9 @@ class RealRun:
                 self.last_status[u] = s
                 if u in self.rtl_pending and self.command_rtl(u):
                     self.rtl_pending.discard(u)
+                if u in self.awaiting_start:  # the target the new core started with, for the summary
+                    self.rec.events.append({"t": round(self.awaiting_start.pop(u), 6), "kind": "agent_started", "uav": u,
+                                            "target": s.get("target")})
         if st is not None:
             gps = st["time_unix_us"] / 1e6
             self.rec.clock_offsets.append(round(gps - time.time(), 4))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -16,46 +17,172 @@ from launcher.rundir import TelemetryRow
 from launcher.scenario import CutEvent, Scenario
 from launcher.separation import SeparationMeter
 
+ACCEL_MPS2 = 2.5  # the airframe's horizontal acceleration (sitl.model.Limits), for the replacement window
+DESCENT_MPS = 1.5  # its descent rate (sitl.model.Limits)
 AIRBORNE_M = 10.0  # the 1 Hz telemetry estimate (plots, min_separation): pairs count once both are this high
 
 
-def _first(events: list[dict], pred) -> dict | None:
+def _first(events: list[dict], pred: Callable[[dict], bool]) -> dict | None:
     return next((e for e in events if pred(e)), None)
 
 
-def _targets_at(telemetry: list[TelemetryRow], t: float) -> dict[int, int | None]:
-    """Each UAV's target at the last telemetry sample not after t."""
-    out: dict[int, int | None] = {}
-    for row in telemetry:
-        if row.t > t + 1e-9:
-            break
-        out[row.uav] = None if row.target < 0 else row.target
+# -- assignments, from the events ------------------------------------------------------------
+# Who holds what is read from the protocol's own events, never from the 1 Hz telemetry (a UAV
+# cut 0.1 s after a take would be sampled with its old target): the mission file's targets at
+# t = 0, an ``agent_started`` record (an insert or a restart: the new core's own target),
+# ``target_taken``, and the drops: ``claim_yielded``, ``self_cut_off`` and a crash.
+DROPS = ("claim_yielded", "self_cut_off")
+
+
+def assignment_changes(scn: Scenario, events: list[dict]) -> dict[int, list[tuple[float, int | None]]]:
+    """Each UAV's assignment as a list of (time, target or None) changes, in event order."""
+    out: dict[int, list[tuple[float, int | None]]] = {u.id: [] for u in scn.mission_file.uavs}
+    for u in scn.mission_file.uavs:
+        if u.id not in scn.inserted:
+            out[u.id].append((0.0, u.target))
+    for e in events:
+        uav, kind = e.get("uav"), e.get("kind")
+        if uav not in out:
+            continue
+        if kind == "agent_started" or kind == "target_taken":
+            out[uav].append((e["t"], e.get("target")))
+        elif kind in DROPS or (kind == "fault" and e.get("action") == "crash"):
+            out[uav].append((e["t"], None))
     return out
 
 
-def losses(scn: Scenario, events: list[dict], telemetry: list[TelemetryRow]) -> list[dict]:
-    cuts = [e for e in scn.events if isinstance(e, CutEvent) and e.action == "cut"]
+def _assigned_at(changes: list[tuple[float, int | None]], t: float) -> int | None:
+    """The assignment in force just before ``t`` (a change at ``t`` itself is not yet in force)."""
+    held = None
+    for at, tgt in changes:
+        if at >= t - 1e-9:
+            break
+        held = tgt
+    return held
+
+
+def _final(changes: dict[int, list[tuple[float, int | None]]]) -> dict[int, int | None]:
+    return {u: (c[-1][1] if c else None) for u, c in changes.items()}
+
+
+def _end_state(scn: Scenario, events: list[dict]) -> dict[int, set[str]]:
+    """What keeps each UAV from taking a target at the end of the run, from scenario faults and events.
+
+    ``cut_off``: its last self_cut_off has no reconnected after it; ``radio_cut``: cut and never
+    restored; ``frozen`` / ``crashed``: its agent does not run; ``absent``: never started;
+    ``homebound``: it was sent home.
+    """
+    out: dict[int, set[str]] = {u.id: set() for u in scn.mission_file.uavs}
+    for u in scn.inserted:
+        out[u].add("absent")
+    for e in sorted(events, key=lambda e: e["t"]):
+        uav = e.get("uav")
+        if uav not in out:
+            continue
+        flag = _END_FLAGS.get((e.get("kind"), e.get("action")))
+        if flag is not None:
+            on, name = flag
+            (out[uav].add if on else out[uav].discard)(name)
+        if e.get("kind") == "fault" and e.get("action") in ("insert", "restart"):
+            out[uav].discard("absent")
+    return out
+
+
+_END_FLAGS: dict[tuple[Any, Any], tuple[bool, str]] = {
+    ("self_cut_off", None): (True, "cut_off"), ("reconnected", None): (False, "cut_off"),
+    ("fault", "cut"): (True, "radio_cut"), ("fault", "restore"): (False, "radio_cut"),
+    ("fault", "freeze"): (True, "frozen"), ("fault", "thaw"): (False, "frozen"),
+    ("fault", "crash"): (True, "crashed"), ("fault", "restart"): (False, "crashed"),
+    ("rtl", None): (True, "homebound"),
+}
+
+
+# -- losses ---------------------------------------------------------------------------------
+def replacement_window_s(scn: Scenario) -> float:
+    """W: how long after a loss's first detection a take of its target still counts as its replacement.
+
+    The coverage bound of docs/protocol.md for the worst case of this mission (the farthest
+    designated UAV across the mission area, starting on the safe layer, having just joined):
+    D + (s + 1)·T + I + max((1.5·d + 2(r + m))/v + v/a + |z_safe − z_mission|/1.5, 2Δ + h/climb) + Δ + T.
+    A take later than that has another cause (a partition, a recovery), not this loss.
+    """
+    mf, cfg, r = scn.mission_file, scn.mission_file.protocol, scn.radio
+    delta, T, c = cfg.lost_after_s, cfg.heartbeat_period_s, cfg.control_period_s
+    D = delta + T + c + r.latency_s + r.jitter_s
+    pts = [p for t in mf.targets for p in t.points] + [u.home for u in mf.uavs]
+    d = math.hypot(max(p[0] for p in pts) - min(p[0] for p in pts), max(p[1] for p in pts) - min(p[1] for p in pts))
+    v = cfg.cruise_speed_mps
+    travel = (1.5 * d + 2 * (cfg.safety_radius_m + cfg.avoidance_margin_m)) / v + v / ACCEL_MPS2
+    travel += abs(cfg.safe_altitude_m - mf.mission.altitude_m) / DESCENT_MPS
+    climb_out = 2 * delta + cfg.layer_separation_m / cfg.climb_rate_mps
+    return D + (cfg.contention_settle_periods + 1) * T + cfg.conflict_time_interval_s + max(travel, climb_out) + delta + T
+
+
+def _joined_at(scn: Scenario, events: list[dict]) -> dict[int, float]:
+    """When each UAV's current agent could first have heard anyone: 0, its insert, or its last restart."""
+    out = {u.id: 0.0 for u in scn.mission_file.uavs if u.id not in scn.inserted}
+    for e in events:
+        if e.get("kind") == "fault" and e.get("action") in ("insert", "restart") and e.get("uav") is not None:
+            out.setdefault(e["uav"], e["t"])
+    return out
+
+
+def _detections(events: list[dict], q: int, t0: float, restore: float | None, joined: dict[int, float]) -> tuple[dict[str, float], dict[str, float]]:
+    """Observers' first `lost` of q after the cut: those in the swarm at the cut (they heard q),
+    and those that joined after it (they never heard q: a relayed LOST, no detection)."""
+    detected: dict[str, float] = {}
+    learned: dict[str, float] = {}
+    for e in events:
+        if e.get("kind") != "lost" or e.get("subject") != q or e["t"] < t0 or (restore is not None and e["t"] > restore):
+            continue
+        obs = e["uav"]
+        heard = obs in joined and joined[obs] < t0
+        (detected if heard else learned).setdefault(str(obs), e["t"])
+    return detected, learned
+
+
+def _replacement(events: list[dict], q: int, target: int, t0: float, detected: dict[str, float], window: float) -> dict | None:
+    """The first take of q's target by another UAV that names q as the replaced holder, within
+    ``window`` of the loss's first detection (no detection, no replacement)."""
+    if not detected:
+        return None
+    last = min(detected.values()) + window
+
+    def credited(e: dict) -> bool:
+        return (e.get("kind") == "target_taken" and e.get("target") == target and e["uav"] != q
+                and t0 <= e["t"] <= last and e.get("replaced", q) == q)
+
+    took = _first(events, credited)
+    if took is None:
+        return None
+    entered = [e["t"] for e in events if e.get("kind") == "contention_entered" and e["uav"] == took["uav"]
+               and e.get("target") == target and t0 <= e["t"] <= took["t"]]
+    return {"target": target, "uav": took["uav"], "decided_at_s": entered[-1] if entered else took["t"], "arrived_at_s": took["t"]}
+
+
+def _recovery(events: list[dict], q: int, restore: float | None) -> dict | None:
+    if restore is None:
+        return None
+    rec = _first(events, lambda e: e.get("kind") == "target_taken" and e["uav"] == q and e["t"] >= restore)
+    return None if rec is None else {"target": rec["target"], "arrived_at_s": rec["t"]}
+
+
+def losses(scn: Scenario, events: list[dict], telemetry: list[TelemetryRow] | None = None) -> list[dict]:
+    """One record per scenario cut: the lost UAV's target (from the events), who detected it,
+    its replacement (see ``replacement_window_s``) and its recovery. ``telemetry`` is not read."""
+    changes = assignment_changes(scn, events)
+    joined = _joined_at(scn, events)
+    window = replacement_window_s(scn)
     out = []
-    for cut in cuts:
+    for cut in (e for e in scn.events if isinstance(e, CutEvent) and e.action == "cut"):
         q, t0 = cut.uav, cut.at_s
         restore = next((e.at_s for e in scn.events if isinstance(e, CutEvent) and e.action == "restore" and e.uav == q and e.at_s > t0), None)
-        detected: dict[str, float] = {}
-        for e in events:
-            if e.get("kind") == "lost" and e.get("subject") == q and e["t"] >= t0 and (restore is None or e["t"] <= restore):
-                detected.setdefault(str(e["uav"]), e["t"])
-        lost_target = _targets_at(telemetry, t0).get(q)
-        replacement = None
-        if lost_target is not None:
-            took = _first(events, lambda e: e.get("kind") == "target_taken" and e.get("target") == lost_target and e["uav"] != q and e["t"] >= t0)
-            if took is not None:
-                entered = [e["t"] for e in events if e.get("kind") == "contention_entered" and e["uav"] == took["uav"] and e.get("target") == lost_target and t0 <= e["t"] <= took["t"]]
-                replacement = {"target": lost_target, "uav": took["uav"], "decided_at_s": entered[-1] if entered else took["t"], "arrived_at_s": took["t"]}
-        recovery = None
-        if restore is not None:
-            rec = _first(events, lambda e: e.get("kind") == "target_taken" and e["uav"] == q and e["t"] >= restore)
-            if rec is not None:
-                recovery = {"target": rec["target"], "arrived_at_s": rec["t"]}
-        out.append({"uav": q, "target": lost_target, "cut_at_s": t0, "restored_at_s": restore, "detected_at_s": detected, "replacement": replacement, "recovery": recovery})
+        detected, learned = _detections(events, q, t0, restore, joined)
+        target = _assigned_at(changes.get(q, []), t0 + 1e-6)
+        out.append({"uav": q, "target": target, "cut_at_s": t0, "restored_at_s": restore, "detected_at_s": detected,
+                    "learned_by_later_joiners_at_s": learned,
+                    "replacement": None if target is None else _replacement(events, q, target, t0, detected, window),
+                    "recovery": _recovery(events, q, restore)})
     return out
 
 
@@ -104,33 +231,18 @@ def obstacle_clearance(scn: Scenario, telemetry: list[TelemetryRow]) -> float | 
     return round(float(gap.min()), 3)
 
 
-def final_assignment(scn: Scenario, telemetry: list[TelemetryRow]) -> dict[str, int | None]:
-    last = _targets_at(telemetry, math.inf)
+def final_assignment(scn: Scenario, events: list[dict], telemetry: list[TelemetryRow] | None = None) -> dict[str, int | None]:
+    """Target -> the UAV holding it at the end, by the events (the lowest ID when several do)."""
     out: dict[str, int | None] = {str(t.id): None for t in scn.mission_file.targets}
-    for uav, tgt in sorted(last.items()):
-        if tgt is not None:
-            key = str(tgt)
-            out[key] = uav if out[key] is None else out[key]
+    for uav, tgt in sorted(_final(assignment_changes(scn, events)).items()):
+        if tgt is not None and out.get(str(tgt)) is None:
+            out[str(tgt)] = uav
     return out
 
 
 def check_invariants(scn: Scenario, events: list[dict], telemetry: list[TelemetryRow], loss_list: list[dict], min_sep: float | None, clearance: float | None = None) -> list[str]:
     cfg = scn.mission_file.protocol
-    v = []
-    last = _targets_at(telemetry, math.inf)
-    holders: dict[int, list[int]] = defaultdict(list)
-    for uav, tgt in last.items():
-        if tgt is not None:
-            holders[tgt].append(uav)
-    for tgt, us in sorted(holders.items()):
-        if len(us) > 1:
-            v.append(f"target {tgt} held by {len(us)} UAVs at the end: {sorted(us)}")
-    prios = {t.id: t.priority for t in scn.mission_file.targets}
-    for tid, p in sorted(prios.items()):
-        if tid not in holders:
-            eligible = [u for u, tgt in last.items() if tgt is None or prios[tgt] > p]
-            if eligible and p < max(prios.values()):
-                v.append(f"high-priority target {tid} empty at the end while UAVs {sorted(eligible)} could take it")
+    v = _end_assignment(scn, events)
     bound = cfg.lost_after_s + cfg.heartbeat_period_s
     for L in loss_list:
         if L["restored_at_s"] is not None and L["restored_at_s"] - L["cut_at_s"] < bound:
@@ -143,6 +255,26 @@ def check_invariants(scn: Scenario, events: list[dict], telemetry: list[Telemetr
     if cfg.avoidance_enabled and clearance is not None and clearance < cfg.safety_radius_m - 1e-6:
         v.append(f"a UAV came within {clearance:.2f} m of an obstacle's edge (< safety radius {cfg.safety_radius_m:.0f} m)")
     v += _homecoming(scn, telemetry)
+    return v
+
+
+def _end_assignment(scn: Scenario, events: list[dict]) -> list[str]:
+    """One live holder per target at the end; no high-priority target empty while an able UAV
+    (running, connected, not cut off, not homebound, on a lower-priority target or none) exists."""
+    final = _final(assignment_changes(scn, events))
+    blocked = _end_state(scn, events)
+    holders: dict[int, list[int]] = defaultdict(list)
+    for uav, tgt in final.items():
+        if tgt is not None and not blocked[uav] & {"frozen", "crashed", "absent"}:
+            holders[tgt].append(uav)
+    v = [f"target {tgt} held by {len(us)} UAVs at the end: {sorted(us)}" for tgt, us in sorted(holders.items()) if len(us) > 1]
+    prios = {t.id: t.priority for t in scn.mission_file.targets}
+    for tid, p in sorted(prios.items()):
+        if tid in holders or p >= max(prios.values()):
+            continue
+        able = [u for u, tgt in final.items() if not blocked[u] and (tgt is None or prios[tgt] > p)]
+        if able:
+            v.append(f"high-priority target {tid} empty at the end while UAVs {sorted(able)} could take it")
     return v
 
 
@@ -177,7 +309,8 @@ def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry
         "duration_s": mf.duration_s,
         "uavs": [u.id for u in mf.uavs],
         "params": {"heartbeat_period_s": mf.protocol.heartbeat_period_s, "lost_after_s": mf.protocol.lost_after_s, **mf.protocol.summary()},
-        "final_assignment": final_assignment(scn, telemetry),
+        "final_assignment": final_assignment(scn, events),
+        "replacement_window_s": round(replacement_window_s(scn), 3),
         "losses": loss_list,
         "min_separation_m": min_sep,
         "min_separation_at": where,

@@ -146,10 +146,18 @@ class VirtualSwarm:
                 if u.process is not AgentProcess.CRASHED:  # a frozen agent finds the request when thawed
                     u.agent.end_mission(self._gps(u.uav))
         elif isinstance(e, InsertEvent):
+            rec["uav"] = e.uav
             if e.uav not in self.uavs:
                 self._spawn(e.uav)
-            rec["uav"] = e.uav
+                self.record.events.append(rec)
+                self._started(e.uav)
+                return
         self.record.events.append(rec)
+
+    def _started(self, uav: int) -> None:
+        """Record a core started mid-run (insert, restart) with the target it holds at its start:
+        the summary reads assignments from the events alone."""
+        self.record.events.append({"t": round(self.t, 6), "kind": "agent_started", "uav": uav, "target": self.uavs[uav].agent.target})
 
     def _companion_fault(self, e: FreezeEvent | CrashEvent) -> None:
         """Pause, resume or kill an agent; its vehicle flies on under its own autopilot."""
@@ -184,6 +192,7 @@ class VirtualSwarm:
         if self._ended:
             u.agent.end_mission(self._gps(uav))
         self.record.events.append({"t": round(self.t, 6), "kind": "fault", "action": "restart", "uav": uav})
+        self._started(uav)
 
     # -- the loop --------------------------------------------------------------
     def _gps(self, uav: int | None = None) -> float:
