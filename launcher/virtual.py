@@ -274,11 +274,11 @@ class VirtualSwarm:
                     self.in_flight[k].append((got[due == k], dg))
 
     def _command(self, u: SimUav, sp: Setpoint) -> model.Command:
-        """Fly a setpoint as the vehicle driver would: take off vertically, then track; RTL lands at home."""
+        """Fly a setpoint as the vehicle driver would: take off vertically, then track; LAND descends onto home."""
         s = u.state
         if sp.kind is SetpointKind.LAND:
             u.landed = True
-            return model.goto(s.x, s.y, 0.0, sp.speed)
+            return model.goto(sp.x, sp.y, 0.0, sp.speed)  # a descent onto the setpoint's point (home), not where it is
         if not u.airborne_once:
             if s.z < 0.95 * sp.z:
                 return model.goto(s.x, s.y, sp.z, sp.speed)

@@ -13,6 +13,9 @@ FS_GCS_ACTION = "land"  # FS_GCS_ENABLE = 5: land where the vehicle is
 LAND_SPEED_HIGH_MPS = 1.5  # LAND_SPEED_HIGH (0: WPNAV_SPEED_DN, 150 cm/s): descent above LAND_ALT_LOW
 LAND_SPEED_MPS = 0.5  # LAND_SPEED 50 cm/s: the final descent
 LAND_ALT_LOW_M = 10.0  # LAND_ALT_LOW 1000 cm: below this the final descent speed applies
+# LAND holds the point where it starts, so a copter still moving when it is switched lands
+# past that point: the core asks for LAND only over home and at most this fast horizontally.
+LAND_SWITCH_MAX_SPEED_MPS = 0.5
 
 
 def land_descent_mps(height_m: float) -> float:

@@ -18,6 +18,7 @@ from agent.protocol import heartbeat as hb
 from agent.protocol.autopilot import GuidedCopter
 from agent.protocol.avoidance import AvoidanceParams, choose_velocity
 from agent.protocol.config import ProtocolConfig
+from agent.protocol.contingency import LAND_SWITCH_MAX_SPEED_MPS
 from agent.protocol.detection import LostClaims, SelfWatch, own_echoes, suspect_stale
 from agent.protocol.events import Event, EventKind, FlightPhase, SetpointKind
 from agent.protocol.fusion import HeartbeatTable
@@ -494,8 +495,9 @@ class Agent:
             # Fly home on the layer with avoidance, then land: a plain autopilot RTL would not avoid anyone.
             hx, hy = self.mission.homes.get(self.id, self._xy())
             x, y = self._xy()
-            if self.phase is FlightPhase.RETURNING and math.hypot(hx - x, hy - y) > self.cfg.arrival_radius_m:
-                return Setpoint(SetpointKind.GOTO, hx, hy, alt, speed=speed)
+            fast = self.sample is not None and math.hypot(self.sample.vx, self.sample.vy) > LAND_SWITCH_MAX_SPEED_MPS
+            if self.phase is FlightPhase.RETURNING and (math.hypot(hx - x, hy - y) > self.cfg.arrival_radius_m or fast):
+                return Setpoint(SetpointKind.GOTO, hx, hy, alt, speed=speed)  # LAND only over home and slow: it lands where it starts
             self.phase = FlightPhase.LANDING  # once over home, land whatever drifts: never climb back up
             return Setpoint(SetpointKind.LAND, hx, hy, 0.0, speed=speed)
         if self.phase is FlightPhase.SAFE_HOLD:

@@ -89,7 +89,7 @@ def test_a_crashed_agent_restarts_as_a_new_core_on_its_airborne_vehicle():
 
 
 def test_a_crashed_agent_without_restart_leaves_its_vehicle_to_the_failsafe():
-    sw, track = _swarm([{"at_s": FREEZE_AT, "action": "crash", "uav": 1}])
+    sw, _ = _swarm([{"at_s": FREEZE_AT, "action": "crash", "uav": 1}])
     assert sw.uavs[1].process is AgentProcess.CRASHED and sw.uavs[1].state.z == 0.0
     assert sw.uavs[1].autopilot.disarmed
 

@@ -31,7 +31,7 @@ EXPECTED = {
 
 
 def test_outcome_matches_the_paper(case):
-    n, scn, rec, s = case
+    n, _scn, _rec, s = case
     lost, target, replacer, recovered = EXPECTED[n]
     [loss] = s["losses"]
     assert loss["uav"] == lost and loss["target"] == target
@@ -47,7 +47,7 @@ def test_outcome_matches_the_paper(case):
 
 
 def test_every_other_uav_detects_the_loss_within_delta_plus_t(case):
-    n, scn, rec, s = case
+    _n, _scn, _rec, s = case
     [loss] = s["losses"]
     others = {str(u) for u in s["uavs"]} - {str(loss["uav"])}
     assert set(loss["detected_at_s"]) == others
@@ -57,7 +57,7 @@ def test_every_other_uav_detects_the_loss_within_delta_plus_t(case):
 
 
 def test_cut_off_uav_climbs_to_the_safe_altitude_and_holds(case):
-    n, scn, rec, s = case
+    _n, scn, rec, s = case
     [loss] = s["losses"]
     q = loss["uav"]
     held = [r for r in rec.telemetry if r[1] == q and loss["cut_at_s"] + 20 <= r[0] <= loss["restored_at_s"]]
@@ -66,7 +66,7 @@ def test_cut_off_uav_climbs_to_the_safe_altitude_and_holds(case):
 
 
 def test_protocol_invariants_hold(case):
-    n, scn, rec, s = case
+    _n, _scn, _rec, s = case
     assert [v for v in s["violations"] if "separation" not in v] == []
 
 
