@@ -131,7 +131,7 @@ def _high_priority(scenario: Scenario | None) -> int | None:
 
 def _homes(run: _Run, scenario: Scenario | None) -> dict[int, tuple[float, float]]:
     if scenario is not None:
-        return {u.id: tuple(u.home) for u in scenario.mission_file.uavs}
+        return {u.id: (float(u.home[0]), float(u.home[1])) for u in scenario.mission_file.uavs}
     return {u: (float(tr.x[0]), float(tr.y[0])) for u, tr in run.tracks.items() if len(tr.t)}
 
 
@@ -155,7 +155,7 @@ def _cut_times(run: _Run) -> dict[int, list[float]]:
 
 
 def _at(tr: _Track, t: float) -> int:
-    return int(min(max(np.searchsorted(tr.t, t), 0), len(tr.t) - 1))
+    return min(max(int(np.searchsorted(tr.t, t)), 0), len(tr.t) - 1)
 
 
 # ---------------------------------------------------------------- paths
@@ -166,7 +166,7 @@ def _draw_scene_2d(ax, scenario: Scenario | None, handles: list) -> None:
         return
     mf = scenario.mission_file
     for ob in mf.obstacles:
-        ax.add_patch(Circle(tuple(ob.center), ob.radius_m, facecolor="#7f7f7f", alpha=0.35, edgecolor="#404040", zorder=1))
+        ax.add_patch(Circle((float(ob.center[0]), float(ob.center[1])), ob.radius_m, facecolor="#7f7f7f", alpha=0.35, edgecolor="#404040", zorder=1))
     if mf.obstacles:
         handles.append(Patch(facecolor="#7f7f7f", alpha=0.35, edgecolor="#404040", label="obstacle"))
     high = _high_priority(scenario)
@@ -359,7 +359,7 @@ def _separation(run: _Run, out: Path) -> Path:
     ax.set_title(run.title(f"same-layer separation (|dz| <= {layer_sep:g} m, both z >= {AIRBORNE_M:g} m)"))
     ax.grid(True, alpha=0.3)
     leg = ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
-    leg.set_title(note, prop={"size": 7})
+    leg.set_title(note, prop={"size": 7.0})  # type: ignore[arg-type]  # matplotlib takes a dict of font properties
     fig.tight_layout()
     path = out / "separation.png"
     fig.savefig(path, dpi=DPI)
@@ -462,20 +462,20 @@ def _timeline(run: _Run, scenario: Scenario | None, out: Path) -> Path:
     for e in run.events:
         if e.get("kind") != "fault":
             continue
-        act, t, u = e.get("action"), float(e["t"]), e.get("uav")
-        if act == "cut" and u is not None:
-            mark(int(u), t, "v", "k", 70, "link cut (fault)", 0.0, 6)
-        elif act == "restore" and u is not None:
-            mark(int(u), t, "^", "#2ca02c", 70, "link restored (fault)", 0.0, 6)
-        elif act == "vehicle-link" and u is not None:
-            mark(int(u), t, "s", "#8c564b", 40, f"vehicle link {e.get('state', '')}".strip() if e.get("state") else "vehicle link fault", 0.0, 6)
-        elif act == "insert" and u is not None:
-            mark(int(u), t, "$+$", "k", 80, "inserted (fault)", 0.0, 6)
-        elif act in ("freeze", "thaw", "crash", "restart") and u is not None:
+        act, t, fu = e.get("action"), float(e["t"]), e.get("uav")
+        if act == "cut" and fu is not None:
+            mark(int(fu), t, "v", "k", 70, "link cut (fault)", 0.0, 6)
+        elif act == "restore" and fu is not None:
+            mark(int(fu), t, "^", "#2ca02c", 70, "link restored (fault)", 0.0, 6)
+        elif act == "vehicle-link" and fu is not None:
+            mark(int(fu), t, "s", "#8c564b", 40, f"vehicle link {e.get('state', '')}".strip() if e.get("state") else "vehicle link fault", 0.0, 6)
+        elif act == "insert" and fu is not None:
+            mark(int(fu), t, "$+$", "k", 80, "inserted (fault)", 0.0, 6)
+        elif act in ("freeze", "thaw", "crash", "restart") and fu is not None:
             marker, color = {"freeze": ("$F$", "#1f77b4"), "thaw": ("$T$", "#1f77b4"), "crash": ("X", "#d62728"), "restart": ("P", "#2ca02c")}[act]
-            mark(int(u), t, marker, color, 70, f"agent {act} (companion fault)", 0.0, 6)
-        elif u is not None and act in ("latency", "loss"):
-            mark(int(u), t, "$\\sim$", "#8c564b", 80, f"{act} change (fault)", 0.0, 6)
+            mark(int(fu), t, marker, color, 70, f"agent {act} (companion fault)", 0.0, 6)
+        elif fu is not None and act in ("latency", "loss"):
+            mark(int(fu), t, "$\\sim$", "#8c564b", 80, f"{act} change (fault)", 0.0, 6)
         else:
             global_faults.append((t, str(act)))
     for t, act in global_faults:
@@ -496,7 +496,7 @@ def _timeline(run: _Run, scenario: Scenario | None, out: Path) -> Path:
     # protocol events
     for e in run.events:
         kind = e.get("kind")
-        style = _EVENT_STYLE.get(kind)
+        style = _EVENT_STYLE.get(str(kind))
         if style is None or e.get("uav") is None:
             continue
         marker, color, size, label, dy = style
