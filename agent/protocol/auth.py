@@ -12,11 +12,19 @@ roll over to a new key while the old one is still accepted.
   'unknown_key', 'bad_tag', 'own', 'replay', 'future', 'peers_full'). The tag is checked first;
   only a datagram with a good tag may create or move a sender's replay window.
 
+* :class:`OwnSends` tells our own datagrams and relayed entries from a twin's (another
+  agent with our ID).
+* :func:`sign_request` and :class:`RequestVerifier`: tags and a replay window for the
+  state-changing requests of the control (status) socket.
+
 Key files are read by ``agent.keys`` (through ``mavkit.keyfile``); MAVLink signing of the vehicle link is ``mavkit.signing``.
 """
 from __future__ import annotations
 
 import hmac
+import json
+import math
+import struct
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
@@ -207,3 +215,127 @@ class Verifier:
             "max_senders": self.max_senders,
             "evicted": self.evicted,
         }
+
+
+class OwnSends:
+    """What this UAV sent under its own ID, to tell its own datagrams and entries from a twin's.
+
+    A datagram carrying our ID comes back to us as a loop-back of our own broadcast, as a
+    replay, or from another agent started with the same ID (a twin; unkeyed, also a
+    forgery). We remember, for ``horizon_s``, every (sent_us, seq) we sent with the bytes
+    of our own entry in it, and every own-entry stamp. A datagram whose pair we sent with
+    the same own entry is ours; one stamped before what we remember (our previous process,
+    an old replay) cannot be told and counts as ours; anything else in the remembered span
+    is a twin. The same for a copy of our entry relayed by a peer, on its stamp alone. The
+    horizon covers a round trip and the replay bound (2 (Δ + skew) + T), so our own
+    relayed echoes never look foreign.
+    """
+
+    def __init__(self, horizon_s: float) -> None:
+        self.horizon_us = int(horizon_s * US)
+        self.first_us: int | None = None
+        self._pairs: dict[tuple[int, int], bytes] = {}
+        self._stamps: dict[int, int] = {}  # own entry stamp -> when (sent_us) we last sent it
+
+    def sent(self, sent_us: int, datagrams: list[bytes]) -> None:
+        """Our heartbeat's datagrams (own entry first in each) just went out."""
+        if self.first_us is None:
+            self.first_us = sent_us
+        for dg in datagrams:
+            (seq,) = _SEQ.unpack_from(dg, _SEQ_AT)
+            self._pairs[(sent_us, seq)] = bytes(dg[hb.HEADER_LEN : hb.HEADER_LEN + hb.ENTRY_LEN])
+        own_stamp = int(_STAMP.unpack_from(datagrams[0], hb.HEADER_LEN + _STAMP_AT)[0]) if datagrams else None
+        if own_stamp is not None:
+            self._stamps[own_stamp] = sent_us
+        self._prune(sent_us)
+
+    def _prune(self, now_us: int) -> None:
+        cut = now_us - self.horizon_us
+        if self._pairs and next(iter(self._pairs))[0] < cut:
+            self._pairs = {p: e for p, e in self._pairs.items() if p[0] >= cut}
+            self._stamps = {s: t for s, t in self._stamps.items() if t >= cut}
+
+    def _floor(self, now_us: int) -> int | None:
+        """Stamps from here on are judged; None when we have sent nothing yet."""
+        return None if self.first_us is None else max(self.first_us, now_us - self.horizon_us)
+
+    def foreign_datagram(self, dg: hb.Datagram, now_us: int) -> bool:
+        """Whether a datagram with our sender ID is not one of ours (a twin)."""
+        floor = self._floor(now_us)
+        h = dg.header
+        if floor is None:
+            return True  # we have sent nothing: someone else speaks with our ID
+        if h.sent_us < floor:
+            return False  # older than what we remember: a replay, not evidence
+        own = self._pairs.get((h.sent_us, h.seq))
+        return own is None or own != bytes(dg.data[hb.HEADER_LEN : hb.HEADER_LEN + hb.ENTRY_LEN])
+
+    def foreign_stamp(self, gps_us: int, now_us: int) -> bool:
+        """Whether a relayed copy of our entry, stamped ``gps_us``, is not one we sent."""
+        floor = self._floor(now_us)
+        return floor is not None and gps_us >= floor and gps_us not in self._stamps
+
+
+_SEQ = struct.Struct("<I")
+_SEQ_AT = 10  # magic, version, flags, key ID, reserved, sender, count come first (heartbeat.HEADER)
+_STAMP = struct.Struct("<Q")
+_STAMP_AT = 36  # the entry's gps_us field (heartbeat.ENTRY_DTYPE)
+
+
+# -- control requests ------------------------------------------------------------------
+CONTROL_DOMAIN = b"uav-swarm control v1\0"  # keeps a control tag from ever passing as a heartbeat's
+CONTROL_WINDOW_S = 30.0
+
+
+def _control_body(req: dict[str, Any]) -> bytes:
+    fields = {k: v for k, v in req.items() if k != "tag"}
+    return CONTROL_DOMAIN + json.dumps(fields, sort_keys=True, separators=(",", ":")).encode()
+
+
+def sign_request(keys: SwarmKeys, req: dict[str, Any], now: float, nonce: str) -> dict[str, Any]:
+    """``req`` with a time, a nonce (never reused: e.g. ``os.urandom(12).hex()``), the key
+    ID and a tag over all of them (HMAC-SHA256/128)."""
+    out = {**req, "t": round(now, 6), "nonce": nonce, "key_id": keys.signing_id}
+    out["tag"] = hmac.digest(keys.signing_key, _control_body(out), "sha256")[: hb.TAG_LEN].hex()
+    return out
+
+
+class RequestVerifier:
+    """``check(request, now) -> None | reason`` for state-changing control requests.
+
+    The tag covers every field; the time must lie within ``window_s`` of ``now`` (either
+    side, for clock disagreement), and a nonce is accepted once: it is remembered for twice
+    the window, after which the time alone refuses it. Reasons: 'unsigned', 'unknown_key',
+    'bad_tag', 'stale', 'replay'. The nonce memory is bounded (``max_nonces``); when full,
+    requests are refused ('busy') rather than forgetting a nonce still in its window.
+    """
+
+    def __init__(self, keys: SwarmKeys, window_s: float = CONTROL_WINDOW_S, max_nonces: int = 4096) -> None:
+        self.keys = keys
+        self.window_s = window_s
+        self.max_nonces = max_nonces
+        self._seen: OrderedDict[str, float] = OrderedDict()
+
+    def check(self, req: dict[str, Any], now: float) -> str | None:
+        tag, kid, t, nonce = req.get("tag"), req.get("key_id"), req.get("t"), req.get("nonce")
+        if not isinstance(tag, str) or not isinstance(nonce, str) or not isinstance(t, (int, float)):
+            return "unsigned"
+        key = self.keys.accepted.get(kid) if isinstance(kid, int) else None
+        if key is None:
+            return "unknown_key"
+        try:
+            given = bytes.fromhex(tag)
+        except ValueError:
+            return "bad_tag"
+        if not hmac.compare_digest(hmac.digest(key, _control_body(req), "sha256")[: hb.TAG_LEN], given):
+            return "bad_tag"
+        if not math.isfinite(t) or abs(now - t) > self.window_s:
+            return "stale"
+        while self._seen and next(iter(self._seen.values())) < now - 2 * self.window_s:
+            self._seen.popitem(last=False)
+        if nonce in self._seen:
+            return "replay"
+        if len(self._seen) >= self.max_nonces:
+            return "busy"
+        self._seen[nonce] = now
+        return None

@@ -15,6 +15,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from agent.protocol import heartbeat as hb
+from agent.protocol.auth import OwnSends
 from agent.protocol.autopilot import GuidedCopter
 from agent.protocol.avoidance import AvoidanceParams, choose_velocity
 from agent.protocol.config import ProtocolConfig
@@ -29,6 +30,7 @@ from agent.protocol.replacement import Peer, Replacement
 
 US = 1_000_000
 _LOST = int(Status.LOST)
+STALE_ENTRY_PERIODS = 60  # an entry stamped more than this many Δ in our past never creates a row
 _CUT_OFF = int(Status.CUT_OFF)
 _GONE = _LOST | _CUT_OFF
 _RTL = int(Mode.RTL)
@@ -101,7 +103,12 @@ class Agent:
         self.cfg = config
         self.tagger = tagger
         self.verifier = verifier  # verifier(datagram, now): a rejection reason, or None when authentic and fresh
-        self.table = HeartbeatTable(uav_id, config.max_swarm_size)
+        # only the mission's UAVs are admitted, as senders and as entries (docs/security.md)
+        self.listed = frozenset(mission.homes) | {uav_id}
+        self.table = HeartbeatTable(uav_id, config.max_swarm_size, listed=self.listed)
+        self.own_sends = OwnSends(2 * (config.lost_after_s + config.max_clock_skew_s) + config.heartbeat_period_s)
+        self.twin: dict[str, Any] | None = None  # evidence of another agent with our ID, until released
+        self._stale_us = int(STALE_ENTRY_PERIODS * config.lost_after_s * US)
         self.start = StartGate(mission.initial_targets.get(uav_id))  # provisional until settled (recovery.StartGate)
         self.target: int | None = None
         self.tracker: TargetTracker | None = None
@@ -169,7 +176,7 @@ class Agent:
             batch = hb.decode_many(items, self.cfg.datagram_budget_bytes)  # type: ignore[arg-type]
             for reason in batch.refused:
                 self.counters[f"dropped_{reason}"] += 1
-            if self.verifier is None:
+            if self.verifier is None and self.id not in batch.senders:
                 self._fuse(now, batch.senders, batch.entries, lambda: batch.counts)
             else:
                 self._admit(now, batch.datagrams(), batch.entries)
@@ -185,7 +192,10 @@ class Agent:
     def _admit(self, now: float, dgs: list[hb.Datagram], joined: np.ndarray | None) -> None:
         """Fuse the authentic ones of decoded datagrams; ``joined``, when given, is all their
         entries end to end (what ``decode_many`` made)."""
-        kept = dgs if self.verifier is None else [dg for dg in dgs if self._authentic(dg, now)]
+        if self.verifier is None and all(dg.header.sender != self.id for dg in dgs):
+            kept = dgs
+        else:
+            kept = [dg for dg in dgs if self._authentic(dg, now)]
         if not kept:
             return
         if joined is None or len(kept) != len(dgs):
@@ -193,7 +203,12 @@ class Agent:
         self._fuse(now, [dg.header.sender for dg in kept], joined, lambda: [dg.header.count for dg in kept])
 
     def _authentic(self, dg: hb.Datagram, now: float) -> bool:
-        reason = self.verifier(dg, now)  # type: ignore[misc]
+        """The verifier's verdict (all pass without one), and for a datagram with our ID whether it is a twin's."""
+        own = dg.header.sender == self.id
+        reason = "own" if own and self.verifier is None else None if self.verifier is None else self.verifier(dg, now)
+        if reason == "own" and self.own_sends.foreign_datagram(dg, int(now * US)):
+            reason = "duplicate_id"
+            self._twin_seen(now, "datagram", dg.header.sent_us)
         if reason is not None:
             self.counters[f"dropped_{reason}"] += 1
         return reason is None
@@ -209,6 +224,23 @@ class Agent:
             self.counters["dropped_own"] += sum(mine)
             all_counts = counts()  # type: ignore[misc]
             entries = entries[np.repeat(~np.array(mine), all_counts)]
+    def _twin_seen(self, now: float, via: str, stamp_us: int) -> None:
+        """Another agent speaks with our ID: say so loudly (once until released) and claim nothing new."""
+        self.counters["duplicate_id"] += 1
+        if self.twin is None:
+            self.twin = {"since": now, "via": via, "stamp": stamp_us / US}
+            self.replacement.abandon()
+            self._emit(now, EventKind.DUPLICATE_ID, via=via, stamp=stamp_us / US, target=self.target)
+        self.twin["last"] = now
+
+    def release_claims(self, now: float) -> bool:
+        """An operator's release after a duplicate ID: claims resume (a twin still there is flagged again)."""
+        if self.twin is None:
+            return False
+        self.twin = None
+        self._emit(now, EventKind.DUPLICATE_ID_RELEASED)
+        return True
+
             senders = [s for s, m in zip(senders, mine) if not m]
             kept_counts = [c for c, m in zip(all_counts, mine) if not m]
             counts = lambda: kept_counts  # noqa: E731
@@ -222,9 +254,20 @@ class Agent:
         self.watch.heard(now)
         self._echoed(now, own_echoes(entries, self.id, senders, counts))
         now_us, refused, rows = int(now * US), self.table.rejected_future, self.table.n
-        flipped, lost_now = self.table.merge(entries, now_us + int(self.cfg.max_clock_skew_s * US), len(senders) == 1, now_us)
+        flipped, lost_now = self.table.merge(entries, now_us + int(self.cfg.max_clock_skew_s * US), len(senders) == 1, now_us,
+                                             now_us - self._stale_us)
         if self.table.rejected_future != refused:
             self.counters["refused_future_entries"] += self.table.rejected_future - refused
+        if not self.listed.issuperset(senders):  # a sender the mission does not list: dropped whole
+            keep = [s in self.listed for s in senders]
+            self.counters["dropped_unlisted"] += keep.count(False)
+            all_counts = counts()  # type: ignore[misc]
+            entries = entries[np.repeat(np.array(keep), all_counts)]
+            senders = [s for s, k in zip(senders, keep) if k]
+            kept_counts2 = [c for c, k in zip(all_counts, keep) if k]
+            counts = lambda: kept_counts2  # noqa: E731
+            if not senders:
+                return
         if self.start.pending and self.table.n > rows:
             self.start.first_heard(self.table.rows["mode"][rows : self.table.n].tolist(), int(Mode.GROUND))
         if len(flipped):
@@ -247,6 +290,12 @@ class Agent:
 
     def set_vehicle_link(self, now: float, up: bool) -> None:
         """A down vehicle link freezes the own entry's GPS time: the swarm sees it go stale."""
+            if self.own_sends.foreign_stamp(gps_us, int(now * US)):  # not an entry we sent: never a claim
+                self.counters["foreign_echoes"] += 1
+                if gps_us <= now * US:  # one in our future is a forgery's (refused beyond the skew bound)
+                    self._twin_seen(now, "relayed", gps_us)
+                    continue
+                lost = False
         if up != self.link_up:
             self.link_up = up
             self._emit(now, EventKind.VEHICLE_LINK_UP if up else EventKind.VEHICLE_LINK_DOWN)
@@ -279,7 +328,7 @@ class Agent:
         self._detect(now)
         self._watch_self(now)
         sp = None
-        if self.sample is not None and not self.cut_off and self.start.pending:
+        if self.sample is not None and not self.cut_off and self.start.pending and self.twin is None:
             self._start_target(now)
         if self.sample is not None and not (self.start.pending and not self.sample.airborne):  # undecided: stay on the ground
             fly_to, waiting = self._protocol(now) if self.phase is FlightPhase.MISSION else (None, False)
@@ -380,8 +429,10 @@ class Agent:
 
     def _protocol(self, now: float) -> tuple[int | None, bool]:
         """Auto-replacement and recovery for this tick; returns (contention target to fly to, waiting)."""
-        if not self.watch.settled(now):
-            return None, False  # alone, or just joined: the table does not yet show who holds what
+        if not self.watch.settled(now) or self.twin is not None:
+            # alone or just joined, the table does not yet show who holds what; or a twin
+            # flies with our ID: keep what we hold, claim nothing new until released
+            return None, False
         if self.target is None and not self.recovery.active:
             self._emit(now, EventKind.RECOVERY_STARTED, **self.recovery.start(now, "unassigned"))
         if self.recovery.active and not self.recovery.ready(now):
@@ -747,7 +798,8 @@ class Agent:
             "peers": sorted(int(u) for u in self.table.view["uav"]),
             "lost": sorted(self.lost()),
             "vehicle_link": self.link_up,
-            "counters": dict(self.counters),
+            "duplicate_id": None if self.twin is None else dict(self.twin),
+            "counters": {**self.counters, **{k: v for k, v in self.table.counters().items() if v}},
         }
 
 
@@ -760,3 +812,4 @@ def _conflict(px: float, py: float, wx: float, wy: float, horizon_s: float, with
     w2 = wx * wx + wy * wy
     tt = 0.0 if w2 < 1e-9 else min(max(-(px * wx + py * wy) / w2, 0.0), horizon_s)
     return math.hypot(px + wx * tt, py + wy * tt) < within
+        self.own_sends.sent(int(now * US), dgs)

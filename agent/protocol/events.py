@@ -32,6 +32,8 @@ class EventKind(StrEnum):
     RTL = "rtl"  # mission end or an operator's request: home and land
     VEHICLE_LINK_UP = "vehicle_link_up"
     VEHICLE_LINK_DOWN = "vehicle_link_down"
+    DUPLICATE_ID = "duplicate_id"  # another agent sends with our ID: we claim nothing new until released
+    DUPLICATE_ID_RELEASED = "duplicate_id_released"  # an operator released the claims
 
 
 @dataclass(frozen=True, slots=True)

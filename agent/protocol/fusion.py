@@ -10,8 +10,19 @@ SITL instances by up to a second). How long a row has gone without news is timed
 receiver's own clock: ``fresh_us`` holds, per row, our local time when its GPS time last
 increased, and detection ages rows by it. Entries stamped more than the allowed clock skew
 in our future are refused and counted (``rejected_future``).
+
+The table trusts only what it can check, keyed or not (docs/security.md): given the
+mission's UAV list, entries about any other ID are dropped and counted
+(``rejected_unlisted``), so phantoms cannot fill it; a listed UAV's row is never evicted.
+Entries with a number beyond ``MAX_ABS`` (a position or speed no UAV has) are dropped and
+counted (``rejected_absurd``), and an entry stamped more than the stale bound in our past
+never creates a row (``rejected_stale``). Newest-wins keeps a stale relayed copy from
+reviving an old claim: only a strictly newer entry replaces a row, and one of equal time
+can only add LOST.
 """
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -22,6 +33,9 @@ _LOST = np.uint8(int(Status.LOST))
 _VOID = np.dtype(("V", ENTRY_DTYPE.itemsize))
 _NO_SLOTS = np.empty(0, np.intp)
 _NO_FLAGS = np.empty(0, bool)
+# No entry number (position m, speed m/s, cost) may be larger: 1000 km is no mission's scale,
+# and a phantom at 1e38 m would only poison the arithmetic of those who fuse it.
+MAX_ABS = 1e6
 
 
 class HeartbeatTable:
@@ -31,26 +45,32 @@ class HeartbeatTable:
     hot path needs no special case; it is never part of ``view`` and decides nothing (the
     cut-off rule reads the echo per direct sender, detection.SelfWatch). Row ``capacity + 1`` is where
     every unseen ID points: its GPS time is the largest there is, so no entry is newer than
-    it, and "all entries newer" also says "no unseen UAV" without a second test.
+    it, and "all entries newer" also says "no unseen UAV" without a second test. Row
+    ``capacity + 2`` is where every unlisted ID points (when ``listed`` is given): as old a
+    time as the unseen row, so the hot path needs no test for it either; the slow path drops
+    and counts those entries.
     """
 
-    def __init__(self, own_id: int, capacity: int) -> None:
+    def __init__(self, own_id: int, capacity: int, listed: Iterable[int] | None = None) -> None:
         self.own_id = own_id
         self.capacity = capacity
-        self.rows = np.zeros(capacity + 2, dtype=ENTRY_DTYPE)
+        self.rows = np.zeros(capacity + 3, dtype=ENTRY_DTYPE)
         self._gps = self.rows["gps_us"]  # persistent field views: indexing them is plain numpy
         self._status = self.rows["status"]
         self.f = self.rows["f"]  # x, y, z, vx, vy, vz, cost per row (float32 view)
         self.uav = self.rows["uav"]
         self.gps = self._gps
         self.status = self._status
-        self._row_scratch = np.zeros(capacity + 2, dtype=np.uint64)  # per-row maxima of a batch, kept zeroed
+        self._row_scratch = np.zeros(capacity + 3, dtype=np.uint64)  # per-row maxima of a batch, kept zeroed
         self._raw = self.rows.view(_VOID)  # whole-entry copies through a void view skip per-field work
         self._echo = capacity
         self._unseen = capacity + 1
-        self._gps[self._unseen] = np.iinfo(np.uint64).max
+        self._unlisted = capacity + 2
+        self._gps[self._unseen] = self._gps[self._unlisted] = np.iinfo(np.uint64).max
         # intp slots: numpy gathers and scatters with native indices without a conversion pass
-        self._slot = np.full(0x10000, self._unseen, dtype=np.intp)
+        self._slot = np.full(0x10000, self._unseen if listed is None else self._unlisted, dtype=np.intp)
+        if listed is not None:
+            self._slot[np.fromiter(listed, dtype=np.intp)] = self._unseen
         self._slot[own_id] = self._echo
         self.rows[self._echo]["uav"] = own_id
         self.n = 0
@@ -58,9 +78,13 @@ class HeartbeatTable:
         self.any_lost = False  # True whenever some row (or the echo) may carry LOST: the merge's fast path is off
         self.rejected_full = 0  # entries about new UAVs dropped because the table is full
         self.rejected_future = 0  # entries stamped later than the merge's limit (clock skew or forgery)
+        self.rejected_unlisted = 0  # entries about IDs the mission does not list
+        self.rejected_absurd = 0  # entries with a number beyond MAX_ABS
+        self.rejected_stale = 0  # entries too old to create a row
         # local time (µs) at which each row's GPS time last increased: detection ages rows by it
-        self.fresh_us = np.zeros(capacity + 2, dtype=np.int64)
+        self.fresh_us = np.zeros(capacity + 3, dtype=np.int64)
         self._now_us: int | None = None
+        self._min_new_us = 0
 
     @property
     def view(self) -> np.ndarray:
@@ -88,23 +112,34 @@ class HeartbeatTable:
             self.n += 1
         return self._slot[ids]
 
+    def counters(self) -> dict[str, int]:
+        """Every bound's refusals, for the status."""
+        return {"refused_full_entries": self.rejected_full, "refused_unlisted_entries": self.rejected_unlisted,
+                "refused_absurd_entries": self.rejected_absurd, "refused_stale_entries": self.rejected_stale}
+
     def merge(self, entries: np.ndarray, max_gps_us: int, unique: bool = False,
-              now_us: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+              now_us: int | None = None, min_new_gps_us: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Fuse entries in; return (slots whose LOST bit flipped, their LOST bit now).
 
         ``unique`` promises one entry per UAV (a single decoded datagram), which skips the
         batch reduction. Entries stamped later than ``max_gps_us`` (clock skew or forgery)
         are refused and counted. ``now_us`` is the receiver's clock: every row that gets a
         newer GPS time records it in ``fresh_us`` (without it, the entry's own GPS time is
-        recorded, which ages rows by GPS time as if all clocks agreed).
+        recorded, which ages rows by GPS time as if all clocks agreed). An entry stamped
+        before ``min_new_gps_us`` never creates a row.
         """
         self._now_us = now_us
+        self._min_new_us = max(0, min_new_gps_us)
+        if len(entries) and np.abs(entries["f"]).max() > MAX_ABS:  # one reduction: the numbers were checked finite
+            entries = self._sane(entries)
+            if not len(entries):
+                return _NO_SLOTS, _NO_FLAGS
         if not unique and len(entries) > 1:
             ids = entries["uav"]
             # a big batch is relayed tables, full of repeats: reduce it without looking
             if len(ids) > 256 or len(set(ids.tolist())) != len(ids):
                 slots = self._slot.take(ids)
-                known = not _count(np.equal(slots, self._unseen))
+                known = not _count(np.greater_equal(slots, self._unseen))  # unseen or unlisted
                 if known and not self.any_lost and not _count(entries["status"]):
                     self._merge_quiet_batch(entries, slots, max_gps_us)
                     return _NO_SLOTS, _NO_FLAGS
@@ -129,7 +164,7 @@ class HeartbeatTable:
             self.version += 1
             return _NO_SLOTS, _NO_FLAGS
         self.rejected_future += late
-        if _count(np.equal(slots, self._unseen)):
+        if _count(np.greater_equal(slots, self._unseen)):  # unseen or unlisted
             entries, slots = self._admit(entries, max_gps_us)
             gps = entries["gps_us"]
             newer = np.greater(gps, self._gps[slots])
@@ -163,13 +198,30 @@ class HeartbeatTable:
         self._fresh(slots[keep], gps[keep])
         self.version += 1
 
+    def _sane(self, entries: np.ndarray) -> np.ndarray:
+        """The entries whose every number is within MAX_ABS; the others counted."""
+        ok = (np.abs(entries["f"]) <= MAX_ABS).all(axis=1)
+        self.rejected_absurd += int(len(ok) - _count(ok))
+        kept: np.ndarray = entries.view(_VOID)[ok].view(ENTRY_DTYPE)
+        return kept
+
     def _admit(self, entries: np.ndarray, max_gps_us: int) -> tuple[np.ndarray, np.ndarray]:
-        """Give unseen UAVs rows; a future-stamped entry never claims one, and a full table drops them.
+        """Give unseen listed UAVs rows; a future-stamped or stale entry never claims one, an
+        unlisted ID never has one, and a full table drops them.
 
         The future-stamped entries are left out here and were counted by the caller."""
         entries = entries.view(_VOID)[entries["gps_us"] <= max_gps_us].view(ENTRY_DTYPE)
         ids = entries["uav"]
-        slots = self._allocate(ids, self._slot[ids])
+        slots = self._slot[ids]
+        listed = slots != self._unlisted
+        if not listed.all():
+            self.rejected_unlisted += int(len(listed) - _count(listed))
+            entries, ids, slots = entries.view(_VOID)[listed].view(ENTRY_DTYPE), ids[listed], slots[listed]
+        stale = (slots == self._unseen) & (entries["gps_us"] < np.uint64(self._min_new_us))
+        if stale.any():
+            self.rejected_stale += int(_count(stale))
+            entries, ids, slots = entries.view(_VOID)[~stale].view(ENTRY_DTYPE), ids[~stale], slots[~stale]
+        slots = self._allocate(ids, slots)
         ok = slots != self._unseen
         return entries.view(_VOID)[ok].view(ENTRY_DTYPE), slots[ok]
 
