@@ -46,11 +46,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--accept-from", action="append", default=[], metavar="CIDR",
                    help="accept heartbeats only from these networks (repeatable)")
     p.add_argument("--status", default="off", metavar="HOST:PORT",
-                   help='JSON-lines status socket (UDP) on loopback, e.g. 127.0.0.1:47514, or "off" (default)')
+                   help='JSON-lines status socket (UDP), e.g. 127.0.0.1:47514, or "off" (default); another '
+                        "address than loopback only with a swarm key. Requests that change state (rtl, stop, "
+                        "release) must be signed with the swarm key when there is one")
     p.add_argument("--safe-state", choices=("hold", "rtl"), default="hold",
                    help="what the vehicle does when the agent stops: hold (LOITER) or rtl (default hold)")
     p.add_argument("--key-file", metavar="FILE",
-                   help="swarm key file: heartbeats are signed and only authentic ones accepted (docs/security.md)")
+                   help="swarm key file: heartbeats are signed and only authentic ones accepted; default "
+                        "$UAV_SWARM_KEY_FILE, else /etc/uav-swarm/swarm.key, else ~/.config/uav-swarm/swarm.key; "
+                        '"off": run unauthenticated (docs/security.md)')
     p.add_argument("--vehicle-key-file", metavar="FILE",
                    help="MAVLink 2 signing key file for the vehicle link (docs/security.md)")
     p.add_argument("--clock-wait", type=float, default=30.0, metavar="S",
@@ -103,15 +107,19 @@ def parse_options(argv: list[str] | None) -> tuple[argparse.Namespace, DaemonOpt
             ipaddress.IPv4Network(net, strict=False)
         except ValueError as exc:
             raise UsageError(f"--accept-from: {exc}") from None
-    from agent.keys import load_key_file
+    from agent.keys import find_key_file, load_key_file
     from mavkit.keyfile import KeyFileError, load_single_key
-    key_file = Path(args.key_file) if args.key_file else None
+    key_file, key_source = find_key_file(args.key_file)
     swarm_keys = vehicle_key = None
     try:
         if key_file is not None:
             swarm_keys = load_key_file(key_file)
     except KeyFileError as exc:
-        raise UsageError(f"--key-file {exc}") from None
+        where = "--key-file" if key_source == "--key-file" else f"--key-file (from {key_source})"
+        raise UsageError(f"{where} {exc}") from None
+    if status is not None and swarm_keys is None and not ipaddress.IPv4Address(status[0]).is_loopback:
+        raise UsageError(f"--status {args.status}: binds {status[0]}, not loopback; without a swarm key "
+                         "the status socket stays on 127.0.0.1 (give --key-file, or a loopback address)")
     try:
         if args.vehicle_key_file:
             vehicle_key = load_single_key(args.vehicle_key_file)
@@ -135,6 +143,7 @@ def parse_options(argv: list[str] | None) -> tuple[argparse.Namespace, DaemonOpt
         clock_wait_s=args.clock_wait,
         accept_from=list(args.accept_from),
         key_file=key_file,
+        key_source=key_source,
         swarm_keys=swarm_keys,
         vehicle_key=vehicle_key,
     )

@@ -13,7 +13,11 @@ Every protocol decision is the core's (``agent.core.Agent``). The daemon only
 * tells the core when the mission ends (``duration_s`` after the vehicle first reached
   flight) and hands it RTL requests from the status socket (both ``Agent.end_mission``),
 * answers the status socket and SIGUSR1, and shuts down on SIGINT/SIGTERM: stop sending,
-  put the vehicle in the configured safe state, exit 0 within a second.
+  put the vehicle in the configured safe state, exit 0 within a second,
+* carries out an operator's stop (hold or land where the vehicle is) and release (claims
+  resume after a duplicate ID); every request that changes state must carry a tag made
+  with the swarm key inside the replay window (``auth.RequestVerifier``) when the agent
+  has a key; without one the status socket is loopback only (``agent.cli``).
 """
 from __future__ import annotations
 
@@ -29,9 +33,10 @@ from typing import Any
 
 from agent.keys import load_key_file
 from agent.log import get_logger, log_event
-from agent.protocol.auth import SwarmKeys, Tagger, Verifier
+from agent.protocol.auth import RequestVerifier, SwarmKeys, Tagger, Verifier
 from agent.protocol.config import ProtocolConfig
 from agent.protocol.core import Agent, Setpoint, VehicleSample
+from agent.protocol.events import SetpointKind
 from agent.protocol.mission import Mission
 from agent.transport.addresses import Address, PeerSpec
 from agent.transport.udp import UdpTransport
@@ -53,6 +58,9 @@ SETPOINT_KEEPALIVE_S = 1.0
 # with the freshest sample, instead of on a timer of its own.
 TICK_EARLY = 0.7
 TICK_LATE = 1.25
+# Status-socket requests that change state; status and ping only read.
+CONTROL_OPS = ("rtl", "stop", "release")
+STOP_ACTIONS = ("hold", "land")
 
 
 @dataclass
@@ -70,6 +78,7 @@ class DaemonOptions:
     clock_wait_s: float = 30.0
     accept_from: list[str] = field(default_factory=list)
     key_file: Path | None = None
+    key_source: str = "--key-file"
     loop_name: str = "asyncio"
     swarm_keys: SwarmKeys | None = None  # loaded from key_file when not given
     vehicle_key: bytes | None = None  # MAVLink 2 signing key of the vehicle link
@@ -171,6 +180,10 @@ class Daemon:
         if keys is None and opts.key_file is not None:
             keys = load_key_file(opts.key_file)
         self.verifier = Verifier.for_config(keys, opts.protocol, opts.uav_id) if keys is not None else None
+        self.requests = RequestVerifier(keys) if keys is not None else None
+        self.control_counters: dict[str, int] = {}
+        self.stopped: str | None = None  # an operator's stop: hold | land
+        self._stop_setpoint: Setpoint | None = None
         tagger = Tagger(keys) if keys is not None else None
         self.core = Agent(opts.uav_id, opts.mission, opts.protocol, tagger=tagger, verifier=self.verifier)
         self.clock = GpsClock(self.log)
@@ -257,7 +270,10 @@ class Daemon:
             },
             "vehicle": self.vehicle.status(),
             "security": {
+                "authenticated": self.verifier is not None,
+                "key_source": self.opts.key_source if self.verifier is not None else None,
                 "heartbeats": None if self.verifier is None else self.verifier.status(),
+                "control": {"signed": self.requests is not None, **self.control_counters},
                 "vehicle_signing": mavlink_signing_status(self.vehicle.mav),
             },
             "clock": {
@@ -274,6 +290,7 @@ class Daemon:
                 "late_ticks": self.late_ticks,
                 "mission_start": self.mission_start,
                 "rtl_commanded": self.core.phase.homebound,
+                "stopped": self.stopped,
                 "setpoint": None if self.last_setpoint is None else self.last_setpoint.kind,
             },
         }
@@ -286,12 +303,49 @@ class Daemon:
             return {"ok": False, "error": "request is not a JSON object"}
         if op == "status":
             return {"ok": True, **self.status()}
-        if op == "rtl":
-            self._command_rtl("status socket")
-            return {"ok": True}
         if op == "ping":
             return {"ok": True}
-        return {"ok": False, "error": f"unknown op {op!r} (expected status, rtl or ping)"}
+        if op not in CONTROL_OPS:
+            return {"ok": False, "error": f"unknown op {op!r} (expected status, ping, rtl, stop or release)"}
+        refused = self._refuse_control(req)
+        if refused is not None:
+            return {"ok": False, "error": refused}
+        if op == "rtl":
+            self._command_rtl("status socket")
+        elif op == "stop":
+            return self._command_stop(req.get("action", "hold"))
+        else:
+            released = self.clock.ready and self.core.release_claims(self.clock.now())
+            self.log.warning("claims_released", src="daemon", released=released)
+        return {"ok": True}
+
+    def _refuse_control(self, req: dict[str, Any]) -> str | None:
+        """Why a state-changing request is refused (a bad or missing tag, stale, replayed), or None."""
+        if self.requests is None:
+            return None  # no key: the socket is loopback only (agent.cli), as the operator chose
+        reason = self.requests.check(req, time.time())
+        if reason is None:
+            return None
+        key = f"refused_{reason}"
+        self.control_counters[key] = self.control_counters.get(key, 0) + 1
+        self.log.warning("control_refused", src="daemon", op=req.get("op"), reason=reason)
+        return f"refused: {reason} (state-changing requests need the swarm key's tag, docs/security.md)"
+
+    def _command_stop(self, action: Any) -> dict[str, Any]:
+        """Hold, or land, where the vehicle is now, whatever the core asks from then on."""
+        if action not in STOP_ACTIONS:
+            return {"ok": False, "error": f"stop: action {action!r} (expected hold or land)"}
+        s = self.core.sample
+        if s is None:
+            return {"ok": False, "error": "stop: no vehicle position yet"}
+        if self.stopped != "land":  # a land is never turned back into a hold
+            self.stopped = action
+            kind = SetpointKind.LAND if action == "land" else SetpointKind.GOTO
+            self._stop_setpoint = Setpoint(kind, s.x, s.y, 0.0 if action == "land" else s.z)
+            self.vehicle.set_setpoint(self._stop_setpoint)
+            self.last_setpoint = self._stop_setpoint
+        self.log.warning("swarm_stop", src="daemon", action=self.stopped, x=round(s.x, 2), y=round(s.y, 2), z=round(s.z, 2))
+        return {"ok": True, "stopped": self.stopped}
 
     def log_status(self) -> None:
         s = self.status()
@@ -380,7 +434,9 @@ class Daemon:
         self.ticks += 1
         for dg in out.datagrams:
             self.transport.send(dg)
-        if out.setpoint is not None:
+        if self._stop_setpoint is not None:
+            self.vehicle.set_setpoint(self._stop_setpoint)  # an operator's stop overrides the core's flight
+        elif out.setpoint is not None:
             self.vehicle.set_setpoint(out.setpoint)
             self.last_setpoint = out.setpoint
         for ev in out.events:
@@ -430,10 +486,13 @@ class Daemon:
         if slack is not None:
             self.log.warning("slack_low", src="daemon", detail=slack)
         if self.verifier is None:
-            self.log.warning("heartbeats_unauthenticated", src="daemon", detail="no --key-file: anyone on the network can send heartbeats")
+            self.log.error("heartbeats_unauthenticated", src="daemon",
+                           detail="UNAUTHENTICATED: no swarm key (--key-file, $UAV_SWARM_KEY_FILE, /etc/uav-swarm/swarm.key, "
+                                  "~/.config/uav-swarm/swarm.key): anyone on the network can send heartbeats, and any "
+                                  "local process can send control requests")
         else:
             self.log.info("heartbeats_authenticated", src="daemon", key_ids=self.verifier.keys.ids,
-                          signing_key_id=self.verifier.keys.signing_id)
+                          signing_key_id=self.verifier.keys.signing_id, key_source=self.opts.key_source)
         if self.opts.vehicle_key is not None:
             self.log.info("vehicle_link_signed", src="daemon")
         # Everything allocated so far (modules, the MAVLink dialect, the mission) lives as long
