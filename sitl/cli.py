@@ -48,8 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="each vehicle's GPS clock against the process's, seconds: one value, or one per vehicle")
     p.add_argument("--gps-whole-second", action="store_true",
                    help="GPS time is the start time truncated to the second plus simulated time, as ArduPilot SITL")
-    p.add_argument("--no-mode-heartbeat", action="store_true",
-                   help="no HEARTBEAT at once on a mode change (ArduCopter sends one; default on)")
+    p.add_argument("--mode-heartbeat", action="store_true",
+                   help="a HEARTBEAT at once on every mode change, as ArduCopter sends")
     p.add_argument("--position-before-fix", action="store_true",
                    help="report the true lat/lon before the GPS fix (ArduCopter sends 0, 0; default)")
     p.add_argument("--boot-banner", action="store_true", help="ArduPilot SITL's boot text on a TCP client's link")
@@ -58,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="send PARAM_VALUE unasked (STAT_RUNTIME every 30 s), as ArduCopter")
     p.add_argument("--arducopter-like", action="store_true",
                    help="all of ArduCopter SITL's habits: --ready-after-s 40 (unless given), --gps-whole-second, "
-                        "--boot-banner, --timesync, --unsolicited-params")
+                        "--mode-heartbeat, --boot-banner, --timesync, --unsolicited-params")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="parameter default for every vehicle, repeatable (e.g. FS_GCS_ENABLE=1)")
     p.add_argument("--seed", type=int, help="seed of the loss-fault randomness")
@@ -143,7 +143,7 @@ def _vehicle(args: argparse.Namespace, sysid: int, home: tuple[float, float], or
     ready = args.ready_after_s if args.ready_after_s is not None else (40.0 if like else None)
     return VehicleConfig(
         sysid, home, origin, args.boot_delay, params, ready_after_s=ready,
-        heartbeat_on_mode_change=not args.no_mode_heartbeat, zero_position_before_fix=not args.position_before_fix,
+        heartbeat_on_mode_change=args.mode_heartbeat or like, zero_position_before_fix=not args.position_before_fix,
         boot_banner=args.boot_banner or like, gps_offset_s=gps_offset_s,
         gps_whole_second=args.gps_whole_second or like, timesync=args.timesync or like,
         unsolicited_params=args.unsolicited_params or like)

@@ -128,9 +128,11 @@ class VehicleConfig:
     """One vehicle, and which of ArduCopter's habits it shows.
 
     Those a client can tell apart from a plain simulator are options: on by default where
-    ArduCopter always behaves so (a HEARTBEAT on every mode change, lat = lon = 0 before the
-    GPS fix), off where they belong to SITL or cost test time (the boot banner, the 40 s
-    readiness, the truncated GPS clock, TIMESYNC and unsolicited PARAM_VALUE).
+    ArduCopter always behaves so and nothing relies on the old way (lat = lon = 0 before the
+    GPS fix), off where they belong to SITL, cost test time or change timings tests rely on
+    (a HEARTBEAT on every mode change: bring-up gets faster, and the core's start decision
+    in the swarm test races the take-off; the boot banner, the 40 s readiness, the truncated
+    GPS clock, TIMESYNC and unsolicited PARAM_VALUE).
     """
 
     sysid: int
@@ -139,7 +141,7 @@ class VehicleConfig:
     boot_delay_s: float = 3.0  # GPS fix, position and GPS time from here
     params: dict[str, float] = field(default_factory=dict)
     ready_after_s: float | None = None  # EKF using GPS, armable (None: at the fix); ~40 s in ArduCopter SITL
-    heartbeat_on_mode_change: bool = True
+    heartbeat_on_mode_change: bool = False
     zero_position_before_fix: bool = True
     boot_banner: bool = False
     gps_offset_s: float = 0.0  # this vehicle's GPS clock against the process's

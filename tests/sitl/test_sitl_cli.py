@@ -42,15 +42,15 @@ def test_scenario_file_gives_origin_ids_and_homes(tmp_path):
 
 def test_arducopter_habits_are_options():
     plain = config("--count", "2").vehicles[0]
-    assert plain.heartbeat_on_mode_change and plain.zero_position_before_fix  # as ArduCopter always does
+    assert plain.zero_position_before_fix and not plain.heartbeat_on_mode_change
     assert not (plain.boot_banner or plain.timesync or plain.unsolicited_params or plain.gps_whole_second)
     assert plain.ready_s == 3.0
     like = config("--count", "2", "--arducopter-like", "--gps-offset", "0.2,0.9").vehicles
-    assert all(v.boot_banner and v.timesync and v.unsolicited_params and v.gps_whole_second for v in like)
+    assert all(v.heartbeat_on_mode_change and v.boot_banner and v.timesync and v.unsolicited_params and v.gps_whole_second for v in like)
     assert [v.ready_s for v in like] == [40.0, 40.0] and [v.gps_offset_s for v in like] == [0.2, 0.9]
-    off = config("--no-mode-heartbeat", "--position-before-fix", "--ready-after-s", "12", "--gps-offset", "-1.5")
+    off = config("--mode-heartbeat", "--position-before-fix", "--ready-after-s", "12", "--gps-offset", "-1.5")
     v = off.vehicles[0]
-    assert not v.heartbeat_on_mode_change and not v.zero_position_before_fix and v.ready_s == 12.0
+    assert v.heartbeat_on_mode_change and not v.zero_position_before_fix and v.ready_s == 12.0
     assert v.gps_offset_s == -1.5
     with pytest.raises(UsageError, match="--gps-offset"):
         config("--count", "3", "--gps-offset", "1,2")

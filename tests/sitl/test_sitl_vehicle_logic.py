@@ -180,8 +180,9 @@ def test_gcs_failsafe_disarms_on_the_ground_and_fs_options_continue_a_landing():
     assert landing.v.failsafe and landing.v.mode == "LAND"
 
 
-def test_a_mode_change_sends_a_heartbeat_at_once_unless_switched_off():
+def test_a_mode_change_sends_a_heartbeat_at_once_when_switched_on():
     sim = Sim()
+    sim.v.config.heartbeat_on_mode_change = True
     out = sim.send(GCS.command_long_encode(5, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0))
     assert [m.get_type() for m in out] == ["COMMAND_ACK", "HEARTBEAT"] and out[1].custom_mode == 4
     assert [m.get_type() for m in sim.send(GCS.command_long_encode(5, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4,
