@@ -330,6 +330,7 @@ class VehicleState:
         self._reported = False  # a position report came since the last poll
         self._params: dict[str, tuple[float, int]] = {}  # PARAM_VALUEs heard: value, type
         self._param_errors: dict[str, int] = {}  # PARAM_ERRORs heard
+        self._param_types: dict[str, int] = {}  # as the vehicle reported them
         self.failsafe: dict[str, Any] | None = None  # what the failsafe set-up found and set
         self._caused: CopterMode | None = None  # the mode we last put the vehicle in
         self._released = False  # the safe stop ran: no more commands
@@ -676,6 +677,12 @@ class VehicleState:
         self.log.info("vehicle_mode", mode=mode.name)
 
     def _run_safe_stop(self, mode: str, timeout_s: float) -> Steps[str]:
+        deadline = self.now + timeout_s
+        result = yield from self._enter_safe_mode(mode, timeout_s)
+        yield from self._hand_back_failsafe(max(0.1, deadline - self.now))
+        return result
+
+    def _enter_safe_mode(self, mode: str, timeout_s: float) -> Steps[str]:
         if not self.link_up or not self.armed:
             return "not flying"
         want = CopterMode.RTL if mode == "rtl" else CopterMode.LOITER
@@ -689,6 +696,33 @@ class VehicleState:
             self.record_error("safe_state_failed", str(exc))
             return f"failed: {exc}"
         return want.name
+
+    def _hand_back_failsafe(self, timeout_s: float) -> Steps[None]:
+        """A deliberate stop puts back the failsafe parameters we changed, all at once, one try.
+
+        Otherwise the failsafe, still watching our now silent HEARTBEAT, would switch the
+        safe state to Land FS_GCS_TIMEOUT s later (seen on ArduCopter: RTL, then LAND 5.0 s
+        after the agent exited). A frozen or killed agent never gets here: its vehicle lands.
+        """
+        changed = [] if self.failsafe is None or not self.link_up else self.failsafe["changed"]
+        restore = {name: float(self.failsafe["before"][name]) for name in changed} if self.failsafe else {}
+        for name, value in restore.items():
+            self._params.pop(name, None)
+            self._send(mavlink.MAVLink_param_set_message(self.target_system, self.target_component,
+                                                         name.encode("ascii"), value, self._param_types[name]))
+        if not restore:
+            return
+
+        def restored() -> bool:
+            return all(abs(self._params.get(n, (math.nan, 0))[0] - v) <= PARAM_TOLERANCE for n, v in restore.items())
+
+        if (yield from self._wait(restored, timeout_s)):
+            assert self.failsafe is not None
+            self.failsafe = {**self.failsafe, "changed": [], "restored": restore}
+            self.log.info("vehicle_failsafe_restored", params=restore)
+        else:
+            self.record_error("parameter_failed", f"failsafe not restored to {restore}: the vehicle may land "
+                                                  f"FS_GCS_TIMEOUT s after we stop")
 
     # -- bring-up ------------------------------------------------------------------------
 
@@ -785,6 +819,7 @@ class VehicleState:
         if found is None:
             raise ParameterFailed(name, "the vehicle has no such parameter")
         current, ptype = found
+        self._param_types[name] = ptype
         if abs(current - value) > PARAM_TOLERANCE:
             yield from self._set_param(name, value, ptype)
             back = yield from self._read_param(name)

@@ -510,9 +510,11 @@ def test_the_safe_state_sticks_when_the_vehicle_reports_its_mode_at_once(mode: s
     commanded = len(bench.commands(mavlink.MAV_CMD_DO_SET_MODE))
     stop = bench.state.safe_stop(mode, 0.5, bench.t)
     bench.fly_until(lambda: stop.done, 1.0, "safe stop")
-    bench.state.stop()  # the daemon cancels the driver once the safe stop is done
-    bench.run(3.0)
-    assert stop.result == want and bench.vehicle.mode == want
+    bench.state.stop()  # the daemon cancels the driver once the safe stop is done: no more HEARTBEATs
+    bench.run(8.0)  # longer than FS_GCS_TIMEOUT: the failsafe was handed back, so it does not land
+    assert stop.result == want and bench.vehicle.mode == want and not bench.vehicle.failsafe
+    assert (bench.vehicle.params["FS_GCS_ENABLE"], bench.vehicle.params["MAV_GCS_SYSID"]) == (0, 255)
+    assert bench.log.events("vehicle_failsafe_restored")
     modes = [m.param2 for m in bench.commands(mavlink.MAV_CMD_DO_SET_MODE)[commanded:]]
     assert modes == [CopterMode[want]]  # the safe state's command, and nothing after it
     assert bench.state.counters.mode_fallbacks == 0 and not bench.log.events("vehicle_mode_fallback")
