@@ -49,6 +49,7 @@ class StartGate:
     provisional: int | None
     pending: bool = True
     saw_airborne: bool = False
+    airborne_at_start: bool | None = None  # the own vehicle at the first sample: a restarted agent finds it flying
     begun_s: float | None = None  # first tick, for a UAV that hears nobody
 
     def first_heard(self, modes: list[int], ground: int) -> None:
@@ -62,7 +63,14 @@ class StartGate:
             self.begun_s = now
         return self.pending and (settled or (not heard_anyone and now - self.begun_s >= wait_s))
 
-    def decide(self, own_airborne: bool) -> int | None:
+    def first_sample(self, airborne: bool) -> None:
+        """The own vehicle's first report. Its state then, not at the decision, is what counts:
+        a vehicle driver may arm and take off while the gate waits to settle (a real
+        autopilot's bring-up), and that UAV still started with the swarm."""
+        if self.airborne_at_start is None:
+            self.airborne_at_start = airborne
+
+    def decide(self) -> int | None:
         """The target to start on: the mission file's when the swarm starts together, else None."""
         self.pending = False
-        return self.provisional if not (own_airborne or self.saw_airborne) else None
+        return self.provisional if not (self.airborne_at_start or self.saw_airborne) else None

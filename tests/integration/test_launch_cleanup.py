@@ -38,12 +38,12 @@ cruise_speed_mps = 5.0
 [[targets]]
 id = 0
 priority = 1
-points = [[0, 20]]
+points = [[0, 40]]
 
 [[targets]]
 id = 1
 priority = 3
-points = [[20, 20]]
+points = [[40, 40]]
 
 [[uavs]]
 id = 1
@@ -52,7 +52,7 @@ target = 0
 
 [[uavs]]
 id = 2
-home = [20, 0]
+home = [40, 0]
 target = 1
 """
 
@@ -193,8 +193,8 @@ def test_insert_starts_the_agent_at_its_time(tmp_path: Path) -> None:
     """A UAV with an ``insert`` event gets its agent process only then, and takes the free target."""
     # inserted at 5 s, the agent holds the free target about 12 s later: 40 s leave a loaded
     # machine (a slow process start) room before the run ends
-    text = SCENARIO.format(duration=40).replace("[[uavs]]\nid = 2\nhome = [20, 0]\ntarget = 1\n", "")
-    text += '\n[[uavs]]\nid = 2\nhome = [20, 0]\n\n[[events]]\nat_s = 5\naction = "insert"\nuav = 2\n'
+    text = SCENARIO.format(duration=40).replace("[[uavs]]\nid = 2\nhome = [40, 0]\ntarget = 1\n", "")
+    text += '\n[[uavs]]\nid = 2\nhome = [40, 0]\n\n[[events]]\nat_s = 5\naction = "insert"\nuav = 2\n'
     scn = tmp_path / "insert.toml"
     scn.write_text(text)
     run = tmp_path / "run"
