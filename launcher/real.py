@@ -183,6 +183,8 @@ class RealRun:
         self.awaiting_start: dict[int, float] = {}  # agents started mid-run (scenario s), until their first status
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((HOST, 0))
+        self.swarm_key, self.vehicle_key = out / "swarm.key", out / "vehicle.key"
+        self.keys = None
 
     # -- start-up ----------------------------------------------------------------------
     def start(self) -> None:
@@ -190,6 +192,7 @@ class RealRun:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "tlogs").mkdir(exist_ok=True)
         (self.out / "faults.jsonl").unlink(missing_ok=True)
+        self._make_keys()
         self._retry(self._start_sitl, lambda: self.ports.move_sitl(len(self.uavs)))
         self._retry(self._start_medium, self.ports.move_medium)
         self._start_control()
@@ -250,7 +253,8 @@ class RealRun:
         argv = [_bin("uav-sitl"), "--ids", ",".join(str(self.sysids[u]) for u in self.uavs), f"--homes={homes}",
                 f"--origin={o.lat},{o.lon},{o.alt}", "--base-port", str(self.ports.sitl_base),
                 "--control", f"{HOST}:{self.ports.sitl_control}", "--tlog-dir", str(self.out / "tlogs"),
-                "--boot-delay", str(BOOT_DELAY_S), "--no-udp", "--seed", str(self.seed)]
+                "--boot-delay", str(BOOT_DELAY_S), "--no-udp", "--seed", str(self.seed),
+                "--signing-key", str(self.vehicle_key)]
         argv += [f"--param={name}={value}" for name, value in SITL_PARAMS.items()]
         child = self.sup.spawn("uav-sitl", argv, self.out / "sitl.log")
         self._wait("uav-sitl ready", lambda: self._sitl_ready(), [child])
@@ -285,7 +289,8 @@ class RealRun:
         argv = [_bin("uav-agent"), "--id", str(uav), "--mavlink", f"tcp:{HOST}:{self.ports.sitl_base + 10 * i}",
                 "--mission", str(self.out / "scenario.toml"), "--peers", f"{HOST}:{self.ports.medium_listen}",
                 "--bind", f"{HOST}:{self.ports.heartbeat[uav]}", "--status", f"{HOST}:{self.ports.status[uav]}",
-                "--log-format", "json", "--log-file", str(self.out / f"agent-{uav}.log")]
+                "--log-format", "json", "--log-file", str(self.out / f"agent-{uav}.log"),
+                "--key-file", str(self.swarm_key), "--vehicle-key-file", str(self.vehicle_key)]
         self.agents[uav] = self.sup.spawn(f"uav-agent {uav}", argv, self.out / f"agent-{uav}.stderr")
         if self.t0 is not None:
             self.awaiting_start[uav] = self.now()
@@ -329,13 +334,28 @@ class RealRun:
                 out[reply["uav"]] = reply
         return out
 
+    def _make_keys(self) -> None:
+        """Keys on by default: a fresh swarm key and vehicle signing key per run (run dir, mode 0600)."""
+        from agent.keys import generate_key_file, load_key_file
+
+        for path in (self.swarm_key, self.vehicle_key):
+            path.unlink(missing_ok=True)
+            generate_key_file(path)
+        self.keys = load_key_file(self.swarm_key)
+
+    def rtl_request(self) -> bytes:
+        """An rtl request for an agent's status socket, signed with the run's swarm key."""
+        from agent.keys import signed_request
+
+        return json.dumps(signed_request(self.keys, {"op": "rtl"})).encode()
+
     def command_rtl(self, uav: int) -> bool:
         """Ask an agent to return to launch (its status socket's ``rtl`` op); a few tries over UDP."""
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.settimeout(0.5)
             for _ in range(5):
                 try:
-                    s.sendto(b'{"op":"rtl"}', (HOST, self.ports.status[uav]))
+                    s.sendto(self.rtl_request(), (HOST, self.ports.status[uav]))
                     if json.loads(s.recvfrom(65536)[0]).get("ok"):
                         return True
                 except (OSError, json.JSONDecodeError):
@@ -353,7 +373,7 @@ class RealRun:
         if isinstance(e, EndEvent):
             self.ended = True
             for u in self.frozen:  # queued in its socket: it goes home once thawed
-                self._sock.sendto(b'{"op":"rtl"}', (HOST, self.ports.status[u]))
+                self._sock.sendto(self.rtl_request(), (HOST, self.ports.status[u]))
             failed = [u for u in self.agents if u not in self.frozen | self.crashed and not self.command_rtl(u)]
             if failed:
                 self._log(f"end: no reply to rtl from {failed}")
