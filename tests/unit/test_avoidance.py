@@ -319,7 +319,7 @@ def situations(draw):
                 others_ids=ids, others_pos=others_pos, others_vel=others_vel, obstacles=obstacles)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=4 * settings.default.max_examples, deadline=None)
 @given(situations())
 def test_output_is_finite_and_within_max_speed(case):
     out = choose_velocity(params=PARAMS, **case)
@@ -328,7 +328,7 @@ def test_output_is_finite_and_within_max_speed(case):
     assert math.hypot(out[0], out[1]) <= PARAMS.max_speed_mps
 
 
-@settings(max_examples=500, deadline=None)
+@settings(max_examples=5 * settings.default.max_examples, deadline=None)
 @given(situations())
 def test_few_and_vectorized_paths_give_the_same_step(case):
     """A handful of inputs runs in plain floats, a crowd in numpy: the same half-planes, the same answer."""

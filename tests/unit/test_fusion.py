@@ -78,7 +78,7 @@ def test_table_is_bounded():
 entry_st = st.tuples(st.integers(2, 8), st.integers(1, 30), st.booleans())
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=2 * settings.default.max_examples, deadline=None)
 @given(st.lists(st.lists(entry_st, min_size=1, max_size=6), min_size=1, max_size=6))
 def test_batch_fusion_equals_one_datagram_at_a_time(datagrams):
     """Fusion is order-free: a whole batch fuses to the same table as sequential merges."""
@@ -127,7 +127,7 @@ def reference_merge(model: dict, own: int, capacity: int, entries: list, max_gps
 datagram_st = st.lists(st.tuples(st.integers(1, 9), st.integers(0, 12), st.booleans()), min_size=1, max_size=8)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=3 * settings.default.max_examples, deadline=None)
 @given(st.lists(datagram_st, min_size=1, max_size=8), st.integers(2, 9), st.integers(6, 12))
 def test_merge_matches_algorithm_1_written_plainly(datagrams, capacity, max_gps):
     """Every path of the merge (fresh, stale, unseen, future, full, LOST at equal time) keeps Algorithm 1."""

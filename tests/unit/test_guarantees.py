@@ -5,7 +5,6 @@ Swarms are random in size, layout, priorities, latency (up to 3T), jitter and lo
 """
 from __future__ import annotations
 
-import os
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -63,7 +62,7 @@ def check_steady_state(sw, prios, victim, restored):
 
 
 # benchmarks/soak_guarantees.sh runs this with thousands of swarms
-@settings(max_examples=int(os.environ.get("GUARANTEE_EXAMPLES", "100")), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])  # examples: the profile (tests/conftest.py)
 @given(swarms())
 def test_contention_guarantees_on_random_swarms(case):
     scn, ids, prios, restore = case
@@ -87,7 +86,7 @@ def test_contention_guarantees_on_random_swarms(case):
     check_steady_state(sw, prios, victim, restore)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=max(1, settings.default.max_examples // 4), deadline=None)
 @given(st.lists(st.integers(1, 60000), min_size=2, max_size=2, unique=True), st.floats(0.0, 0.4), st.integers(0, 1000))
 def test_equal_costs_smallest_id_goes_first(pair, latency, seed):
     """Lemma 4.3.4: two mirror-image contenders, exactly equal costs: the smaller ID takes it."""

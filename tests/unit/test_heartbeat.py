@@ -82,7 +82,7 @@ def test_first_entry_must_be_the_sender():
         hb.decode(bytes(data))
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=3 * settings.default.max_examples, deadline=None)
 @given(st.binary(max_size=1500))
 def test_random_bytes_raise_only_the_typed_error(data):
     try:
@@ -92,7 +92,7 @@ def test_random_bytes_raise_only_the_typed_error(data):
     assert np.isfinite(dg.entries["f"]).all()
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=3 * settings.default.max_examples, deadline=None)
 @given(st.integers(0, 200), st.integers(0, 255), st.integers(0, 7))
 def test_single_bit_flips_never_escape_as_other_errors(pos, byte, bit):
     data = bytearray(_valid())
@@ -140,7 +140,7 @@ _BAD_NAN = bytearray(_GOOD[0])
 struct.pack_into("<f", _BAD_NAN, hb.HEADER_LEN + 8, float("nan"))
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=3 * settings.default.max_examples, deadline=None)
 @given(st.lists(st.tuples(st.integers(0, 7), st.sampled_from(["ok", "flip", "nan", "repeat", "cut", "reserved", "unled"]),
                           st.integers(0, 300), st.integers(0, 7)), max_size=12))
 def test_a_batch_decodes_like_each_datagram_alone(plan):

@@ -22,7 +22,7 @@ from tests.unit.wire import T0, entries, signed
 KEY_A = bytes(range(1, 33))
 KEY_B = bytes(range(101, 133))
 KEY_X = bytes(range(201, 233))  # an outsider's key
-HYP = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+HYP = settings(max_examples=settings.default.max_examples * 150 // 100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def verifier(keys=None, **kw):
@@ -426,7 +426,7 @@ def test_a_member_flooding_forged_ids_is_bounded_by_max_swarm_size():
 # -- fuzzing the decoder and the MAVLink intake ----------------------------------------------
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=3 * settings.default.max_examples, deadline=None)
 @given(st.binary(max_size=3000), st.integers(128, 65000))
 def test_decoder_raises_only_its_own_error(data, budget):
     try:
@@ -442,7 +442,7 @@ def _header_with(data: bytes) -> bytes:
     return struct.pack("<2sB", hb.MAGIC, hb.VERSION) + data
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=3 * settings.default.max_examples, deadline=None)
 @given(st.binary(max_size=1400))
 def test_decoder_past_the_magic_raises_only_its_own_error(data):
     try:
@@ -506,7 +506,7 @@ def test_mavlink_timestamps_follow_the_clock_in_10us_units_since_2015():
     assert int.from_bytes(cmd(tx)[-12:-6], "little") > ts
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=2 * settings.default.max_examples, deadline=None)
 @given(st.lists(st.binary(max_size=300), max_size=6))
 def test_mavlink_intake_with_signing_survives_garbage(chunks):
     tx, rx = mav_pair(KEY_A, KEY_A)
@@ -519,7 +519,7 @@ def test_mavlink_intake_with_signing_survives_garbage(chunks):
     assert any(m.get_type() == "COMMAND_LONG" for m in rx.parse_buffer(good) or [])
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=2 * settings.default.max_examples, deadline=None)
 @given(st.lists(st.binary(max_size=400), max_size=5), st.booleans())
 def test_vehicle_driver_intake_never_raises(chunks, keyed):
     from agent.vehicle.driver import ConnectionSpec, VehicleDriver

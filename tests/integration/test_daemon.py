@@ -12,15 +12,12 @@ from agent.cli import parse_options
 from agent.daemon import Daemon
 from agent.transport.udp import MAX_DRAIN_DATAGRAMS
 from agent.vehicle.driver import VehicleSample as DriverSample
+from conftest import free_udp_port
 from tests.unit.wire import signed
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _daemon(port: int) -> Daemon:
