@@ -82,6 +82,7 @@ class StubbornAutopilot:
         conn.settimeout(0.05)
         mode = 0
         next_tx = 0.0
+        params: dict[str, float] = {}
 
         def send(msg) -> None:
             conn.sendall(msg.pack(out))
@@ -97,6 +98,9 @@ class StubbornAutopilot:
             except OSError:
                 return
             for m in parser.parse_buffer(data) or []:
+                if m.get_type() in ("PARAM_REQUEST_READ", "PARAM_SET"):  # the failsafe set-up: a parameter store
+                    params[m.param_id] = getattr(m, "param_value", params.get(m.param_id, 0.0))
+                    send(out.param_value_encode(m.param_id.encode(), params[m.param_id], 9, 1, 65535))
                 if m.get_type() != "COMMAND_LONG":
                     continue
                 if m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
