@@ -23,7 +23,8 @@ from agent.protocol.contingency import LAND_SWITCH_MAX_SPEED_MPS
 from agent.protocol.detection import LostClaims, SelfWatch, own_echoes, suspect_stale
 from agent.protocol.events import Event, EventKind, FlightPhase, SetpointKind
 from agent.protocol.fusion import HeartbeatTable
-from agent.protocol.heartbeat import COST, NONE_ID, VX, VZ, Mode, Status, X, Y, Z
+from agent.protocol.heartbeat import COST, NONE_ID, VX, VY, VZ, Mode, Status, X, Y, Z
+from agent.protocol.keepout import KeepOut, KeepOutParams, Silent, hold_point, keepouts, occupied, standoff_goal
 from agent.protocol.mission import Mission, TargetTracker
 from agent.protocol.recovery import Recovery, StartGate
 from agent.protocol.replacement import Peer, Replacement
@@ -34,6 +35,7 @@ STALE_ENTRY_PERIODS = 60  # an entry stamped more than this many Δ in our past 
 _CUT_OFF = int(Status.CUT_OFF)
 _GONE = _LOST | _CUT_OFF
 _RTL = int(Mode.RTL)
+_SAFE_HOLD = int(Mode.SAFE_HOLD)
 _NO_IDS = np.empty(0, dtype=int)
 _NO_ROWS = np.empty((0, 3))
 _NO_OBSTACLES = np.empty((0, 3))
@@ -139,7 +141,16 @@ class Agent:
         )
         self._autopilot = GuidedCopter(max_speed_mps=config.cruise_speed_mps)
         self._fastest = GuidedCopter()  # how fast any airframe of the swarm may fly, for reach bounds
-        self._climb_out_s = 2 * config.lost_after_s + config.layer_separation_m / config.climb_rate_mps
+        self._keep = KeepOutParams(
+            heartbeat_period_s=config.heartbeat_period_s, lost_after_s=config.lost_after_s,
+            control_period_s=config.control_period_s, mission_altitude_m=mission.altitude_m,
+            safe_altitude_m=config.safe_altitude_m, climb_rate_mps=config.climb_rate_mps,
+            max_speed_mps=max(config.cruise_speed_mps, self._fastest.max_speed_mps), safety_radius_m=config.safety_radius_m,
+            margin_m=config.avoidance_margin_m, layer_separation_m=config.layer_separation_m,
+        )
+        self._rank = {u: k for k, u in enumerate(sorted(mission.homes))}
+        self._keepouts: list[KeepOut] = []  # this tick's keep-out discs of silent UAVs (keepout.py)
+        self._cut_sources: frozenset[int] = frozenset()  # while cut off: the UAVs already lost before we were
         self._obstacles = np.array(mission.obstacles, dtype=float).reshape(-1, 3)
         self._obstacle_list = [tuple(o) for o in self._obstacles.tolist()]
         self._now = 0.0
@@ -326,13 +337,14 @@ class Agent:
         if self._end_at is not None and now >= self._end_at:
             self._go_home(now)
         self._detect(now)
+        self._keepouts = self._silent_keepouts(now)
         self._watch_self(now)
         sp = None
         if self.sample is not None and not self.cut_off and self.start.pending and self.twin is None:
             self._start_target(now)
         if self.sample is not None and not (self.start.pending and not self.sample.airborne):  # undecided: stay on the ground
             fly_to, waiting = self._protocol(now) if self.phase is FlightPhase.MISSION else (None, False)
-            sp = self._avoiding(self._setpoint(fly_to, waiting))
+            sp = self._take_off_gate(self._avoiding(self._setpoint(fly_to, waiting)))
         out = Output(setpoint=sp)
         if self.next_hb is None or now >= self.next_hb:
             out.datagrams = self._heartbeat(now)
@@ -418,10 +430,14 @@ class Agent:
             self._emit(now, EventKind.SELF_CUT_OFF, target=self.target, reason=why)
             self._drop_target()
             self.recovery.finish()
-            self.hold_xy = self._xy()
+            self._cut_sources = self._lost_before_cut()
+            self._keepouts = self._silent_keepouts(now)
+            self.hold_xy = self._hold_point()
             self.layer_z = self.cfg.safe_altitude_m
         elif not cut and self.cut_off:
             self.cut_off = False
+            self._cut_sources = frozenset()
+            self.layer_z = self.mission.altitude_m  # recover at the mission altitude, come down where it is clear
             if self.phase is FlightPhase.SAFE_HOLD:
                 self.phase = FlightPhase.MISSION
             self._emit(now, EventKind.RECONNECTED)
@@ -468,9 +484,24 @@ class Agent:
         return any(t.priority < tier and tid not in held_set and tid != self.target for tid, t in self.mission.targets.items())
 
     def _peers(self) -> tuple[Peer, list[Peer]]:
-        x, y = self._xy()
+        x, y = self._at_standoff(*self._xy())
         me = Peer(self.id, x, y, self.target, self.replacement.want, self._cost(), self.mission.tier_of(self.target), True)
         return me, self._live_peers()
+
+    def _at_standoff(self, x: float, y: float) -> tuple[float, float]:
+        """Where the contention sees us: at the target's edge (arrival radius out) when we wait at
+        the standoff of a keep-out over the contended target, so the contention completes as
+        it would on arrival and the target is ours while its last holder clears; else here."""
+        want = self.replacement.want
+        if want is None or not self._keepouts:
+            return x, y
+        rx, ry = self.mission.targets[want].reference
+        gx, gy = standoff_goal(rx, ry, self.mission.altitude_m, (x, y), self._keepouts, self._keep)
+        if (gx, gy) == (rx, ry) or math.hypot(gx - x, gy - y) > self.cfg.arrival_radius_m:
+            return x, y
+        d = math.hypot(x - rx, y - ry)
+        k = self.cfg.arrival_radius_m / d if d > 1e-9 else 0.0
+        return rx + (x - rx) * k, ry + (y - ry) * k
 
     def _of_table(self, name: str, build: Callable[[], Any], *also: Any) -> Any:
         """``build()``, made again only when the table changes (its version or its row count)
@@ -548,6 +579,11 @@ class Agent:
             x, y = self._xy()
             fast = self.sample is not None and math.hypot(self.sample.vx, self.sample.vy) > LAND_SWITCH_MAX_SPEED_MPS
             if self.phase is FlightPhase.RETURNING and (math.hypot(hx - x, hy - y) > self.cfg.arrival_radius_m or fast):
+                if self.cut_off:  # blind: home on the altitude slot of our rank, climbed to over here
+                    alt = self._keep.slot_altitude_m(self._rank.get(self.id, len(self._rank)))
+                    if self.sample is not None and self.sample.z < alt - 1.0:
+                        cx, cy = self.hold_xy or (x, y)
+                        return Setpoint(SetpointKind.GOTO, cx, cy, alt, speed=speed)
                 return Setpoint(SetpointKind.GOTO, hx, hy, alt, speed=speed)  # LAND only over home and slow: it lands where it starts
             self.phase = FlightPhase.LANDING  # once over home, land whatever drifts: never climb back up
             return Setpoint(SetpointKind.LAND, hx, hy, 0.0, speed=speed)
@@ -573,8 +609,12 @@ class Agent:
         s = self.sample
         if not self.cfg.avoidance_enabled or sp.kind is not SetpointKind.GOTO or s is None or not s.airborne:
             return sp
-        if s.z - sp.z > self.cfg.layer_separation_m / 2 and self._layer_occupied(s.x, s.y, sp.z):
-            sp = replace(sp, z=s.z)  # velocity obstacles are horizontal: enter a layer only where it is clear
+        if abs(s.z - sp.z) > self.cfg.layer_separation_m / 2 and self._layer_occupied(s.x, s.y, sp.z):
+            sp = replace(sp, z=s.z)  # velocity obstacles are horizontal: enter a layer (up or down) only where it is clear
+        if self._keepouts:
+            gx, gy = standoff_goal(sp.x, sp.y, sp.z, (s.x, s.y), self._keepouts, self._keep)
+            if gx != sp.x or gy != sp.y:
+                sp = replace(sp, x=gx, y=gy)  # the goal may still hold a silent UAV: wait at the edge of its keep-out
         want = self._autopilot.approach_velocity((s.x, s.y, s.z), (sp.x, sp.y, sp.z), sp.speed)
         desired = want[:2]
         ids, pos, vel = self._neighbours(s, desired)
@@ -673,11 +713,8 @@ class Agent:
             if (x - sx) ** 2 + (y - sy) ** 2 > r2 or abs(z - sz) > layer:
                 continue
             age = (now_us - g) / US
-            lost = st & _LOST
-            if age > (self._climb_out_s if lost else self._lost_s):
-                continue
-            if lost:
-                vx = vy = vz = 0.0
+            if st & _LOST or age > self._lost_s:
+                continue  # a lost UAV is a keep-out volume (keepout.py), not a neighbour
             a = max(age, 0.0)
             row = (uav, x + vx * a, y + vy * a, z + vz * a, vx, vy, vz)
             rows.append(row)
@@ -689,14 +726,12 @@ class Agent:
     def _neighbours_many(self, t: HeartbeatTable, f: np.ndarray, idx: np.ndarray, s: VehicleSample, desired: tuple[float, float], within: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The same selection as the scalar loop above, vectorized for crowded neighbourhoods."""
         age = (self._now * US - t.gps[idx].astype(np.float64)) / US
-        lost = (t.status[idx] & _LOST) != 0
-        keep = np.where(lost, age <= self._climb_out_s, age <= self._lost_s)
-        idx, age, lost = idx[keep], np.maximum(age[keep], 0.0), lost[keep]
+        keep = ((t.status[idx] & _LOST) == 0) & (age <= self._lost_s)  # lost UAVs are keep-outs (keepout.py)
+        idx, age = idx[keep], np.maximum(age[keep], 0.0)
         if len(idx) == 0:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
         fo = f[idx].astype(np.float64)
         vel = fo[:, VX : VZ + 1]
-        vel[lost] = 0.0
         pos = fo[:, X : Z + 1] + vel * age[:, None]
         px, py = pos[:, 0] - s.x, pos[:, 1] - s.y
         wx, wy = vel[:, 0] - desired[0], vel[:, 1] - desired[1]
@@ -707,7 +742,9 @@ class Agent:
         return t.uav[idx].astype(int), pos, vel
 
     def _layer_occupied(self, x: float, y: float, z: float) -> bool:
-        """A live, fresh UAV on the layer at z within contact distance of (x, y)."""
+        """A keep-out, or a live, fresh UAV, on the layer at z within contact distance of (x, y)."""
+        if self._keepouts and occupied(x, y, z, self._keepouts, self._keep):
+            return True
         t = self.table
         n = t.n
         if n == 0:
@@ -720,13 +757,87 @@ class Agent:
         return bool((near & ((t.status[:n] & _LOST) == 0) & (age <= self.cfg.lost_after_s)).any())
 
     def _near_obstacles(self, s: VehicleSample) -> np.ndarray:
+        """The mission's obstacles near us, and the keep-outs on our layer as obstacles of
+        radius r_k + r (the silent UAV's own protected radius on top of its disc)."""
         o = self._obstacles
-        if len(o) == 0:
+        if len(o) == 0 and not self._keepouts:
             return o
         p = self._avoid
         within = p.obstacle_time_horizon_s * self.cfg.cruise_speed_mps + 1.0 + p.safety_radius_m + p.margin_m
-        near = [k for k, (x, y, r) in enumerate(self._obstacle_list) if math.hypot(x - s.x, y - s.y) - r <= within]
-        return o[near] if near else _NO_OBSTACLES
+        near = [o[k] for k, (x, y, r) in enumerate(self._obstacle_list) if math.hypot(x - s.x, y - s.y) - r <= within]
+        for k in self._keepouts:
+            r = k.r + p.safety_radius_m
+            if k.on_layer(s.z, p.layer_separation_m) and math.hypot(k.x - s.x, k.y - s.y) - r <= within:
+                near.append(np.array((k.x, k.y, r)))
+        return np.array(near) if near else _NO_OBSTACLES
+
+    # -- silent UAVs -----------------------------------------------------------------
+    def _silent_keepouts(self, now: float) -> list[KeepOut]:
+        """The keep-out discs of every lost UAV now (keepout.py); while we are cut off, only of
+        those lost before we were (we hold everyone lost then, and see nobody)."""
+        t = self.table
+        n = t.n
+        if n == 0 or not (t.any_lost or self._cut_sources):
+            return []
+        lost = np.nonzero((t.status[:n] & _LOST) != 0)[0]
+        if self.cut_off or self._cut_sources:
+            lost = np.array([i for i in lost.tolist() if int(t.uav[i]) in self._cut_sources], dtype=int)
+        if len(lost) == 0:
+            return []
+        rows, mission = t.rows, self.mission
+        silent = []
+        for i in lost.tolist():
+            uav, st, mode = int(t.uav[i]), int(t.status[i]), int(rows["mode"][i])
+            x, y, z, vx, vy = (float(v) for v in t.f[i, [X, Y, Z, VX, VY]])
+            silent.append(Silent(
+                uav, x, y, z, vx, vy, now - int(t.fresh_us[i]) / US, int(t.gps[i]),
+                cut_off=bool(st & _CUT_OFF) or mode == _SAFE_HOLD, homebound=mode == _RTL,
+                home=mission.homes.get(uav, (x, y)), rank=self._rank.get(uav, len(self._rank)),
+            ))
+        return keepouts(silent, self._keep, ended=self.phase.homebound)
+
+    def _lost_before_cut(self) -> frozenset[int]:
+        """At our cut-off: the UAVs already lost, silent since before we last heard anyone."""
+        heard = self.watch.last_heard_s
+        t, n = self.table, self.table.n
+        if heard is None or n == 0:
+            return frozenset()
+        before = int((heard - self.cfg.heartbeat_period_s) * US)
+        lost = ((t.status[:n] & _LOST) != 0) & (t.fresh_us[:n] < before)
+        return frozenset(int(u) for u in t.uav[:n][lost].tolist())
+
+    def _hold_point(self) -> tuple[float, float]:
+        """Where we hold on the safe layer once cut off: over here, or pushed clear of the safe-layer
+        holds of the UAVs cut off before us (keepout.hold_point, the rule everyone predicts us by)."""
+        x, y = self._xy()
+        held = [k for k in self._keepouts if k.z_hi >= self.cfg.safe_altitude_m]
+        return hold_point(x, y, held, self._keep, self.mission.homes.get(self.id, (x, y)))
+
+    def _take_off_gate(self, sp: Setpoint | None) -> Setpoint | None:
+        """On the ground, no take-off while the layer above may be entered by a live UAV before we
+        are through it, or holds a keep-out: the take-off is vertical and cannot avoid anyone."""
+        s = self.sample
+        if sp is None or s is None or s.airborne or sp.kind is not SetpointKind.GOTO or not self.cfg.avoidance_enabled:
+            return sp
+        if sp.z <= self.cfg.layer_separation_m / 2 or not self._climb_blocked(s.x, s.y, sp.z):
+            return sp
+        self.counters["take_off_held"] += 1
+        return None
+
+    def _climb_blocked(self, x: float, y: float, z: float) -> bool:
+        """A keep-out on the layer at z over (x, y), or a live UAV of that layer whose course comes
+        within contact distance (plus a margin) of (x, y) before a climb from the ground is through it."""
+        if self._keepouts and occupied(x, y, z, self._keepouts, self._keep):
+            return True
+        p = self._avoid
+        horizon = z / self.cfg.climb_rate_mps + self._keep.time_margin_s
+        within = 2 * (p.safety_radius_m + p.margin_m) + p.margin_m
+        for _uav, ox, oy, oz, vx, vy, _vz, st, g in self._table_rows():
+            if st & _LOST or abs(oz - z) >= self.cfg.layer_separation_m or (self._now * US - g) / US > self._lost_s:
+                continue
+            if _conflict(ox - x, oy - y, vx, vy, horizon, within):
+                return True
+        return False
 
     def mode(self) -> Mode:
         """The heartbeat's mode field: the flight phase, and within the mission what the protocol is at."""
