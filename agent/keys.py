@@ -8,13 +8,12 @@ found there but unusable is an error, never a silent fall-back to no key.
 from __future__ import annotations
 
 import os
-import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from agent.protocol.auth import SwarmKeys, sign_request
-from mavkit import keyfile
+from agent.protocol.auth import SwarmKeys
+from mavkit import control_auth, keyfile
 
 KEY_ENV = "UAV_SWARM_KEY_FILE"
 KEY_PATHS = (Path("/etc/uav-swarm/swarm.key"), Path("~/.config/uav-swarm/swarm.key"))
@@ -49,9 +48,7 @@ def find_key_file(explicit: str | None, env: Mapping[str, str] | None = None,
 def signed_request(keys: SwarmKeys | None, req: dict[str, Any]) -> dict[str, Any]:
     """A control request as a client sends it: tagged with the wall clock and a fresh nonce
     when there is a key, as it is otherwise."""
-    if keys is None:
-        return dict(req)
-    return sign_request(keys, req, time.time(), os.urandom(12).hex())
+    return control_auth.signed_now(keys, req)
 
 
 generate_key_file = keyfile.generate_key_file

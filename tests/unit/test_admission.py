@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from agent.protocol import heartbeat as hb
-from agent.protocol.auth import OwnSends, RequestVerifier, SwarmKeys, Tagger, Verifier, sign_request
+from agent.protocol.auth import OwnSends, SwarmKeys, Tagger, Verifier
 from agent.protocol.core import Agent, VehicleSample
 from agent.protocol.fusion import MAX_ABS, HeartbeatTable
+from mavkit.control_auth import RequestVerifier, sign_request
 from tests.unit.test_core import T0, exchange, pair
 from tests.unit.wire import entries
 
@@ -254,7 +255,7 @@ def test_own_sends_tells_ours_from_a_twins():
 
 def test_signed_control_requests_refuse_replays_and_strangers():
     keys = SwarmKeys.single(os.urandom(32), 4)
-    v = RequestVerifier(keys)
+    v = RequestVerifier(keys.accepted)
     req = sign_request(keys, {"op": "rtl"}, 1000.0, "n1")
     assert v.check(req, 1000.5) is None
     assert v.check(req, 1001.0) == "replay"
