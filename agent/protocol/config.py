@@ -7,6 +7,7 @@ of small multicopters elsewhere; docs/protocol.md explains each choice.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -16,29 +17,29 @@ MIN_SLACK_HEARTBEATS = 3  # below this, false losses under radio loss rise by or
 class ProtocolConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    heartbeat_period_s: float = Field(1.0, gt=0, le=60, description="T: period of heartbeat broadcast")
-    lost_after_periods: float = Field(4.0, ge=1, le=100, description="Δ/T: a UAV is lost after Δ = this × T without fresh information")
-    distance_tolerance_m: float = Field(2.0, ge=0, le=1000, description="Δd: tolerance of the nearest-UAV distance check (above GPS error)")
-    conflict_time_interval_s: float = Field(2.0, ge=0, le=600, description="time_interval: wait per rank among equal-cost contenders")
-    contention_settle_periods: float = Field(2.0, ge=0, le=100, description="a new contender holds still this many T so rivals' costs reach it before ranks are set")
-    safe_altitude_m: float = Field(75.0, gt=0, le=1000, description="height a cut-off UAV climbs to and holds")
-    climb_rate_mps: float = Field(2.5, gt=0, le=20, description="climb rate of a cut-off UAV leaving its layer (ArduCopter WPNAV_SPEED_UP)")
-    cruise_speed_mps: float = Field(5.0, gt=0, le=50, description="horizontal speed to targets")
-    arrival_radius_m: float = Field(3.0, gt=0, le=100, description="a UAV is at a target point within this horizontal distance")
-    control_period_s: float = Field(0.2, gt=0, le=10, description="period of the protocol/control tick")
+    heartbeat_period_s: float = Field(default=1.0, gt=0, le=60, description="T: period of heartbeat broadcast")
+    lost_after_periods: float = Field(default=4.0, ge=1, le=100, description="Δ/T: a UAV is lost after Δ = this × T without fresh information")
+    distance_tolerance_m: float = Field(default=2.0, ge=0, le=1000, description="Δd: tolerance of the nearest-UAV distance check (above GPS error)")
+    conflict_time_interval_s: float = Field(default=2.0, ge=0, le=600, description="time_interval: wait per rank among equal-cost contenders")
+    contention_settle_periods: float = Field(default=2.0, ge=0, le=100, description="a new contender holds still this many T so rivals' costs reach it before ranks are set")
+    safe_altitude_m: float = Field(default=75.0, gt=0, le=1000, description="height a cut-off UAV climbs to and holds")
+    climb_rate_mps: float = Field(default=2.5, gt=0, le=20, description="climb rate of a cut-off UAV leaving its layer (ArduCopter WPNAV_SPEED_UP)")
+    cruise_speed_mps: float = Field(default=5.0, gt=0, le=50, description="horizontal speed to targets")
+    arrival_radius_m: float = Field(default=3.0, gt=0, le=100, description="a UAV is at a target point within this horizontal distance")
+    control_period_s: float = Field(default=0.2, gt=0, le=10, description="period of the protocol/control tick")
     fusion_period_s: float | None = Field(
-        None, ge=0, le=60,
+        default=None, ge=0, le=60,
         description="received heartbeats are fused on the first tick at least this long after the last fusion "
         "(less a tenth of a tick), and at once when a timeout falls due; none: T/2",
     )
-    datagram_budget_bytes: int = Field(1400, ge=128, le=65000, description="largest heartbeat datagram; bigger tables are split")
-    max_swarm_size: int = Field(256, ge=1, le=4096, description="bound on the peer table (memory and CPU bound under floods)")
-    max_clock_skew_s: float = Field(2.0, ge=0, le=3600, description="bound on how far UAV clocks disagree: entries stamped further than this in our future are refused and counted")
-    expected_latency_s: float = Field(0.0, ge=0, le=10, description="one-way radio delay plus jitter the deployment expects: only checked against Δ (slack), never used to decide")
-    safety_radius_m: float = Field(15.0, ge=0, le=1000, description="avoidance: each UAV's protected radius (pairs keep 2× this)")
-    avoidance_margin_m: float = Field(3.0, ge=0, le=100, description="avoidance: added to the safety radius for lag and heartbeat age (contact = 2 × (radius + margin))")
-    layer_separation_m: float = Field(10.0, ge=0, le=1000, description="avoidance: UAVs further apart vertically are on other layers")
-    avoidance_enabled: bool = Field(True, description="fly velocity-obstacle-safe velocities instead of straight setpoints")
+    datagram_budget_bytes: int = Field(default=1400, ge=128, le=65000, description="largest heartbeat datagram; bigger tables are split")
+    max_swarm_size: int = Field(default=256, ge=1, le=4096, description="bound on the peer table (memory and CPU bound under floods)")
+    max_clock_skew_s: float = Field(default=2.0, ge=0, le=3600, description="bound on how far UAV clocks disagree: entries stamped further than this in our future are refused and counted")
+    expected_latency_s: float = Field(default=0.0, ge=0, le=10, description="one-way radio delay plus jitter the deployment expects: only checked against Δ (slack), never used to decide")
+    safety_radius_m: float = Field(default=15.0, ge=0, le=1000, description="avoidance: each UAV's protected radius (pairs keep 2× this)")
+    avoidance_margin_m: float = Field(default=3.0, ge=0, le=100, description="avoidance: added to the safety radius for lag and heartbeat age (contact = 2 × (radius + margin))")
+    layer_separation_m: float = Field(default=10.0, ge=0, le=1000, description="avoidance: UAVs further apart vertically are on other layers")
+    avoidance_enabled: bool = Field(default=True, description="fly velocity-obstacle-safe velocities instead of straight setpoints")
 
     @property
     def lost_after_s(self) -> float:
@@ -87,7 +88,7 @@ class ProtocolConfig(BaseModel):
                 f"control_period_s {self.control_period_s:g} s) / heartbeat_period_s {self.heartbeat_period_s:g} s⌋ = {n}; "
                 f"expect false losses under radio loss: raise lost_after_periods or lower heartbeat_period_s")
 
-    def summary(self) -> dict:
+    def summary(self) -> dict[str, Any]:
         """Parameters as they appear in a run's summary.json."""
         d = self.model_dump()
         d["lost_after_s"] = self.lost_after_s

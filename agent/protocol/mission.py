@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -25,7 +25,7 @@ class MissionFileError(ProtocolError):
     """A mission file that cannot be used; the message names the file, the field and the problem."""
 
 
-class TargetMode(str, Enum):
+class TargetMode(StrEnum):
     HOVER = "hover"
     PATROL = "patrol"
     ORBIT = "orbit"
@@ -36,14 +36,14 @@ class _Strict(BaseModel):
 
 
 class OriginSpec(_Strict):
-    lat: float = Field(1.2966, ge=-90, le=90)
-    lon: float = Field(103.7764, ge=-180, le=180)
-    alt: float = Field(0.0, ge=-500, le=9000, description="metres AMSL")
+    lat: float = Field(default=1.2966, ge=-90, le=90)
+    lon: float = Field(default=103.7764, ge=-180, le=180)
+    alt: float = Field(default=0.0, ge=-500, le=9000, description="metres AMSL")
 
 
 class MissionSpec(_Strict):
-    altitude_m: float = Field(60.0, gt=0, le=1000, description="flight layer of every UAV on its mission")
-    orbit_points: int = Field(4, ge=3, le=64, description="k: points approximating an orbit (§6 uses 4)")
+    altitude_m: float = Field(default=60.0, gt=0, le=1000, description="flight layer of every UAV on its mission")
+    orbit_points: int = Field(default=4, ge=3, le=64, description="k: points approximating an orbit (§6 uses 4)")
 
 
 class TargetSpec(_Strict):
@@ -52,7 +52,7 @@ class TargetSpec(_Strict):
     priority: int = Field(ge=1, le=255, description="1 is the highest; the paper uses 1 (high) and 3 (low)")
     mode: TargetMode = TargetMode.HOVER
     points: list[tuple[float, float]] = Field(min_length=1, description="hover point, patrol waypoints or orbit centre, metres ENU")
-    radius_m: float = Field(10.0, gt=0, le=10_000, description="orbit radius")
+    radius_m: float = Field(default=10.0, gt=0, le=10_000, description="orbit radius")
 
     @model_validator(mode="after")
     def _points_fit_mode(self) -> TargetSpec:
@@ -66,7 +66,7 @@ class TargetSpec(_Strict):
 class UavSpec(_Strict):
     id: int = Field(ge=0, lt=0xFFFF)
     home: tuple[float, float] = Field(description="take-off point, metres ENU about the origin")
-    target: int | None = Field(None, description="first target; none: the UAV joins unassigned (recovery)")
+    target: int | None = Field(default=None, description="first target; none: the UAV joins unassigned (recovery)")
 
 
 class ObstacleSpec(_Strict):
@@ -77,7 +77,7 @@ class ObstacleSpec(_Strict):
 class MissionFile(_Strict):
     name: str = "mission"
     description: str = ""
-    duration_s: float = Field(600.0, gt=0, le=86_400)
+    duration_s: float = Field(default=600.0, gt=0, le=86_400)
     seed: int = 0
     origin: OriginSpec = OriginSpec()
     mission: MissionSpec = MissionSpec()
@@ -149,8 +149,9 @@ def build_target(spec: TargetSpec, orbit_points: int) -> Target:
             for k in range(orbit_points)
         )
     else:
-        wps = tuple(tuple(p) for p in spec.points)
-    return Target(spec.id, spec.priority, spec.mode, wps, tuple(spec.points[0]), spec.name or f"T{spec.id}")
+        wps = tuple((x, y) for x, y in spec.points)
+    x0, y0 = spec.points[0]
+    return Target(spec.id, spec.priority, spec.mode, wps, (x0, y0), spec.name or f"T{spec.id}")
 
 
 @dataclass(frozen=True)

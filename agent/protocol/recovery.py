@@ -7,6 +7,7 @@ first, through the same auto-replacement logic (as the lowest tier of all).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass
@@ -16,7 +17,7 @@ class Recovery:
     started_at: float = 0.0
     reason: str = ""
 
-    def start(self, now: float, reason: str) -> dict:
+    def start(self, now: float, reason: str) -> dict[str, Any]:
         self.active, self.started_at, self.reason = True, now, reason
         return {"reason": reason}
 
