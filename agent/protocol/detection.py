@@ -15,10 +15,11 @@ answered with a fresh heartbeat instead (``LostClaims``), at most one extra per 
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
+from numpy.typing import NDArray
 
 from agent.protocol.fusion import HeartbeatTable
 from agent.protocol.heartbeat import Status
@@ -26,7 +27,7 @@ from agent.protocol.heartbeat import Status
 _LOST = int(Status.LOST)
 
 
-def suspect_stale(table: HeartbeatTable, now_us: int, lost_after_us: int) -> np.ndarray:
+def suspect_stale(table: HeartbeatTable, now_us: int, lost_after_us: int) -> NDArray[np.uint16]:
     """Task 1: mark every not-yet-lost UAV whose row has not got newer for Δ (our clock); return their IDs."""
     view = table.view
     stale = (now_us - table.fresh_us[: table.n] > lost_after_us) & ((view["status"] & _LOST) == 0)
@@ -34,10 +35,11 @@ def suspect_stale(table: HeartbeatTable, now_us: int, lost_after_us: int) -> np.
         return np.empty(0, np.uint16)
     slots = np.nonzero(stale)[0]
     table.mark_lost(slots)
-    return view["uav"][slots].copy()
+    ids: NDArray[np.uint16] = view["uav"][slots].copy()
+    return ids
 
 
-def own_echoes(entries: np.ndarray, own_id: int, senders: list[int],
+def own_echoes(entries: NDArray[np.void], own_id: int, senders: list[int],
                counts: Callable[[], list[int]] | None) -> list[tuple[int, int, bool]]:
     """(sender, GPS time µs, marked LOST) of every copy of our own entry in datagrams from
     ``senders`` (``counts()`` entries each, end to end). Empty, after one comparison, when
@@ -48,10 +50,11 @@ def own_echoes(entries: np.ndarray, own_id: int, senders: list[int],
     if len(senders) == 1:
         owner = [senders[0]] * len(at)
     else:
-        owner = np.repeat(np.array(senders), counts())[at].tolist()  # type: ignore[misc]
+        assert counts is not None, "the entries of several senders come with their counts"
+        owner = np.repeat(np.array(senders), counts())[at].tolist()
     gps = entries["gps_us"][at].tolist()
     lost = ((entries["status"][at] & _LOST) != 0).tolist()
-    return list(zip(owner, gps, lost))
+    return list(zip(owner, gps, lost, strict=True))
 
 
 @dataclass

@@ -25,6 +25,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 import numpy as np
+from numpy.typing import NDArray
 
 from agent.protocol.heartbeat import ENTRY_DTYPE, NONE_ID, Status
 from agent.protocol.heartbeat import count_nonzero as _count
@@ -87,7 +88,7 @@ class HeartbeatTable:
         self._min_new_us = 0
 
     @property
-    def view(self) -> np.ndarray:
+    def view(self) -> NDArray[np.void]:
         return self.rows[: self.n]
 
     @property
@@ -99,7 +100,7 @@ class HeartbeatTable:
         s = self._slot[uav]
         return self.rows[s] if 0 <= s < self._echo else None
 
-    def _allocate(self, ids: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    def _allocate(self, ids: NDArray[np.uint16], slots: NDArray[np.intp]) -> NDArray[np.intp]:
         """Slots for IDs, making room for unseen ones while capacity lasts (still unseen when full)."""
         for uav in np.unique(ids[slots == self._unseen]):
             if self.n >= self.capacity:
@@ -110,15 +111,16 @@ class HeartbeatTable:
             row["uav"] = uav
             row["target"] = row["want"] = row["replacement"] = NONE_ID
             self.n += 1
-        return self._slot[ids]
+        allocated: NDArray[np.intp] = self._slot[ids]
+        return allocated
 
     def counters(self) -> dict[str, int]:
         """Every bound's refusals, for the status."""
         return {"refused_full_entries": self.rejected_full, "refused_unlisted_entries": self.rejected_unlisted,
                 "refused_absurd_entries": self.rejected_absurd, "refused_stale_entries": self.rejected_stale}
 
-    def merge(self, entries: np.ndarray, max_gps_us: int, unique: bool = False,
-              now_us: int | None = None, min_new_gps_us: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    def merge(self, entries: NDArray[np.void], max_gps_us: int, unique: bool = False,
+              now_us: int | None = None, min_new_gps_us: int = 0) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
         """Fuse entries in; return (slots whose LOST bit flipped, their LOST bit now).
 
         ``unique`` promises one entry per UAV (a single decoded datagram), which skips the
@@ -163,7 +165,7 @@ class HeartbeatTable:
             self._fresh(slots, gps)
             self.version += 1
             return _NO_SLOTS, _NO_FLAGS
-        self.rejected_future += late
+        self.rejected_future += int(late)  # a Python int already (the C count_nonzero); the stubs say numpy's
         if _count(np.greater_equal(slots, self._unseen)):  # unseen or unlisted
             entries, slots = self._admit(entries, max_gps_us)
             gps = entries["gps_us"]
@@ -178,7 +180,7 @@ class HeartbeatTable:
             return _NO_SLOTS, _NO_FLAGS
         return self._merge_lost(entries, slots, gps, newer)
 
-    def _merge_quiet_batch(self, entries: np.ndarray, slots: np.ndarray, max_gps_us: int) -> None:
+    def _merge_quiet_batch(self, entries: NDArray[np.void], slots: NDArray[np.intp], max_gps_us: int) -> None:
         """The merge of a batch with no LOST bit in it or in the table, every UAV in it with
         a row (``slots``).
 
@@ -198,14 +200,14 @@ class HeartbeatTable:
         self._fresh(slots[keep], gps[keep])
         self.version += 1
 
-    def _sane(self, entries: np.ndarray) -> np.ndarray:
+    def _sane(self, entries: NDArray[np.void]) -> NDArray[np.void]:
         """The entries whose every number is within MAX_ABS; the others counted."""
         ok = (np.abs(entries["f"]) <= MAX_ABS).all(axis=1)
         self.rejected_absurd += int(len(ok) - _count(ok))
-        kept: np.ndarray = entries.view(_VOID)[ok].view(ENTRY_DTYPE)
+        kept: NDArray[np.void] = entries.view(_VOID)[ok].view(ENTRY_DTYPE)
         return kept
 
-    def _admit(self, entries: np.ndarray, max_gps_us: int) -> tuple[np.ndarray, np.ndarray]:
+    def _admit(self, entries: NDArray[np.void], max_gps_us: int) -> tuple[NDArray[np.void], NDArray[np.intp]]:
         """Give unseen listed UAVs rows; a future-stamped or stale entry never claims one, an
         unlisted ID never has one, and a full table drops them.
 
@@ -223,9 +225,11 @@ class HeartbeatTable:
             entries, ids, slots = entries.view(_VOID)[~stale].view(ENTRY_DTYPE), ids[~stale], slots[~stale]
         slots = self._allocate(ids, slots)
         ok = slots != self._unseen
-        return entries.view(_VOID)[ok].view(ENTRY_DTYPE), slots[ok]
+        admitted: NDArray[np.void] = entries.view(_VOID)[ok].view(ENTRY_DTYPE)
+        return admitted, slots[ok]
 
-    def _merge_lost(self, entries: np.ndarray, slots: np.ndarray, gps: np.ndarray, newer: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _merge_lost(self, entries: NDArray[np.void], slots: NDArray[np.intp], gps: NDArray[np.uint64],
+                    newer: NDArray[np.bool_]) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
         """The merge where LOST bits are about: they travel at equal time and flip."""
         status_in = entries["status"] & _LOST
         if status_in.any():
@@ -253,20 +257,21 @@ class HeartbeatTable:
             return _NO_SLOTS, _NO_FLAGS
         return slots[flip], status_in[flip] != 0
 
-    def _newest_per_uav(self, entries: np.ndarray, slots: np.ndarray | None) -> np.ndarray:
+    def _newest_per_uav(self, entries: NDArray[np.void], slots: NDArray[np.intp] | None) -> NDArray[np.void]:
         """The batch reduction, keyed by row (``slots``) where every UAV has one, else by ID."""
         if slots is not None:
             keep = _newest_positions(entries["gps_us"], entries["status"], slots, self._row_scratch)
         else:  # rare (UAVs joining): a scratch per call, given back at once, rather than half a MB kept
             keep = _newest_positions(entries["gps_us"], entries["status"], entries["uav"].astype(np.intp),
                                      np.zeros(0x10000, dtype=np.uint64))
-        return entries.view(_VOID)[keep].view(ENTRY_DTYPE)
+        newest: NDArray[np.void] = entries.view(_VOID)[keep].view(ENTRY_DTYPE)
+        return newest
 
-    def _fresh(self, slots: np.ndarray, gps: np.ndarray) -> None:
+    def _fresh(self, slots: NDArray[np.intp], gps: NDArray[np.uint64]) -> None:
         """Rows ``slots`` just got newer GPS times ``gps``: note when, by our clock."""
         self.fresh_us[slots] = gps.astype(np.int64) if self._now_us is None else self._now_us
 
-    def mark_lost(self, slots: np.ndarray) -> None:
+    def mark_lost(self, slots: NDArray[np.intp]) -> None:
         self._status[slots] |= _LOST
         self.any_lost = True
         self.version += 1
@@ -280,11 +285,13 @@ class HeartbeatTable:
         self.any_lost = not alive.all() or bool(self._status[self._echo] & _LOST)
         return int(self.fresh_us[: self.n][alive].min()) if alive.any() else None
 
-    def lost_mask(self) -> np.ndarray:
-        return (self.view["status"] & _LOST) != 0
+    def lost_mask(self) -> NDArray[np.bool_]:
+        lost: NDArray[np.bool_] = (self.view["status"] & _LOST) != 0
+        return lost
 
 
-def _newest_positions(gps: np.ndarray, status: np.ndarray, index: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+def _newest_positions(gps: NDArray[np.uint64], status: NDArray[np.uint8], index: NDArray[np.intp],
+                      scratch: NDArray[np.uint64]) -> NDArray[np.intp]:
     """Positions of one entry per UAV: the newest GPS time, LOST-marked among equals (batch
     form of Algorithm 1), from the entries' ``gps`` and ``status``.
 
@@ -300,6 +307,6 @@ def _newest_positions(gps: np.ndarray, status: np.ndarray, index: np.ndarray, sc
     win_index = index[win]
     pick = scratch.view(np.intp)
     pick[win_index] = win  # positions now, where the maxima were: the scratch is zeroed below
-    keep = win[pick[win_index] == win]
+    keep: NDArray[np.intp] = win[pick[win_index] == win]
     scratch[index] = 0
     return keep

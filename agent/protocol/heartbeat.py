@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from enum import IntEnum, IntFlag
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
 from agent.protocol.errors import ProtocolError
 
@@ -31,7 +33,7 @@ TAG_LEN = 16
 NONE_ID = 0xFFFF  # "no UAV" / "no target" in the 16-bit ID fields
 
 try:  # numpy 2's C count_nonzero: np.count_nonzero wraps it in Python, most of its cost on short arrays
-    from numpy._core.multiarray import count_nonzero
+    from numpy._core.multiarray import count_nonzero as count_nonzero  # re-exported: fusion counts with it too
 except ImportError:  # pragma: no cover - numpy 1.x
     count_nonzero = np.count_nonzero
 
@@ -91,7 +93,7 @@ class Header(NamedTuple):
     flags: int
     key_id: int
     sender: int
-    count: int
+    count: int  # type: ignore[assignment]  # the wire field's name; shadows tuple.count, which nothing calls
     seq: int
     sent_us: int
 
@@ -100,7 +102,7 @@ class Datagram(NamedTuple):
     """A decoded, validated datagram. ``entries`` is read-only and may be shared."""
 
     header: Header
-    entries: np.ndarray
+    entries: NDArray[np.void]
     data: bytes | memoryview  # the datagram as received (a view into its batch's read buffer)
     end: int  # where the entries end and the tag begins
     body: memoryview  # the entries' bytes, for joining batches without copies
@@ -121,7 +123,7 @@ def max_entries(budget_bytes: int, with_tag: bool = True) -> int:
     return max(1, room // ENTRY_LEN)
 
 
-def empty_entries(n: int = 0) -> np.ndarray:
+def empty_entries(n: int = 0) -> NDArray[np.void]:
     return np.zeros(n, dtype=ENTRY_DTYPE)
 
 
@@ -129,10 +131,10 @@ def encode(
     sender: int,
     seq: int,
     sent_us: int,
-    own: np.ndarray,
-    others: np.ndarray,
+    own: NDArray[np.void],
+    others: NDArray[np.void],
     budget_bytes: int = 1400,
-    tagger=None,
+    tagger: Callable[[bytes], bytes] | None = None,
     key_id: int = 0,
 ) -> list[bytes]:
     """Split the table over as many datagrams as the budget needs, own entry first in each.
@@ -152,7 +154,7 @@ def encode(
     return out
 
 
-def _header(data: bytes, budget_bytes: int) -> tuple[Header, int]:
+def _header(data: bytes | memoryview, budget_bytes: int) -> tuple[Header, int]:
     """Check the framing of untrusted bytes: the header and the end of the entries."""
     n = len(data)
     if n > budget_bytes:
@@ -174,7 +176,7 @@ def _header(data: bytes, budget_bytes: int) -> tuple[Header, int]:
     return Header(version, flags, key_id, sender, count, seq, sent_us), end
 
 
-def _check_entries(entries: np.ndarray, sender: int) -> None:
+def _check_entries(entries: NDArray[np.void], sender: int) -> None:
     f = entries["f"]
     if count_nonzero(np.isfinite(f)) != f.size:
         raise HeartbeatDecodeError("malformed", "non-finite number")
@@ -186,7 +188,7 @@ def _check_entries(entries: np.ndarray, sender: int) -> None:
         raise HeartbeatDecodeError("malformed", "reserved or repeated UAV ID")
 
 
-def _datagram(header: Header, end: int, data: bytes, entries: np.ndarray | None = None) -> Datagram:
+def _datagram(header: Header, end: int, data: bytes | memoryview, entries: NDArray[np.void] | None = None) -> Datagram:
     """The Datagram of framed bytes; its entries are checked here unless given already checked."""
     if entries is None:
         entries = np.frombuffer(data, dtype=ENTRY_DTYPE, count=header.count, offset=HEADER_LEN)
@@ -206,13 +208,13 @@ class Batch(NamedTuple):
 
     senders: list[int]  # one per good datagram, in order
     counts: list[int]  # its number of entries
-    entries: np.ndarray  # the good datagrams' entries end to end, in order
+    entries: NDArray[np.void]  # the good datagrams' entries end to end, in order
     refused: list[str]  # one reason per refused datagram
     framed: list[tuple[bytes | memoryview, int]]  # the good datagrams and where their entries end
 
     def datagrams(self) -> list[Datagram]:
         out, at = [], 0
-        for (data, end), count in zip(self.framed, self.counts):
+        for (data, end), count in zip(self.framed, self.counts, strict=True):
             header, _ = _header(data, len(data))
             out.append(_datagram(header, end, data, self.entries[at : at + count]))
             at += count
@@ -229,7 +231,7 @@ def decode_many(datas: list[bytes | memoryview], budget_bytes: int = 1400) -> Ba
     """
     senders: list[int] = []
     counts: list[int] = []
-    framed: list[tuple[bytes, int]] = []
+    framed: list[tuple[bytes | memoryview, int]] = []
     reasons: list[str] = []
     led = True  # every datagram's first entry is its sender's
     unpack, least = _HEADER_AND_FIRST_ID.unpack_from, HEADER_LEN + ENTRY_LEN
@@ -271,13 +273,13 @@ def decode_many(datas: list[bytes | memoryview], budget_bytes: int = 1400) -> Ba
 _DATAGRAM_KEYS = np.arange(4096, dtype=np.uint32) << np.uint32(16)
 
 
-def _datagram_keys(n: int) -> np.ndarray:
+def _datagram_keys(n: int) -> NDArray[np.unsignedinteger]:
     if n <= len(_DATAGRAM_KEYS):
         return _DATAGRAM_KEYS[:n]
     return np.arange(n, dtype=np.uint64) << np.uint64(16)
 
 
-def _batch_clean(big: np.ndarray, counts: list[int]) -> bool:
+def _batch_clean(big: NDArray[np.void], counts: list[int]) -> bool:
     """All entries finite, no reserved ID, no ID twice in one datagram (each first entry
     was checked against its sender while framing). Each numpy call here costs more than the
     data it reads, so there are few: a batch is a hundred peers' tables, twice a period."""
@@ -294,7 +296,7 @@ def _batch_clean(big: np.ndarray, counts: list[int]) -> bool:
     return not count_nonzero(key[1:] == key[:-1])
 
 
-def _decode_each(framed: list[tuple[bytes, int]], reasons: list[str]) -> list[Datagram]:
+def _decode_each(framed: list[tuple[bytes | memoryview, int]], reasons: list[str]) -> list[Datagram]:
     out = []
     for data, end in framed:
         try:
