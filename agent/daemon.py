@@ -16,12 +16,13 @@ Every protocol decision is the core's (``agent.core.Agent``). The daemon only
   put the vehicle in the configured safe state, exit 0 within a second,
 * carries out an operator's stop (hold or land where the vehicle is) and release (claims
   resume after a duplicate ID); every request that changes state must carry a tag made
-  with the swarm key inside the replay window (``auth.RequestVerifier``) when the agent
+  with the swarm key inside the replay window (``mavkit.control_auth``) when the agent
   has a key; without one the status socket is loopback only (``agent.cli``).
 """
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import gc
 import json
 import os
@@ -33,7 +34,7 @@ from typing import Any
 
 from agent.keys import load_key_file
 from agent.log import get_logger, log_event
-from agent.protocol.auth import RequestVerifier, SwarmKeys, Tagger, Verifier
+from agent.protocol.auth import SwarmKeys, Tagger, Verifier
 from agent.protocol.config import ProtocolConfig
 from agent.protocol.core import Agent, Setpoint, VehicleSample
 from agent.protocol.events import SetpointKind
@@ -42,6 +43,7 @@ from agent.transport.addresses import Address, PeerSpec
 from agent.transport.udp import UdpTransport
 from agent.vehicle.driver import ConnectionSpec, VehicleDriver
 from agent.vehicle.driver import VehicleSample as DriverSample
+from mavkit.control_auth import RequestVerifier
 from mavkit.signing import mavlink_signing_status
 
 # Read and fused in one batch at most, the next batch read only then: the datagrams and
@@ -61,6 +63,10 @@ TICK_LATE = 1.25
 # Status-socket requests that change state; status and ping only read.
 CONTROL_OPS = ("rtl", "stop", "release")
 STOP_ACTIONS = ("hold", "land")
+# Refused input is logged as the counts that moved, at most this often: an attack shows in
+# the log without flooding it. Our own echoes (dropped_own) are normal traffic, not logged.
+REFUSAL_LOG_PERIOD_S = 1.0
+REFUSAL_PREFIXES = ("dropped_", "refused_", "duplicate_id", "foreign_echoes", "lost_claims_")
 
 
 @dataclass
@@ -159,16 +165,14 @@ class _StatusProto(asyncio.DatagramProtocol):
         self.daemon = daemon
         self.transport: asyncio.DatagramTransport | None = None
 
-    def connection_made(self, transport) -> None:  # type: ignore[override]
+    def connection_made(self, transport: asyncio.DatagramTransport) -> None:  # type: ignore[override]  # a datagram endpoint is given one; typeshed narrows it alike
         self.transport = transport
 
-    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
         reply = self.daemon.handle_status_request(data)
         if self.transport is not None:
-            try:
+            with contextlib.suppress(OSError):
                 self.transport.sendto((json.dumps(reply, default=str) + "\n").encode(), addr)
-            except OSError:
-                pass
 
 
 class Daemon:
@@ -180,10 +184,12 @@ class Daemon:
         if keys is None and opts.key_file is not None:
             keys = load_key_file(opts.key_file)
         self.verifier = Verifier.for_config(keys, opts.protocol, opts.uav_id) if keys is not None else None
-        self.requests = RequestVerifier(keys) if keys is not None else None
+        self.requests = RequestVerifier(keys.accepted) if keys is not None else None
         self.control_counters: dict[str, int] = {}
         self.stopped: str | None = None  # an operator's stop: hold | land
         self._stop_setpoint: Setpoint | None = None
+        self._refusals: dict[str, int] = {}
+        self._refusals_due = 0.0
         tagger = Tagger(keys) if keys is not None else None
         self.core = Agent(opts.uav_id, opts.mission, opts.protocol, tagger=tagger, verifier=self.verifier)
         self.clock = GpsClock(self.log)
@@ -441,11 +447,23 @@ class Daemon:
             self.last_setpoint = out.setpoint
         for ev in out.events:
             log_event(self.log, ev)
+        if now >= self._refusals_due:
+            self._log_refusals(now)
         if self.mission_start is None and self.vehicle.phase == "flying":
             self.mission_start = now
             self.log.info("mission_started", src="daemon", gps_time=round(now, 3), duration_s=self.opts.duration_s)
             if self.opts.duration_s is not None:
                 self.core.end_mission(now, at=now + self.opts.duration_s)
+
+    def _log_refusals(self, now: float) -> None:
+        """Log the refusal counters that moved since the last look (``input_refused``)."""
+        self._refusals_due = now + REFUSAL_LOG_PERIOD_S
+        counters = {k: int(v) for k, v in self.core.status()["counters"].items()
+                    if k.startswith(REFUSAL_PREFIXES) and k != "dropped_own"}
+        moved = {k: v - self._refusals.get(k, 0) for k, v in counters.items() if v != self._refusals.get(k, 0)}
+        if moved:
+            self._refusals = counters
+            self.log.warning("input_refused", src="daemon", moved=moved, total=counters)
 
     async def _start_status(self) -> None:
         if self.opts.status is None:
@@ -454,7 +472,8 @@ class Daemon:
         self._status_transport, _ = await loop.create_datagram_endpoint(
             lambda: _StatusProto(self), local_addr=self.opts.status
         )
-        self.status_address = tuple(self._status_transport.get_extra_info("sockname")[:2])  # type: ignore[assignment]
+        host, port = self._status_transport.get_extra_info("sockname")[:2]
+        self.status_address = (host, port)
 
     async def run(self) -> int:
         loop = asyncio.get_running_loop()

@@ -123,9 +123,9 @@ class Replacement:
             return False
         mine = distance(me, t)
         for p in peers:
-            if p.active and p.tier == me.tier and (p.want is None or p.want == t.id):
-                if mine > distance(p, t) + self.cfg.distance_tolerance_m:
-                    return False
+            if (p.active and p.tier == me.tier and (p.want is None or p.want == t.id)
+                    and mine > distance(p, t) + self.cfg.distance_tolerance_m):
+                return False
         return True
 
     def _blocked(self, t: Target, peers: list[Peer]) -> bool:
