@@ -27,19 +27,19 @@ import multiprocessing as mp
 import random
 import sys
 import time
-import tomllib
 from collections import Counter, defaultdict
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from launcher.scenario import Scenario, load_scenario, scenario_from_dict  # noqa: E402
-from launcher.virtual import VirtualSwarm  # noqa: E402
+from launcher.scenario import Scenario, load_scenario, scenario_from_dict  # noqa: E402 - found through the sys.path entry above
+from launcher.virtual import VirtualSwarm  # noqa: E402 - found through the sys.path entry above
 
 # ---------------------------------------------------------------------------------------------
 # Guarantees and their bounds (formulas of config fields; copied into docs/protocol.md)
@@ -101,7 +101,7 @@ class SoakRun:
     """What one run produced: the launcher's record plus true-state measurements."""
 
     events: list[dict[str, Any]]
-    telemetry: list[tuple]
+    telemetry: Sequence[tuple[Any, ...]]
     spawn_targets: dict[int, tuple[float, int | None]] = field(default_factory=dict)  # uav: (t, target at spawn)
     final_targets: dict[int, int | None] = field(default_factory=dict)
     approaches: list[PairApproach] = field(default_factory=list)
@@ -153,9 +153,13 @@ class Plan:
         cand = [u for u in self.flying(t) if u != victim]
         if not cand:
             return None
-        tier = lambda u: self.priority.get(held.get(u, -1), 10**6)  # noqa: E731
+        def tier(u: int) -> int:
+            return self.priority.get(held.get(u, -1), 10**6)
+
+        def pos(u: int) -> tuple[float, float]:
+            return self.points[held[u]] if u in held else self.homes[u]
+
         low = max(tier(u) for u in cand)
-        pos = lambda u: self.points[held[u]] if u in held else self.homes[u]  # noqa: E731
         px, py = self.points[tgt]
         return min((u for u in cand if tier(u) == low), key=lambda u: math.hypot(pos(u)[0] - px, pos(u)[1] - py))
 
@@ -177,7 +181,7 @@ def _f_short_cut(p: Plan, victim: int) -> list[dict]:
 
 def _others(p: Plan, victim: int, t: float, k: int) -> list[int]:
     pool = [u for u in p.flying(t) if u != victim]
-    return [victim] + p.rng.sample(pool, min(k, len(pool)))
+    return [victim, *p.rng.sample(pool, min(k, len(pool)))]
 
 
 def _f_simultaneous(p: Plan, victim: int) -> list[dict]:
@@ -212,7 +216,7 @@ def _f_partition(p: Plan, victim: int) -> list[dict]:
     rest = [u for u in p.ids if u != victim]
     p.rng.shuffle(rest)
     k = p.rng.randint(0, max(0, len(rest) // 2))
-    groups = [sorted([victim] + rest[:k]), sorted(rest[k:])]
+    groups = [sorted([victim, *rest[:k]]), sorted(rest[k:])]
     if len(rest) >= 4 and p.rng.random() < 0.2:
         groups = [groups[0], sorted(rest[k:][: len(rest[k:]) // 2]), sorted(rest[k:][len(rest[k:]) // 2 :])]
     groups = [g for g in groups if g]
@@ -264,16 +268,38 @@ FAULT_KINDS: tuple[FaultKind, ...] = (
 # action the loader accepts is added here and in FAULT_KINDS, nowhere else.
 #   cut: neither sends nor receives; mute: its information stops being fresh (sends stale or
 #   nothing); deaf: fuses nothing.
-ACTION_EFFECTS: dict[str, Callable[["LinkState", dict], None]] = {
+def _partition(s: LinkState, e: dict[str, Any]) -> None:
+    s.groups = [frozenset(g) for g in e["groups"]]
+
+
+def _heal(s: LinkState, e: dict[str, Any]) -> None:
+    s.groups = None
+
+
+def _vehicle_link(s: LinkState, e: dict[str, Any]) -> None:
+    (s.mute.add if e["state"] == "cut" else s.mute.discard)(e["uav"])
+
+
+def _silence(s: LinkState, e: dict[str, Any]) -> None:
+    s.mute.add(e["uav"])
+    s.deaf.add(e["uav"])
+
+
+def _thaw(s: LinkState, e: dict[str, Any]) -> None:
+    s.mute.discard(e["uav"])
+    s.deaf.discard(e["uav"])
+
+
+ACTION_EFFECTS: dict[str, Callable[[LinkState, dict[str, Any]], None]] = {
     "cut": lambda s, e: s.cut.add(e["uav"]),
     "restore": lambda s, e: s.cut.discard(e["uav"]),
-    "partition": lambda s, e: setattr(s, "groups", [frozenset(g) for g in e["groups"]]),
-    "heal": lambda s, e: setattr(s, "groups", None),
+    "partition": _partition,
+    "heal": _heal,
     "insert": lambda s, e: s.alive.add(e["uav"]),
-    "vehicle-link": lambda s, e: (s.mute.add if e["state"] == "cut" else s.mute.discard)(e["uav"]),
-    "freeze": lambda s, e: (s.mute.add(e["uav"]), s.deaf.add(e["uav"])),
-    "thaw": lambda s, e: (s.mute.discard(e["uav"]), s.deaf.discard(e["uav"])),
-    "crash": lambda s, e: (s.mute.add(e["uav"]), s.deaf.add(e["uav"])),
+    "vehicle-link": _vehicle_link,
+    "freeze": _silence,
+    "thaw": _thaw,
+    "crash": _silence,
 }
 
 _SUPPORTED: dict[str, bool] = {}
@@ -288,7 +314,7 @@ def supported(kind: FaultKind) -> bool:
         try:
             scenario_from_dict(probe)
             _SUPPORTED[kind.name] = True
-        except Exception:  # noqa: BLE001 - any refusal means "not in this version"
+        except Exception:  # any refusal means "not in this version"
             _SUPPORTED[kind.name] = False
     return _SUPPORTED[kind.name]
 
@@ -320,7 +346,7 @@ def _timing(rng: random.Random) -> dict[str, float]:
     return {"T": T, "periods": periods, "cp": cp, "latency": round(lat, 3), "jitter": round(jit, 3)}
 
 
-def _spread(rng: random.Random, n: int, side: float, spacing: float, avoid: list[tuple[float, float]] = ()) -> list[tuple[float, float]]:
+def _spread(rng: random.Random, n: int, side: float, spacing: float, avoid: Sequence[tuple[float, float]] = ()) -> list[tuple[float, float]]:
     """Up to n points in a side × side square, pairwise ≥ spacing apart (rejection sampling)."""
     pts: list[tuple[float, float]] = []
     for _ in range(200 * n):
@@ -393,7 +419,8 @@ def _uav_entries(rng: random.Random, ids: list[int], inserted: dict[int, float],
     picked = high + (rest[: len(flying) - len(high)] if rng.random() < 0.7 else rng.sample(rest, max(0, min(len(rest), len(flying) - len(high)))))
     chosen = sorted(picked[: len(flying)], key=lambda t: t["points"][0][0])
     drop = {k for k, t in enumerate(chosen) if t not in high and rng.random() < 0.03}
-    assigned = {u: t["id"] for k, (u, t) in enumerate(zip(sorted(flying, key=lambda u: homes[u][0]), chosen)) if k not in drop}
+    # with fewer targets than flying UAVs, the last ones start unassigned
+    assigned = {u: t["id"] for k, (u, t) in enumerate(zip(sorted(flying, key=lambda u: homes[u][0]), chosen, strict=False)) if k not in drop}
     free = [t["id"] for t in targets if t["id"] not in assigned.values()]
     for u in inserted:
         if free and rng.random() < 0.5:
@@ -420,8 +447,8 @@ def generate(seed: int, opts: GenOptions = GenOptions()) -> dict[str, Any]:
     loss = opts.loss if opts.loss is not None else (0.0 if rng.random() < 1 / 3 else round(rng.uniform(0, 0.4), 3))
     end_s = round(duration * rng.uniform(0.75, 0.92), 1) if rng.random() < 0.85 else duration
     plan = Plan(rng, ids, inserted, {u["target"]: u["id"] for u in uavs if "target" in u and u["id"] not in inserted},
-                {t["id"]: t["priority"] for t in targets}, {t["id"]: tuple(t["points"][0]) for t in targets},
-                {u: tuple(h) for u, h in homes.items()}, tm["T"], tm["T"] * tm["periods"],
+                {t["id"]: t["priority"] for t in targets}, {t["id"]: (t["points"][0][0], t["points"][0][1]) for t in targets},
+                {u: (h[0], h[1]) for u, h in homes.items()}, tm["T"], tm["T"] * tm["periods"],
                 (min(8.0 + alt / 2.5, 0.4 * end_s), max(0.45 * end_s, end_s - 15.0)), end_s)
     events, tags = _faults(plan)
     events += [{"at_s": t, "action": "insert", "uav": u} for u, t in inserted.items()]
@@ -532,10 +559,10 @@ class SoakSwarm(VirtualSwarm):
         if not better.any():
             return
         self._best[better] = hd[better]
-        for i, j in zip(*np.nonzero(better & (hd < self._limit))):
+        for i, j in zip(*np.nonzero(better & (hd < self._limit)), strict=True):
             a, b = self._order[i], self._order[j]
             self._ctx[(a, b)] = PairApproach((a, b), round(float(hd[i, j]), 3), round(t, 3), self._context(a, b))
-        for i, j in zip(*np.nonzero(better & (hd >= self._limit))):
+        for i, j in zip(*np.nonzero(better & (hd >= self._limit)), strict=True):
             a, b = self._order[i], self._order[j]
             self._ctx[(a, b)] = PairApproach((a, b), round(float(hd[i, j]), 3), round(t, 3))
 
@@ -553,7 +580,7 @@ class SoakSwarm(VirtualSwarm):
         return [self._ctx[k] for k in sorted(self._ctx)]
 
 
-def digest(events: list[dict], telemetry: list[tuple]) -> str:
+def digest(events: list[dict[str, Any]], telemetry: Sequence[tuple[Any, ...]]) -> str:
     return hashlib.md5(json.dumps(events, sort_keys=True).encode() + repr(telemetry).encode()).hexdigest()
 
 
@@ -583,7 +610,7 @@ class LinkState:
     deaf: set[int] = field(default_factory=set)
     groups: list[frozenset[int]] | None = None
 
-    def copy(self) -> "LinkState":
+    def copy(self) -> LinkState:
         return LinkState(set(self.alive), set(self.cut), set(self.mute), set(self.deaf), None if self.groups is None else list(self.groups))
 
     def same_side(self, a: int, b: int) -> bool:
@@ -667,7 +694,7 @@ class Params:
     n_slack: int
 
     @classmethod
-    def of(cls, scn: Scenario) -> "Params":
+    def of(cls, scn: Scenario) -> Params:
         cfg, r = scn.mission_file.protocol, scn.radio
         lat = max([r.latency_s] + [e.latency_s for e in scn.events if getattr(e, "action", "") == "latency"])
         jit = max([r.jitter_s] + [e.jitter_s for e in scn.events if getattr(e, "action", "") == "latency"])
@@ -676,7 +703,7 @@ class Params:
         D = delta + T + cp + lat + jit
         S = delta + 2 * T + cp + lat + jit + (delta if loss > 0 else 0.0)
         known = delta if loss > 0 else T + lat + jit + 2 * cp
-        return cls(T, delta, cp, lat, jit, loss, D, S, known, int(math.floor((delta - lat - jit - cp) / T + 1e-9)))
+        return cls(T, delta, cp, lat, jit, loss, D, S, known, math.floor((delta - lat - jit - cp) / T + 1e-9))
 
 
 @dataclass
@@ -747,6 +774,25 @@ def _held_lost(marks: list[tuple[float, bool]], t: float) -> bool:
     return state
 
 
+def _heard(q: int, p: int) -> Callable[[LinkState], bool]:
+    """The predicate: fresh information from q reaches p."""
+    return lambda s: s.flow(q, p)
+
+
+def _unheard(q: int, p: int) -> Callable[[LinkState], bool]:
+    return lambda s: not s.flow(q, p)
+
+
+def _unheard_by_active(q: int, p: int) -> Callable[[LinkState], bool]:
+    """p is active and hears nothing fresh from q."""
+    return lambda s: s.active(p) and not s.flow(q, p)
+
+
+def _mutual(a: int, b: int) -> Callable[[LinkState], bool]:
+    """a and b hear each other."""
+    return lambda s: s.flow(a, b) and s.flow(b, a)
+
+
 def _silences(tl: Timeline) -> Iterable[tuple[float, int, int]]:
     """(t, q, p): information from q stops reaching p at t."""
     for k in range(1, len(tl.times)):
@@ -765,8 +811,7 @@ def _relayed_freshness(tl: Timeline) -> list[dict[tuple[int, int], float]]:
     """
     fresh: dict[tuple[int, int], float] = {}
     out = []
-    for k, ts in enumerate(tl.times):
-        s = tl.states[k]
+    for k, s in enumerate(tl.states):
         te = tl.times[k + 1] if k + 1 < len(tl.times) else tl.end
         prev = dict(fresh)
         for q in s.alive:
@@ -788,11 +833,11 @@ def _detections(run_: SoakRun, tl: Timeline, prm: Params) -> Iterable[tuple[floa
     warm = 2 * prm.T + prm.lat + prm.jit + prm.cp
     fresh = _relayed_freshness(tl)
     for t0, q, p in _silences(tl):
-        if t0 - warm < 0 or not tl.always(t0 - warm, t0, lambda s: s.flow(q, p)) or _held_lost(marks[(p, q)], t0 - 1e-6):
+        if t0 - warm < 0 or not tl.always(t0 - warm, t0, _heard(q, p)) or _held_lost(marks[(p, q)], t0 - 1e-6):
             continue
         k0 = int(np.searchsorted(tl.times, t0 + 1e-9, side="right")) - 1
         f = max([t0] + [fresh[k].get((q, p), t0) for k in range(k0, len(tl.times)) if tl.times[k] <= t0 + prm.D + 1e-9])
-        if f + prm.D > tl.end or not tl.always(t0, f + prm.D, lambda s: s.active(p) and not s.flow(q, p)):
+        if f + prm.D > tl.end or not tl.always(t0, f + prm.D, _unheard_by_active(q, p)):
             continue
         got = [t for t, lost in marks[(p, q)] if lost and t0 - 1e-9 <= t]
         yield t0, q, p, (got[0] if got else None), f
@@ -818,19 +863,19 @@ def _check_false_positive(run_: SoakRun, tl: Timeline, prm: Params) -> list[Viol
         if e.get("kind") != "lost":
             continue
         p, q, t = e["uav"], e["subject"], e["t"]
-        if not tl.ever(max(0.0, t - prm.D), t, lambda s: not s.flow(q, p)):
+        if not tl.ever(max(0.0, t - prm.D), t, _unheard(q, p)):
             out.append(Violation("false_positive", f"UAV {p} held {q} lost at {t:.2f} s with no fault between them and no loss", t, (p, q)))
     return out
 
 
 def _check_cut_offs(scn: Scenario, run_: SoakRun, tl: Timeline, prm: Params) -> list[Violation]:
-    n_hb = max(1, int(math.floor(prm.delta / prm.T + 1e-9)))
+    n_hb = max(1, math.floor(prm.delta / prm.T + 1e-9))
     out = []
     for e in run_.events:
         if e.get("kind") != "self_cut_off":
             continue
         u, t = e["uav"], e["t"]
-        peers = [v for v in tl.at(t).alive if v != u and tl.always(max(0.0, t - prm.delta), t, lambda s: s.flow(u, v) and s.flow(v, u))]
+        peers = [v for v in tl.at(t).alive if v != u and tl.always(max(0.0, t - prm.delta), t, _mutual(u, v))]
         if peers and prm.loss ** (len(peers) * n_hb) < 1e-6:
             why = "its echo came back marked LOST" if e.get("echo_lost") else "it heard nobody"
             out.append(Violation("false_cut_off", f"UAV {u} cut itself off at {t:.2f} s ({why}) while it heard and was heard by {sorted(peers)}"
@@ -847,7 +892,7 @@ def _coverage_bound(scn: Scenario, prm: Params, d: float, dz: float, joined: boo
             + max(travel + abs(dz) / DESCENT_MPS, climb_out) + (prm.delta + prm.T if joined else 0.0))
 
 
-def _position(telemetry: list[tuple], uav: int, t: float) -> tuple[float, float, float] | None:
+def _position(telemetry: Sequence[tuple[Any, ...]], uav: int, t: float) -> tuple[float, float, float] | None:
     """Where a UAV was at the last 1 Hz sample not after t: for a bound's distance only, never for assignments."""
     best = None
     for row in telemetry:
@@ -887,8 +932,8 @@ def _check_groups(scn: Scenario, run_: SoakRun, tl: Timeline, prm: Params, proto
                 now_spells.update(_spells(comp, held, ps, ls, prio))
         out += _close_doubles(doubles, now_doubles, t, prm)
         out += _close_spells(spells, set(now_spells), t, prio)
-        for key in now_doubles - set(doubles):
-            doubles[key] = t
+        for pair in now_doubles - set(doubles):
+            doubles[pair] = t
         for key in set(now_spells) - set(spells):
             spells[key] = (t, min(_bound_for(scn, run_, prm, u, tg, t, refs) for u in key[2] for tg in now_spells[key]))
     out += _close_doubles(doubles, set(), horizon, prm)
@@ -999,7 +1044,7 @@ def _check_takes(run_: SoakRun, tl: Timeline, prm: Params, proto: list[tuple[flo
         before = [ps for tp, ps in proto if tp < t - 1e-9]
         for h in {v for ps in before for v, tg in ps.holder.items() if tg == tgt and v != u}:
             start = _held_since(proto, h, tgt, t)
-            if start is not None and t - start > prm.hold_known + 1e-6 and tl.always(start, t, lambda s: s.flow(h, u) and s.flow(u, h)):
+            if start is not None and t - start > prm.hold_known + 1e-6 and tl.always(start, t, _mutual(h, u)):
                 out.append(Violation("recovery", f"UAV {u} took target {tgt} at {t:.2f} s, held by {h} (heard by {u}) since {start:.2f} s", t, (u, h)))
     return out
 
@@ -1044,8 +1089,13 @@ def classify(ctx: dict[str, Any], scn: Scenario) -> str:
         return "partition onto a live holder" if on else "partitioned UAVs crossing blind"
     if a["taking_off"] or b["taking_off"]:
         return "take-off into a layer"
-    safe = lambda x: abs(x["z"] - cfg.safe_altitude_m) < cfg.layer_separation_m and abs(x["z"] - alt) >= cfg.layer_separation_m / 2  # noqa: E731
-    held = lambda x: x["mode"] == "SAFE_HOLD"  # noqa: E731
+
+    def safe(x: dict[str, Any]) -> bool:
+        return abs(x["z"] - cfg.safe_altitude_m) < cfg.layer_separation_m and abs(x["z"] - alt) >= cfg.layer_separation_m / 2
+
+    def held(x: dict[str, Any]) -> bool:
+        return bool(x["mode"] == "SAFE_HOLD")
+
     if held(a) and held(b):
         return "cut-offs stacking on the safe layer"
     if safe(a) and safe(b):
@@ -1065,7 +1115,10 @@ def _check_separation(scn: Scenario, run_: SoakRun) -> list[Violation]:
 def _ctx_str(ctx: dict[str, Any]) -> str:
     if not ctx:
         return ""
-    f = lambda x: f"{x['uav']}:{x['mode']}@{x['z']:.0f}m{'/cut' if x['radio_cut'] else ''}{'/takeoff' if x['taking_off'] else ''}"  # noqa: E731
+
+    def f(x: dict[str, Any]) -> str:
+        return f"{x['uav']}:{x['mode']}@{x['z']:.0f}m{'/cut' if x['radio_cut'] else ''}{'/takeoff' if x['taking_off'] else ''}"
+
     return f"[{f(ctx['a'])} {f(ctx['b'])}{' partitioned' if ctx['partitioned'] else ''}]"
 
 
@@ -1081,7 +1134,7 @@ def stats(scn: Scenario, run_: SoakRun, tl: Timeline, prm: Params) -> dict[str, 
     for e in run_.events:
         if e.get("kind") == "lost":
             p, q, t = e["uav"], e["subject"], e["t"]
-            if not tl.ever(max(0.0, t - prm.D), t, lambda s: not s.flow(q, p)):
+            if not tl.ever(max(0.0, t - prm.D), t, _unheard(q, p)):
                 false_losses += 1
     lags = [t - f - prm.delta for _, _, _, t, f in _detections(run_, tl, prm) if t is not None]
     mins = [a.distance_m for a in run_.approaches]

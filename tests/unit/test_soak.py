@@ -13,8 +13,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 
-import soak  # noqa: E402
-from launcher.scenario import scenario_from_dict  # noqa: E402
+import soak
+
+from launcher.scenario import scenario_from_dict
 
 HOLD_TODAY = {"detection", "false_positive", "determinism"}
 KNOWN_FAILING = {
@@ -116,7 +117,7 @@ def test_a_premature_detection_and_a_false_positive_are_reported():
     scn = _scenario([{"at_s": 20.0, "action": "cut", "uav": 1}])
     early = [{"t": 20.3, "kind": "lost", "uav": u, "subject": 1, "via": "timeout"} for u in (2, 3)]
     false = {"t": 10.0, "kind": "lost", "uav": 2, "subject": 3, "via": "timeout"}
-    vs = soak.check(scn, _record(early + [false]))
+    vs = soak.check(scn, _record([*early, false]))
     assert sum(v.guarantee == "detection" for v in vs) == 2
     assert [v.uavs for v in vs if v.guarantee == "false_positive"] == [(2, 3)]
 
