@@ -7,8 +7,9 @@
 ``run(scenario)`` flies it in virtual time while measuring every pair's separation at every
 physics step from the vehicles' true states, and ``check(scenario, run)`` returns the
 violations of the guarantees below. Assignments are taken from the protocol's events
-(``target_taken``, ``claim_yielded``, ``self_cut_off``) and the agents' targets at spawn,
-never from the 1 Hz telemetry.
+(``start_target``, ``target_taken``, ``claim_yielded``, ``self_cut_off``, ``resumed``, a
+restarted agent's ``agent_started``) and the agents' targets at spawn, never from the 1 Hz
+telemetry.
 
 Notation, all fields of the scenario: T = heartbeat_period_s, Δ = lost_after_s
 (lost_after_periods × T), c = control_period_s, L = the largest radio latency_s, J = the
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
+import heapq
 import json
 import math
 import multiprocessing as mp
@@ -239,7 +241,12 @@ def _f_freeze(p: Plan, victim: int) -> list[dict]:
 
 
 def _f_crash(p: Plan, victim: int) -> list[dict]:
-    return [{"at_s": p.at(), "action": "crash", "uav": victim}]
+    t = p.at()
+    ev: dict[str, Any] = {"at_s": t, "action": "crash", "uav": victim}
+    back = None if p.rng.random() < 0.3 else p.later(t, 0.5 * p.delta, 40.0)
+    if back is not None:  # the agent's command line runs again (a supervisor's restart)
+        ev["restart_after_s"] = round(back - t, 2)
+    return [ev]
 
 
 @dataclass(frozen=True)
@@ -261,13 +268,16 @@ FAULT_KINDS: tuple[FaultKind, ...] = (
     FaultKind("partition", 2.0, _f_partition, ({"action": "partition", "groups": [[1], [2]]}, {"action": "heal"})),
     FaultKind("vehicle_link", 0.5, _f_vehicle_link, ({"action": "vehicle-link", "state": "cut", **_U},)),
     FaultKind("freeze", 2.0, _f_freeze, ({"action": "freeze", **_U}, {"action": "thaw", **_U})),
-    FaultKind("crash", 1.0, _f_crash, ({"action": "crash", **_U},)),
+    FaultKind("crash", 1.0, _f_crash, ({"action": "crash", "restart_after_s": 5.0, **_U},)),
 )
 
 # How each scenario action changes who hears whom (the checker's model of the radio). A new
 # action the loader accepts is added here and in FAULT_KINDS, nowhere else.
-#   cut: neither sends nor receives; mute: its information stops being fresh (sends stale or
-#   nothing); deaf: fuses nothing.
+#   cut: neither sends nor receives; link_down: its vehicle link is cut (it sends stale
+#   states); frozen, crashed: its agent is paused or dead. Of these follow mute (its
+#   information stops being fresh) and deaf (fuses nothing): LinkState.derive.
+#   "restart" is no scenario action: the swarm starts a crashed agent again restart_after_s
+#   after its crash (Timeline schedules it).
 def _partition(s: LinkState, e: dict[str, Any]) -> None:
     s.groups = [frozenset(g) for g in e["groups"]]
 
@@ -277,17 +287,27 @@ def _heal(s: LinkState, e: dict[str, Any]) -> None:
 
 
 def _vehicle_link(s: LinkState, e: dict[str, Any]) -> None:
-    (s.mute.add if e["state"] == "cut" else s.mute.discard)(e["uav"])
+    if e["uav"] in s.alive:  # the swarm ignores a UAV not spawned yet
+        (s.link_down.add if e["state"] == "cut" else s.link_down.discard)(e["uav"])
 
 
-def _silence(s: LinkState, e: dict[str, Any]) -> None:
-    s.mute.add(e["uav"])
-    s.deaf.add(e["uav"])
+def _freeze(s: LinkState, e: dict[str, Any]) -> None:
+    if e["uav"] in s.alive and e["uav"] not in s.crashed:  # nothing to pause when not spawned or dead
+        s.frozen.add(e["uav"])
 
 
 def _thaw(s: LinkState, e: dict[str, Any]) -> None:
-    s.mute.discard(e["uav"])
-    s.deaf.discard(e["uav"])
+    s.frozen.discard(e["uav"])
+
+
+def _crash(s: LinkState, e: dict[str, Any]) -> None:
+    if e["uav"] in s.alive and e["uav"] not in s.crashed:
+        s.crashed.add(e["uav"])
+        s.frozen.discard(e["uav"])
+
+
+def _restart(s: LinkState, e: dict[str, Any]) -> None:
+    s.crashed.discard(e["uav"])
 
 
 ACTION_EFFECTS: dict[str, Callable[[LinkState, dict[str, Any]], None]] = {
@@ -297,9 +317,10 @@ ACTION_EFFECTS: dict[str, Callable[[LinkState, dict[str, Any]], None]] = {
     "heal": _heal,
     "insert": lambda s, e: s.alive.add(e["uav"]),
     "vehicle-link": _vehicle_link,
-    "freeze": _silence,
+    "freeze": _freeze,
     "thaw": _thaw,
-    "crash": _silence,
+    "crash": _crash,
+    "restart": _restart,
 }
 
 _SUPPORTED: dict[str, bool] = {}
@@ -490,39 +511,15 @@ def scenario_meta(scn: Scenario) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # Running: the virtual swarm, measured at every physics step
 # ---------------------------------------------------------------------------------------------
-class SkewedAgent:
-    """An agent whose GPS clock runs ``offset`` seconds off the swarm's; event times are put back on the true clock."""
-
-    def __init__(self, agent: Any, offset: float) -> None:
-        self._a, self._off = agent, offset
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._a, name)
-
-    def receive_decoded(self, now: float, *args: Any) -> None:
-        self._a.receive_decoded(now + self._off, *args)
-
-    def update_vehicle(self, now: float, sample: Any) -> None:
-        self._a.update_vehicle(now + self._off, sample)
-
-    def set_vehicle_link(self, now: float, up: bool) -> None:
-        self._a.set_vehicle_link(now + self._off, up)
-
-    def command_rtl(self, now: float) -> None:
-        self._a.command_rtl(now + self._off)
-
-    def tick(self, now: float) -> Any:
-        out = self._a.tick(now + self._off)
-        out.events = [dataclasses.replace(e, t=e.t - self._off) for e in out.events]
-        return out
-
-
 class SoakSwarm(VirtualSwarm):
-    """The virtual swarm, plus true-state separation at every physics step and the agents' targets at spawn."""
+    """The virtual swarm, plus true-state separation at every physics step and the agents' targets at spawn.
+
+    ``skew`` offsets UAVs' GPS clocks: the swarm's own ``clock_offset_s``, so every input of
+    a core (datagrams, vehicle samples, ticks, a restart's new core) is on its UAV's clock
+    and its events come back on the scenario's."""
 
     def __init__(self, scenario: Scenario, skew: dict[int, float] | None = None) -> None:
         self.spawn_targets: dict[int, tuple[float, int | None]] = {}
-        self._skew = skew or {}
         mf = scenario.mission_file
         self._index = {u.id: k for k, u in enumerate(sorted(mf.uavs, key=lambda u: u.id))}
         self._order = sorted(self._index)
@@ -531,12 +528,7 @@ class SoakSwarm(VirtualSwarm):
         self._ctx: dict[tuple[int, int], PairApproach] = {}
         self._layer = mf.protocol.layer_separation_m
         self._limit = 2 * mf.protocol.safety_radius_m
-        super().__init__(scenario)
-
-    def make_agent(self, uav: int) -> Any:
-        """Every core, also a crashed agent's restart, runs on its UAV's skewed clock."""
-        agent = super().make_agent(uav)
-        return SkewedAgent(agent, self._skew[uav]) if uav in self._skew else agent
+        super().__init__(scenario, clock_offset_s=skew)
 
     def _spawn(self, uav: int) -> None:
         super()._spawn(uav)
@@ -606,12 +598,20 @@ def run(scn: Scenario, rerun: bool = False) -> SoakRun:
 class LinkState:
     alive: set[int]
     cut: set[int] = field(default_factory=set)
-    mute: set[int] = field(default_factory=set)
-    deaf: set[int] = field(default_factory=set)
+    link_down: set[int] = field(default_factory=set)
+    frozen: set[int] = field(default_factory=set)
+    crashed: set[int] = field(default_factory=set)
     groups: list[frozenset[int]] | None = None
+    mute: set[int] = field(default_factory=set)  # of the above (derive): its information stops being fresh
+    deaf: set[int] = field(default_factory=set)  # of the above (derive): fuses nothing
+
+    def derive(self) -> None:
+        self.mute = self.link_down | self.frozen | self.crashed
+        self.deaf = self.frozen | self.crashed
 
     def copy(self) -> LinkState:
-        return LinkState(set(self.alive), set(self.cut), set(self.mute), set(self.deaf), None if self.groups is None else list(self.groups))
+        return LinkState(set(self.alive), set(self.cut), set(self.link_down), set(self.frozen), set(self.crashed),
+                         None if self.groups is None else list(self.groups), set(self.mute), set(self.deaf))
 
     def same_side(self, a: int, b: int) -> bool:
         if self.groups is None:
@@ -640,6 +640,11 @@ class LinkState:
         return comps
 
 
+def _on_grid(t: float, cp: float) -> float:
+    """The first control tick at or after t: where the swarm applies what is due at t."""
+    return round(math.ceil(t / cp - 1e-9) * cp, 6)
+
+
 class Timeline:
     """Radio and fault state as piecewise-constant segments, on the control-tick grid the swarm applies events on."""
 
@@ -649,19 +654,32 @@ class Timeline:
         state = LinkState({u.id for u in mf.uavs} - scn.inserted)
         self.times = [0.0]
         self.states = [state.copy()]
+        self.end = mf.duration_s
+        restarts: list[tuple[float, int]] = []  # (tick, uav): crashed agents the swarm starts again
         for e in scn.events:
             d = e.model_dump()
-            effect = ACTION_EFFECTS.get(d["action"])
-            if effect is None:
+            if d["action"] not in ACTION_EFFECTS:
                 continue
-            t = round(math.ceil(e.at_s / cp - 1e-9) * cp, 6)
-            effect(state, d)
-            if self.times[-1] == t:
-                self.states[-1] = state.copy()
-            else:
-                self.times.append(t)
-                self.states.append(state.copy())
-        self.end = mf.duration_s
+            t = _on_grid(e.at_s, cp)
+            while restarts and restarts[0][0] < t - 1e-9:  # a restart due at t comes after t's events, as in the swarm
+                tr, u = heapq.heappop(restarts)
+                self._apply(state, tr, {"action": "restart", "uav": u})
+            killed = d["action"] == "crash" and d["uav"] in state.alive and d["uav"] not in state.crashed
+            self._apply(state, t, d)
+            if killed and d.get("restart_after_s") is not None:
+                heapq.heappush(restarts, (_on_grid(t + d["restart_after_s"], cp), d["uav"]))
+        for tr, u in sorted(restarts):
+            if tr <= self.end + 1e-9:
+                self._apply(state, tr, {"action": "restart", "uav": u})
+
+    def _apply(self, state: LinkState, t: float, d: dict[str, Any]) -> None:
+        ACTION_EFFECTS[d["action"]](state, d)
+        state.derive()
+        if self.times[-1] == t:
+            self.states[-1] = state.copy()
+        else:
+            self.times.append(t)
+            self.states.append(state.copy())
 
     def at(self, t: float) -> LinkState:
         k = int(np.searchsorted(self.times, t + 1e-9, side="right")) - 1
@@ -714,17 +732,24 @@ class ProtoState:
 
 
 def proto_timeline(scn: Scenario, run_: SoakRun) -> list[tuple[float, ProtoState]]:
-    """Assignments, cut-offs and RTL over time, from spawn targets and events only."""
+    """Assignments, cut-offs and RTL over time, from spawn targets and events only.
+
+    A restarted agent (``agent_started`` after a crash) is a new core: it holds what it
+    starts with, and is neither cut off nor returning home until its own events say so."""
     st = ProtoState({}, set(), set())
     changes: list[tuple[float, str, dict]] = [(t, "spawn", {"uav": u, "target": tg}) for u, (t, tg) in run_.spawn_targets.items()]
-    changes += [(e["t"], e["kind"], e) for e in run_.events if e.get("kind") in ("target_taken", "claim_yielded", "self_cut_off", "reconnected", "rtl")]
+    changes += [(e["t"], e["kind"], e) for e in run_.events
+                if e.get("kind") in ("target_taken", "start_target", "claim_yielded", "self_cut_off", "resumed", "reconnected", "rtl", "agent_started")]
     changes.sort(key=lambda c: c[0])
     out: list[tuple[float, ProtoState]] = [(0.0, ProtoState({}, set(), set()))]
     for t, kind, e in changes:
         u = e["uav"]
-        if kind in ("spawn", "target_taken"):
+        if kind == "agent_started":
+            st.cut_off.discard(u)
+            st.rtl.discard(u)
+        if kind in ("spawn", "target_taken", "start_target", "agent_started"):
             st.holder.pop(u, None) if e["target"] is None else st.holder.__setitem__(u, e["target"])
-        elif kind in ("claim_yielded", "self_cut_off"):
+        elif kind in ("claim_yielded", "self_cut_off", "resumed"):
             st.holder.pop(u, None)
             if kind == "self_cut_off":
                 st.cut_off.add(u)
@@ -1019,7 +1044,8 @@ def _bound_for(scn: Scenario, run_: SoakRun, prm: Params, u: int, tgt: int, t: f
     mf = scn.mission_file
     home = next(x.home for x in mf.uavs if x.id == u)
     x, y, z = _position(run_.telemetry, u, t) or (home[0], home[1], 0.0)
-    joined = max([run_.spawn_targets.get(u, (0.0, None))[0]] + [e["t"] for e in run_.events if e.get("kind") == "reconnected" and e["uav"] == u and e["t"] <= t])
+    joined = max([run_.spawn_targets.get(u, (0.0, None))[0]]
+                 + [e["t"] for e in run_.events if e.get("kind") in ("reconnected", "agent_started") and e["uav"] == u and e["t"] <= t])
     d = math.hypot(x - refs[tgt][0], y - refs[tgt][1])
     return _coverage_bound(scn, prm, d, z - mf.mission.altitude_m, t - joined < prm.delta + prm.T)
 
@@ -1028,9 +1054,9 @@ def _final_truth(run_: SoakRun) -> list[Violation]:
     """The events must account for every agent's final target."""
     held: dict[int, int | None] = {u: tg for u, (_, tg) in run_.spawn_targets.items()}
     for e in run_.events:
-        if e.get("kind") == "target_taken":
+        if e.get("kind") in ("target_taken", "start_target", "agent_started"):
             held[e["uav"]] = e["target"]
-        elif e.get("kind") in ("claim_yielded", "self_cut_off"):
+        elif e.get("kind") in ("claim_yielded", "self_cut_off", "resumed"):
             held[e["uav"]] = None
     return [Violation("uniqueness", f"UAV {u} ends on target {tg} but its events say {held.get(u)}", None, (u,))
             for u, tg in sorted(run_.final_targets.items()) if held.get(u) != tg]

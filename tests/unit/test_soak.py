@@ -6,6 +6,7 @@ reported but not asserted here. Move a name to the asserted set once its fix lan
 """
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -72,9 +73,9 @@ def test_scenario_files_round_trip(tmp_path):
 
 
 # -- the checker can fail: hand-made run records -------------------------------------------------
-def _scenario(events: list[dict] | None = None, uavs: int = 3, duration_s: float = 60) -> soak.Scenario:
+def _scenario(events: list[dict] | None = None, uavs: int = 3, duration_s: float = 60, description: str = "") -> soak.Scenario:
     return scenario_from_dict({
-        "duration_s": duration_s, "protocol": {"heartbeat_period_s": 0.5, "control_period_s": 0.1},
+        "duration_s": duration_s, "description": description, "protocol": {"heartbeat_period_s": 0.5, "control_period_s": 0.1},
         "radio": {"latency_s": 0.0, "jitter_s": 0.0, "loss": 0.0},
         "targets": [{"id": 0, "priority": 1, "points": [[0, 0]]}, {"id": 1, "priority": 3, "points": [[200, 0]]},
                     {"id": 2, "priority": 3, "points": [[0, 200]]}],
@@ -172,3 +173,27 @@ def test_the_swarm_measures_separation_at_every_physics_step():
     [pair] = r.approaches
     assert pair.uavs == (1, 2) and pair.distance_m < 1.0
     assert "separation" in _kinds(soak.check(scn, r))
+
+
+def test_a_crashed_agent_restarts_and_skewed_clocks_skew_every_input():
+    """The crash fault may restart the agent, and the checker's radio model knows it; a UAV's
+    clock offset covers the datagrams it receives too (premature losses and a clear before the
+    restart were what a receive on the true clock gave)."""
+    meta = soak.META + json.dumps({"skew": {"1": 0.9, "3": -0.9}})
+    scn = _scenario([{"at_s": 10.0, "action": "crash", "uav": 3, "restart_after_s": 5.0}], duration_s=40, description=meta)
+    tl = soak.Timeline(scn)
+    assert not tl.at(12.0).flow(3, 1) and not tl.at(12.0).flow(1, 3)
+    assert tl.at(15.0).flow(3, 1) and tl.at(15.0).flow(1, 3)
+    r = soak.run(scn)
+    [restart] = [e for e in r.events if e.get("action") == "restart"]
+    assert restart["uav"] == 3 and restart["t"] == 15.0
+    lost = [(e["uav"], e["subject"]) for e in r.events if e["kind"] == "lost"]
+    assert sorted(lost) == [(1, 3), (2, 3)]  # no false loss between the skewed clocks
+    cleared = [e["t"] for e in r.events if e["kind"] == "cleared"]
+    assert len(cleared) == 2 and min(cleared) >= 15.0
+    assert soak.check(scn, r) == []
+
+
+def test_the_crash_fault_draws_restarts():
+    crashes = [e for seed in range(300) for e in soak.generate(seed)["events"] if e["action"] == "crash"]
+    assert crashes and any("restart_after_s" in e for e in crashes) and any("restart_after_s" not in e for e in crashes)
