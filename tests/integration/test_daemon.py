@@ -2,17 +2,18 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import socket
 from pathlib import Path
 
 import pytest
+from conftest import free_udp_port
 
 from agent import daemon as daemon_mod
 from agent.cli import parse_options
 from agent.daemon import Daemon
 from agent.transport.udp import MAX_DRAIN_DATAGRAMS
 from agent.vehicle.driver import VehicleSample as DriverSample
-from conftest import free_udp_port
 from tests.unit.wire import signed
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -109,7 +110,7 @@ async def test_ticks_lock_onto_position_reports_and_keep_time_without_them() -> 
             await asyncio.sleep(0)
     finally:
         task.cancel()
-    gaps = [b - a for a, b in zip(ticks[:silent], ticks[1:silent])]
+    gaps = [b - a for a, b in itertools.pairwise(ticks[:silent])]
     assert len(gaps) >= 2 and all(abs(g - daemon_mod.TICK_LATE * period) < 0.05 for g in gaps)
     locked = ticks[silent + 2:]  # after the first report or two the ticks follow them
     assert len(locked) >= 5

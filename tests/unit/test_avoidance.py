@@ -92,7 +92,7 @@ def fly(uavs: list[Uav], obstacles: np.ndarray = NO_OBSTACLES, t_max: float = 18
             if on_step is not None:
                 on_step(u, want, v)
             commands.append(v)
-        for u, v in zip(uavs, commands):
+        for u, v in zip(uavs, commands, strict=True):
             u.state = model.step(u.state, model.velocity(float(v[0]), float(v[1]), 0.0), DT)
         t += DT
         min_sep = min(min_sep, _min_same_layer_distance(uavs))
@@ -284,7 +284,7 @@ def test_inputs_are_not_modified():
     obs = np.array([[0.0, 50.0, 10.0]])
     copies = [a.copy() for a in (pos, vel, op, ov, obs)]
     choose_velocity(514, pos, vel, np.array([5.0, 0.0]), np.array([515]), op, ov, obs, PARAMS)
-    for before, after in zip(copies, (pos, vel, op, ov, obs)):
+    for before, after in zip(copies, (pos, vel, op, ov, obs), strict=True):
         assert np.array_equal(before, after)
 
 

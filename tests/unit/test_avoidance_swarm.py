@@ -1,4 +1,6 @@
 """Avoidance inside the whole agent, in virtual time: the core's own flights keep 30 m."""
+import pytest
+
 from launcher.summary import min_separation, obstacle_clearance
 from launcher.virtual import VirtualSwarm
 from tests.unit.swarms import build
@@ -8,9 +10,6 @@ def run(scn):
     sw = VirtualSwarm(scn, telemetry_period_s=0.2)
     rec = sw.run()
     return sw, rec
-
-
-import pytest
 
 
 @pytest.mark.parametrize("cut_at", [58.0, 62.0])  # without avoidance these two come within 9 m and 6 m
@@ -44,7 +43,7 @@ def test_flight_around_an_obstacle_to_a_target_behind_it():
     scn = build(uavs=[(1, (0.0, 0.0), 0)], targets=[(0, 1, (0.0, 200.0))], duration_s=120.0, avoidance_enabled=True, cruise_speed_mps=5.0)
     from agent.protocol.mission import ObstacleSpec
     scn.mission_file = scn.mission_file.model_copy(update={"obstacles": [ObstacleSpec(center=(0.0, 100.0), radius_m=20.0)]})
-    sw, rec = run(scn)
+    _sw, rec = run(scn)
     last = [r for r in rec.telemetry if r[1] == 1][-1]
     assert abs(last[2]) < 3.0 and abs(last[3] - 200.0) < 3.0, "reached the target"
     assert obstacle_clearance(scn, rec.telemetry) >= scn.mission_file.protocol.safety_radius_m

@@ -1,7 +1,6 @@
 """Loss detection with clocks that disagree (fusion.fresh_us): local-clock ages, GPS time for order only."""
 import pytest
 
-from agent.protocol.core import Agent
 from agent.protocol.fusion import HeartbeatTable
 from launcher.virtual import VirtualSwarm
 from tests.unit.swarms import build
@@ -13,7 +12,7 @@ CUT_AT = 30.0
 def skewed_run(skew: float, latency: float):
     """Five UAVs whose clocks read −S, −S/2, 0, +S/2, +S; UAV 5 (clock +S) is cut at CUT_AT."""
     ids = [1, 2, 3, 4, 5]
-    offsets = dict(zip(ids, [-skew, -skew / 2, 0.0, skew / 2, skew]))
+    offsets = dict(zip(ids, [-skew, -skew / 2, 0.0, skew / 2, skew], strict=True))
     scn = build(
         uavs=[(u, (40.0 * u, 0.0), u - 1) for u in ids],
         targets=[(u - 1, 1 if u == 5 else 3, (40.0 * u, 0.0)) for u in ids],

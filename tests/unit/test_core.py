@@ -106,7 +106,7 @@ def test_fusion_falls_due_twice_a_period_and_a_status_query_changes_nothing():
 
 
 def test_the_mission_ends_at_the_time_given_and_at_once_without_one():
-    agents, cfg = pair()
+    agents, _cfg = pair()
     a, b = agents[1], agents[2]
     a.tick(T0)
     a.end_mission(T0, at=T0 + 1.0)
@@ -151,7 +151,7 @@ def test_a_uav_that_hears_nobody_for_delta_cuts_itself_off_and_climbs():
 
 
 def test_a_down_vehicle_link_freezes_the_own_entry_time():
-    agents, cfg = pair()
+    agents, _cfg = pair()
     a = agents[1]
     a.tick(T0)
     a.set_vehicle_link(T0 + 0.5, False)
@@ -161,7 +161,7 @@ def test_a_down_vehicle_link_freezes_the_own_entry_time():
 
 
 def test_batch_receive_fuses_like_one_at_a_time():
-    agents, cfg = pair()
+    agents, _cfg = pair()
     datas = [d for u in (2, 3) for d in agents[u].tick(T0).datagrams] + [b"garbage"]
     one, many = agents[1], pair()[0][1]
     for d in datas:

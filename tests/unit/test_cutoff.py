@@ -3,7 +3,7 @@ import numpy as np
 
 from agent.protocol import heartbeat as hb
 from agent.protocol.core import VehicleSample
-from tests.unit.test_core import T0, exchange, kinds, pair
+from tests.unit.test_core import T0, kinds, pair
 
 
 def _mark(agent, uav):
@@ -61,7 +61,7 @@ def test_latency_beyond_half_delta_does_not_cut_anyone_off():
     flight = []  # (due, receiver, datagram)
     t, step, latency = T0, cfg.control_period_s, 1.8
     while t < T0 + 8 * cfg.lost_after_s:
-        for due, v, d in [x for x in flight if x[0] <= t + 1e-9]:
+        for _due, v, d in [x for x in flight if x[0] <= t + 1e-9]:
             agents[v].receive(t, [d])
         flight = [x for x in flight if x[0] > t + 1e-9]
         for u, a in agents.items():

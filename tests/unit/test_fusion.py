@@ -55,7 +55,7 @@ def test_relayed_entry_keeps_an_unheard_uav_known():
 def test_lost_mark_travels_at_equal_time_and_fresher_news_clears_it():
     t = HeartbeatTable(1, 16)
     t.merge(cat(e(3, 90)), FAR)
-    changed, was = t.merge(cat(e(2, 100), e(3, 90, status=Status.LOST)), FAR)
+    t.merge(cat(e(2, 100), e(3, 90, status=Status.LOST)), FAR)
     assert t.get(3)["status"] & Status.LOST
     t.merge(cat(e(3, 80)), FAR)  # older news does not clear
     assert t.get(3)["status"] & Status.LOST
@@ -154,6 +154,6 @@ def _newest(dg: list) -> list:
     """A batch's reduction: per UAV the newest time, LOST if any entry at that time carries it."""
     best: dict = {}
     for uav, gps, lost in dg:
-        g, l = best.get(uav, (-1, False))
-        best[uav] = (gps, lost) if gps > g else (g, l or lost) if gps == g else (g, l)
-    return [(u, g, l) for u, (g, l) in best.items()]
+        g, was_lost = best.get(uav, (-1, False))
+        best[uav] = (gps, lost) if gps > g else (g, was_lost or lost) if gps == g else (g, was_lost)
+    return [(u, g, is_lost) for u, (g, is_lost) in best.items()]

@@ -5,7 +5,6 @@ Swarms are random in size, layout, priorities, latency (up to 3T), jitter and lo
 """
 from __future__ import annotations
 
-
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 

@@ -1,4 +1,5 @@
 """Wire format: round trips, splitting, and refusal of every kind of bad datagram."""
+import contextlib
 import struct
 
 import numpy as np
@@ -97,10 +98,8 @@ def test_random_bytes_raise_only_the_typed_error(data):
 def test_single_bit_flips_never_escape_as_other_errors(pos, byte, bit):
     data = bytearray(_valid())
     data[pos % len(data)] ^= 1 << bit
-    try:
+    with contextlib.suppress(hb.HeartbeatDecodeError):
         hb.decode(bytes(data))
-    except hb.HeartbeatDecodeError:
-        pass
 
 
 def _verdict(data):

@@ -1,6 +1,7 @@
 """Heartbeat authentication, replay windows, key files, MAVLink signing and hostile input."""
 from __future__ import annotations
 
+import contextlib
 import os
 import struct
 
@@ -445,10 +446,8 @@ def _header_with(data: bytes) -> bytes:
 @settings(max_examples=3 * settings.default.max_examples, deadline=None)
 @given(st.binary(max_size=1400))
 def test_decoder_past_the_magic_raises_only_its_own_error(data):
-    try:
+    with contextlib.suppress(hb.HeartbeatDecodeError):
         hb.decode(_header_with(data))
-    except hb.HeartbeatDecodeError:
-        pass
 
 
 def mav_pair(key_tx, key_rx, t=lambda: T0):
