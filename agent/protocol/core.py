@@ -30,8 +30,8 @@ from agent.protocol.recovery import Recovery, StartGate
 from agent.protocol.replacement import Peer, Replacement
 
 US = 1_000_000
-_LOST = int(Status.LOST)
 STALE_ENTRY_PERIODS = 60  # an entry stamped more than this many Δ in our past never creates a row
+_LOST = int(Status.LOST)
 _CUT_OFF = int(Status.CUT_OFF)
 _GONE = _LOST | _CUT_OFF
 _RTL = int(Mode.RTL)
@@ -154,6 +154,7 @@ class Agent:
         self._obstacles = np.array(mission.obstacles, dtype=float).reshape(-1, 3)
         self._obstacle_list = [tuple(o) for o in self._obstacles.tolist()]
         self._now = 0.0
+        self._ticked_at: float | None = None  # the last tick: a gap over Δ means we were paused
         self._fused_at = -math.inf  # GPS time of the tick that last fused (see fusion_due)
         # a tenth of a tick of slack, so the ticks' jitter does not push a fusion a tick late
         self._fuse_every_s = config.fusion_every_s - 0.1 * config.control_period_s
@@ -224,17 +225,6 @@ class Agent:
             self.counters[f"dropped_{reason}"] += 1
         return reason is None
 
-    def _fuse(self, now: float, senders: list[int], entries: np.ndarray, counts: Callable[[], list[int]] | None = None) -> None:
-        """Fuse the entries of datagrams from ``senders``, end to end (``counts()`` entries
-        each: asked only to cut out our own echo from a batch of several)."""
-        if self.id in senders:  # our own, echoed back: counted, not fused
-            if len(senders) == 1:
-                self.counters["dropped_own"] += 1
-                return
-            mine = [s == self.id for s in senders]
-            self.counters["dropped_own"] += sum(mine)
-            all_counts = counts()  # type: ignore[misc]
-            entries = entries[np.repeat(~np.array(mine), all_counts)]
     def _twin_seen(self, now: float, via: str, stamp_us: int) -> None:
         """Another agent speaks with our ID: say so loudly (once until released) and claim nothing new."""
         self.counters["duplicate_id"] += 1
@@ -252,11 +242,32 @@ class Agent:
         self._emit(now, EventKind.DUPLICATE_ID_RELEASED)
         return True
 
+    def _fuse(self, now: float, senders: list[int], entries: np.ndarray, counts: Callable[[], list[int]] | None = None) -> None:
+        """Fuse the entries of datagrams from ``senders``, end to end (``counts()`` entries
+        each: asked only to cut out our own echo from a batch of several)."""
+        if self.id in senders:  # our own, echoed back: counted, not fused
+            if len(senders) == 1:
+                self.counters["dropped_own"] += 1
+                return
+            mine = [s == self.id for s in senders]
+            self.counters["dropped_own"] += sum(mine)
+            all_counts = counts()  # type: ignore[misc]
+            entries = entries[np.repeat(~np.array(mine), all_counts)]
             senders = [s for s, m in zip(senders, mine) if not m]
             kept_counts = [c for c, m in zip(all_counts, mine) if not m]
             counts = lambda: kept_counts  # noqa: E731
         if not senders:
             return
+        if not self.listed.issuperset(senders):  # a sender the mission does not list: dropped whole
+            keep = [s in self.listed for s in senders]
+            self.counters["dropped_unlisted"] += keep.count(False)
+            all_counts = counts()  # type: ignore[misc]
+            entries = entries[np.repeat(np.array(keep), all_counts)]
+            senders = [s for s, k in zip(senders, keep) if k]
+            kept_counts2 = [c for c, k in zip(all_counts, keep) if k]
+            counts = lambda: kept_counts2  # noqa: E731
+            if not senders:
+                return
         if len(senders) == 1:
             self.direct[senders[0]] = now
         else:
@@ -269,16 +280,6 @@ class Agent:
                                              now_us - self._stale_us)
         if self.table.rejected_future != refused:
             self.counters["refused_future_entries"] += self.table.rejected_future - refused
-        if not self.listed.issuperset(senders):  # a sender the mission does not list: dropped whole
-            keep = [s in self.listed for s in senders]
-            self.counters["dropped_unlisted"] += keep.count(False)
-            all_counts = counts()  # type: ignore[misc]
-            entries = entries[np.repeat(np.array(keep), all_counts)]
-            senders = [s for s, k in zip(senders, keep) if k]
-            kept_counts2 = [c for c, k in zip(all_counts, keep) if k]
-            counts = lambda: kept_counts2  # noqa: E731
-            if not senders:
-                return
         if self.start.pending and self.table.n > rows:
             self.start.first_heard(self.table.rows["mode"][rows : self.table.n].tolist(), int(Mode.GROUND))
         if len(flipped):
@@ -290,23 +291,24 @@ class Agent:
         """Our own entry as direct senders relayed it: the echo for the cut-off rule, and
         claims that we are lost, answered by a fresh heartbeat (detection.LostClaims)."""
         for sender, gps_us, lost in echoes:
-            self.watch.echoed(now, sender, gps_us / US)
-            if lost:
-                self.counters["lost_claims_answered" if self.claims.claim(now) else "lost_claims_ignored"] += 1
-
-    def update_vehicle(self, now: float, sample: VehicleSample) -> None:
-        self.sample, self.sample_t = sample, now
-        if not self.link_up:
-            self.set_vehicle_link(now, True)
-
-    def set_vehicle_link(self, now: float, up: bool) -> None:
-        """A down vehicle link freezes the own entry's GPS time: the swarm sees it go stale."""
             if self.own_sends.foreign_stamp(gps_us, int(now * US)):  # not an entry we sent: never a claim
                 self.counters["foreign_echoes"] += 1
                 if gps_us <= now * US:  # one in our future is a forgery's (refused beyond the skew bound)
                     self._twin_seen(now, "relayed", gps_us)
                     continue
                 lost = False
+            self.watch.echoed(now, sender, gps_us / US)
+            if lost:
+                self.counters["lost_claims_answered" if self.claims.claim(now) else "lost_claims_ignored"] += 1
+
+    def update_vehicle(self, now: float, sample: VehicleSample) -> None:
+        self.start.first_sample(sample.airborne)
+        self.sample, self.sample_t = sample, now
+        if not self.link_up:
+            self.set_vehicle_link(now, True)
+
+    def set_vehicle_link(self, now: float, up: bool) -> None:
+        """A down vehicle link freezes the own entry's GPS time: the swarm sees it go stale."""
         if up != self.link_up:
             self.link_up = up
             self._emit(now, EventKind.VEHICLE_LINK_UP if up else EventKind.VEHICLE_LINK_DOWN)
@@ -332,6 +334,7 @@ class Agent:
         """Everything the core decides at ``now``: detection, its own connectivity, the
         protocol, the setpoint and (when due) a heartbeat."""
         self._now = now
+        self._resumed(now)
         if self.fusion_due(now):
             self._fused_at = now  # the shell handed over what it had queued (see fusion_due)
         if self._end_at is not None and now >= self._end_at:
@@ -357,11 +360,25 @@ class Agent:
         out.events, self._events = self._events, []
         return out
 
+    def _resumed(self, now: float) -> None:
+        """A gap between ticks longer than Δ: we were paused (a frozen companion computer) and
+        silent that long, so the swarm holds us lost and has replaced us. The target is given
+        up and recovery runs, as for a reconnected UAV: claiming it back at its old cost would
+        make its replacer yield to a UAV whose vehicle flew on by itself meanwhile."""
+        last, self._ticked_at = self._ticked_at, now
+        if last is None or now - last <= self._lost_s or self.target is None:
+            return
+        self._emit(now, EventKind.RESUMED, gap_s=round(now - last, 3), target=self.target)
+        self._drop_target()
+        self.hold_xy = self._xy()
+        if self.phase is FlightPhase.MISSION:
+            self._emit(now, EventKind.RECOVERY_STARTED, **self.recovery.start(now, "resumed"))
+
     def _start_target(self, now: float) -> None:
         """Keep the provisional mission-file target, or start unassigned (recovery.StartGate)."""
         if not self.start.due(now, self.watch.settled(now), self.watch.first_heard_s is not None, self._lost_s):
             return
-        target = self.start.decide(self.sample is not None and self.sample.airborne)
+        target = self.start.decide()
         if target is not None:
             self.target, self.tracker, self.claim_cost = target, TargetTracker(self.mission.targets[target]), 0.0
         self._emit(now, EventKind.START_TARGET, target=target, provisional=self.start.provisional)
@@ -885,6 +902,7 @@ class Agent:
         dgs = hb.encode(self.id, self.seq, int(now * US), own, others, self.cfg.datagram_budget_bytes, self.tagger,
                         getattr(self.tagger, "key_id", 0))
         self.seq = (self.seq + len(dgs)) & 0xFFFFFFFF
+        self.own_sends.sent(int(now * US), dgs)
         self.watch.sent(now)
         self.counters["datagrams_out"] += len(dgs)
         return dgs
@@ -923,4 +941,3 @@ def _conflict(px: float, py: float, wx: float, wy: float, horizon_s: float, with
     w2 = wx * wx + wy * wy
     tt = 0.0 if w2 < 1e-9 else min(max(-(px * wx + py * wy) / w2, 0.0), horizon_s)
     return math.hypot(px + wx * tt, py + wy * tt) < within
-        self.own_sends.sent(int(now * US), dgs)

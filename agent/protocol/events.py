@@ -19,6 +19,7 @@ class EventKind(StrEnum):
     SUSPECTED = "suspected"  # Table 2 task 1: our own timeout suspicion
     SELF_CUT_OFF = "self_cut_off"
     RECONNECTED = "reconnected"
+    RESUMED = "resumed"  # ticks stopped for more than Δ (a paused agent): the target is given up
     START_TARGET = "start_target"  # the provisional mission-file target kept, or none (start unassigned)
     RECOVERY_STARTED = "recovery_started"
     RECOVERY_DONE = "recovery_done"

@@ -209,7 +209,9 @@ def test_status_socket_sigusr1_garbage_and_shutdown(tmp_path: Path) -> None:
         for key in ("datagrams_in", "datagrams_out", "dropped", "dropped_oversize", "dropped_unknown_sender"):
             assert key in st["transport"]
         assert {"peers", "lost", "target", "vehicle", "clock"} <= st.keys()
-        assert st["target"] == 0
+        # the mission-file target is provisional until the agent has waited Δ to hear a swarm (StartGate)
+        st = poll(lambda: (lambda q: q if q and q["target"] == 0 else None)(query(status, {"op": "status"})), 30,
+                  "the mission-file target kept", proc)
         # garbage on the status socket gets an error reply, not a crash
         assert query(status, b"\xff\x00not json")["ok"] is False
         assert query(status, {"op": "nope"})["ok"] is False
