@@ -39,9 +39,14 @@ The function is pure: no clock, no randomness, no I/O. It reads only its argumen
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
+Rows = Sequence[Any] | NDArray[Any]  # an array, or plain sequences of numbers (the few-neighbour path)
 
 __all__ = ["AvoidanceParams", "choose_velocity"]
 
@@ -77,15 +82,15 @@ class AvoidanceParams:
 
 def choose_velocity(
     own_id: int,
-    pos: np.ndarray,
-    vel: np.ndarray,
-    desired: np.ndarray,
-    others_ids: np.ndarray,
-    others_pos: np.ndarray,
-    others_vel: np.ndarray,
-    obstacles: np.ndarray,
+    pos: Rows,
+    vel: Rows,
+    desired: Rows,
+    others_ids: Rows,
+    others_pos: Rows,
+    others_vel: Rows,
+    obstacles: Rows,
     params: AvoidanceParams,
-) -> np.ndarray:
+) -> NDArray[np.float64]:
     """Horizontal velocity to fly: the one nearest to ``desired`` that keeps clear.
 
     ``pos``/``vel`` are the own (3,) ENU state, ``desired`` the (2,) wanted horizontal
@@ -103,8 +108,8 @@ def choose_velocity(
         best = _solve_few(*_constraints_few(own_id, complex(px, py), pz, v_own, others_ids, others_pos,
                                             others_vel, obstacles, params), pref, vmax)
     else:
-        normal, offset = _constraints(own_id, complex(px, py), pz, v_own, others_ids,
-                                      others_pos, others_vel, obstacles, params)
+        normal, offset = _constraints(own_id, complex(px, py), pz, v_own, np.asarray(others_ids),
+                                      np.asarray(others_pos), np.asarray(others_vel), np.asarray(obstacles), params)
         best = _solve(normal, offset, pref, vmax) if normal.size else pref
     best = _clip_speed(_finite_or_zero(best.real, best.imag), vmax)
     return np.array((best.real, best.imag))
@@ -146,7 +151,7 @@ def _constraints(own_id: int, here: complex, z: float, v_own: complex, others_id
     if not groups:
         return np.empty(0, complex), np.empty(0)
     rel_p, rel_v, radius, inv_tau, share = (
-        np.concatenate(parts) for parts in zip(*groups)) if len(groups) > 1 else groups[0]
+        np.concatenate(parts) for parts in zip(*groups, strict=True)) if len(groups) > 1 else groups[0]
     normal, u_n = _orca(rel_p, rel_v, radius, inv_tau, params)
     offset = (v_own * normal.conj()).real + share * u_n
     keep = offset > -params.max_speed_mps  # else the whole speed disk already satisfies it
@@ -352,8 +357,8 @@ def _best_candidate(cand: np.ndarray, normal: np.ndarray, offset: np.ndarray, pr
 # case of a handful of neighbours. Each function mirrors its vectorized namesake above.
 
 
-def _constraints_few(own_id: int, here: complex, z: float, v_own: complex, others_ids: np.ndarray,
-                     others_pos: np.ndarray, others_vel: np.ndarray, obstacles: np.ndarray,
+def _constraints_few(own_id: int, here: complex, z: float, v_own: complex, others_ids: Rows,
+                     others_pos: Rows, others_vel: Rows, obstacles: Rows,
                      params: AvoidanceParams) -> tuple[list[complex], list[float]]:
     """``_constraints`` for a few inputs: the binding half-planes as lists, obstacles first."""
     r_own = params.safety_radius_m + params.margin_m
@@ -370,8 +375,8 @@ def _constraints_few(own_id: int, here: complex, z: float, v_own: complex, other
     return normals, offsets
 
 
-def _terms_few(own_id: int, here: complex, z: float, v_own: complex, others_ids: np.ndarray,
-               others_pos: np.ndarray, others_vel: np.ndarray, obstacles: np.ndarray, r_own: float,
+def _terms_few(own_id: int, here: complex, z: float, v_own: complex, others_ids: Rows,
+               others_pos: Rows, others_vel: Rows, obstacles: Rows, r_own: float,
                params: AvoidanceParams) -> list[tuple[complex, complex, float, float, float]]:
     """``_obstacle_terms`` then ``_neighbour_terms``, one input at a time."""
     vmax = params.max_speed_mps
@@ -386,7 +391,7 @@ def _terms_few(own_id: int, here: complex, z: float, v_own: complex, others_ids:
     radius, tau = 2.0 * r_own, params.time_horizon_s
     near_r, layer2 = radius + tau * vmax, params.layer_separation_m ** 2
     stopped = abs(v_own) < params.standoff_speed_mps
-    for uav, (x, y, oz), (vx, vy, _vz) in zip(_rows(others_ids, 1), _rows(others_pos, 3), _rows(others_vel, 3)):
+    for uav, (x, y, oz), (vx, vy, _vz) in zip(_rows(others_ids, 1), _rows(others_pos, 3), _rows(others_vel, 3), strict=True):
         rx, ry, rz = x - here.real, y - here.imag, oz - z
         reach = near_r + tau * math.sqrt(max(vx * vx + vy * vy, vmax * vmax))
         if not (rx * rx + ry * ry < reach * reach and rz * rz <= layer2):
@@ -404,10 +409,11 @@ def _terms_few(own_id: int, here: complex, z: float, v_own: complex, others_ids:
     return terms
 
 
-def _rows(values, width: int) -> list:
+def _rows(values: Rows, width: int) -> Sequence[Any]:
     """Rows of an array as lists of Python numbers (plain sequences pass through)."""
     if isinstance(values, np.ndarray):
-        return values.reshape(-1, width).tolist() if width > 1 else values.reshape(-1).tolist()
+        rows: list[Any] = values.reshape(-1, width).tolist() if width > 1 else values.reshape(-1).tolist()
+        return rows
     return values
 
 
@@ -441,7 +447,7 @@ def _orca_one(rel_p: complex, rel_v: complex, radius: float, inv_tau: float,
 def _solve_few(normal: list[complex], offset: list[float], pref: complex, vmax: float) -> complex:
     """``_solve`` over lists."""
     v = pref
-    for i, (n, b) in enumerate(zip(normal, offset)):
+    for i, (n, b) in enumerate(zip(normal, offset, strict=True)):
         if (v * n.conjugate()).real >= b - _EPS:
             continue
         step = _on_line_few(i, normal, offset, pref, vmax)
@@ -459,7 +465,7 @@ def _on_line_few(i: int, normal: list[complex], offset: list[float], pref: compl
     origin, along = b * n, n * 1j
     half = math.sqrt(vmax * vmax - b * b)
     lo, hi = -half, half
-    for m, c in zip(normal[:i], offset[:i]):
+    for m, c in zip(normal[:i], offset[:i], strict=True):
         m_conj = m.conjugate()
         denom = (along * m_conj).real
         numer = c - (origin * m_conj).real

@@ -8,16 +8,16 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar, cast
 
 import numpy as np
 
 from agent.protocol import heartbeat as hb
 from agent.protocol.auth import OwnSends
 from agent.protocol.autopilot import GuidedCopter
-from agent.protocol.avoidance import AvoidanceParams, choose_velocity
+from agent.protocol.avoidance import AvoidanceParams, Rows, choose_velocity
 from agent.protocol.config import ProtocolConfig
 from agent.protocol.contingency import LAND_SWITCH_MAX_SPEED_MPS
 from agent.protocol.detection import LostClaims, SelfWatch, own_echoes, suspect_stale
@@ -30,6 +30,8 @@ from agent.protocol.recovery import Recovery, StartGate
 from agent.protocol.replacement import Peer, Replacement
 
 US = 1_000_000
+_T = TypeVar("_T")
+Neighbours = tuple[Rows, Rows, Rows]  # ids, positions, velocities of the neighbours handed to avoidance
 STALE_ENTRY_PERIODS = 60  # an entry stamped more than this many Δ in our past never creates a row
 _LOST = int(Status.LOST)
 _CUT_OFF = int(Status.CUT_OFF)
@@ -179,7 +181,7 @@ class Agent:
             return
         self.counters["datagrams_in"] += len(items)
         if isinstance(items[0], hb.Datagram):
-            self._admit(now, items, None)
+            self._admit(now, cast(list[hb.Datagram], items), None)
         elif len(items) == 1:  # the common read of one datagram: decoded alone, no batch joins
             dg = self._decode(items[0])
             if dg is not None:
@@ -253,8 +255,8 @@ class Agent:
             self.counters["dropped_own"] += sum(mine)
             all_counts = counts()  # type: ignore[misc]
             entries = entries[np.repeat(~np.array(mine), all_counts)]
-            senders = [s for s, m in zip(senders, mine) if not m]
-            kept_counts = [c for c, m in zip(all_counts, mine) if not m]
+            senders = [s for s, m in zip(senders, mine, strict=True) if not m]
+            kept_counts = [c for c, m in zip(all_counts, mine, strict=True) if not m]
             counts = lambda: kept_counts  # noqa: E731
         if not senders:
             return
@@ -263,8 +265,8 @@ class Agent:
             self.counters["dropped_unlisted"] += keep.count(False)
             all_counts = counts()  # type: ignore[misc]
             entries = entries[np.repeat(np.array(keep), all_counts)]
-            senders = [s for s, k in zip(senders, keep) if k]
-            kept_counts2 = [c for c, k in zip(all_counts, keep) if k]
+            senders = [s for s, k in zip(senders, keep, strict=True) if k]
+            kept_counts2 = [c for c, k in zip(all_counts, keep, strict=True) if k]
             counts = lambda: kept_counts2  # noqa: E731
             if not senders:
                 return
@@ -284,7 +286,7 @@ class Agent:
             self.start.first_heard(self.table.rows["mode"][rows : self.table.n].tolist(), int(Mode.GROUND))
         if len(flipped):
             uavs = self.table.rows["uav"][flipped]
-            for uav, lost in zip(uavs.tolist(), lost_now.tolist()):
+            for uav, lost in zip(uavs.tolist(), lost_now.tolist(), strict=True):
                 self._emit(now, EventKind.LOST if lost else EventKind.CLEARED, subject=uav, via="heartbeat")
 
     def _echoed(self, now: float, echoes: list[tuple[int, int, bool]]) -> None:
@@ -520,7 +522,7 @@ class Agent:
         k = self.cfg.arrival_radius_m / d if d > 1e-9 else 0.0
         return rx + (x - rx) * k, ry + (y - ry) * k
 
-    def _of_table(self, name: str, build: Callable[[], Any], *also: Any) -> Any:
+    def _of_table(self, name: str, build: Callable[[], _T], *also: Any) -> _T:
         """``build()``, made again only when the table changes (its version or its row count)
         or ``also`` (what else the value depends on) does. The agent's one memo.
 
@@ -531,7 +533,7 @@ class Agent:
         kept = self._per_table.get(name)
         if kept is None or kept[0] != key:
             kept = self._per_table[name] = (key, build())
-        return kept[1]
+        return cast(_T, kept[1])
 
     def _live_peers(self) -> list[Peer]:
         """The live rows of the table as Peers."""
@@ -545,7 +547,7 @@ class Agent:
         peers = []
         for uav, x, y, cost, target, want, st, mode in zip(
             rows["uav"].tolist(), f[:, X].tolist(), f[:, Y].tolist(), f[:, COST].tolist(), rows["target"].tolist(),
-            rows["want"].tolist(), rows["status"].tolist(), rows["mode"].tolist(),
+            rows["want"].tolist(), rows["status"].tolist(), rows["mode"].tolist(), strict=True,
         ):
             target = None if target == NONE_ID else target
             active = not (st & _CUT_OFF) and mode != _RTL
@@ -654,7 +656,7 @@ class Agent:
                 return sp  # the braking approach is clear: the autopilot stops on the point
         return Setpoint(SetpointKind.VELOCITY, sp.x, sp.y, sp.z, float(v[0]), float(v[1]), want[2], sp.speed)
 
-    def _neighbours(self, s: VehicleSample, desired: tuple[float, float]) -> tuple[Sequence, Sequence, Sequence]:
+    def _neighbours(self, s: VehicleSample, desired: tuple[float, float]) -> Neighbours:
         """Same-layer, live, fresh neighbours near us, or none if no conflict lies within the horizon.
 
         Positions are brought forward to now along their last velocity, so a heartbeat's age
@@ -705,15 +707,15 @@ class Agent:
             return not np.count_nonzero(f[:, VX : VZ + 1])
         return self._of_table("still", still)
 
-    def _table_rows(self) -> list[tuple]:
+    def _table_rows(self) -> list[tuple[Any, ...]]:
         """The table as tuples (uav, x, y, z, vx, vy, vz, status, gps_us), for the neighbour filter."""
-        def rows() -> list[tuple]:
+        def rows() -> list[tuple[Any, ...]]:
             t, n = self.table, self.table.n
             cols = t.f[:n, :6].T.tolist()
-            return list(zip(t.uav[:n].tolist(), *cols, t.status[:n].tolist(), t.gps[:n].tolist()))
+            return list(zip(t.uav[:n].tolist(), *cols, t.status[:n].tolist(), t.gps[:n].tolist(), strict=True))
         return self._of_table("rows", rows)
 
-    def _neighbours_few(self, s: VehicleSample, desired: tuple[float, float], reach: float, within: float) -> tuple[list, list, list]:
+    def _neighbours_few(self, s: VehicleSample, desired: tuple[float, float], reach: float, within: float) -> Neighbours:
         """The selection for a small table, in plain floats.
 
         A UAV just lost is climbing out of the layer where it was last seen (it cut itself
