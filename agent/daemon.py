@@ -41,8 +41,7 @@ from agent.protocol.events import SetpointKind
 from agent.protocol.mission import Mission
 from agent.transport.addresses import Address, PeerSpec
 from agent.transport.udp import UdpTransport
-from agent.vehicle.driver import ConnectionSpec, VehicleDriver
-from agent.vehicle.driver import VehicleSample as DriverSample
+from agent.vehicle.driver import ConnectionSpec, VehicleDriver, VehicleReport
 from mavkit.control_auth import RequestVerifier
 from mavkit.signing import mavlink_signing_status
 
@@ -193,13 +192,11 @@ class Daemon:
         tagger = Tagger(keys) if keys is not None else None
         self.core = Agent(opts.uav_id, opts.mission, opts.protocol, tagger=tagger, verifier=self.verifier)
         self.clock = GpsClock(self.log)
-        self.transport = UdpTransport(
+        self.transport = UdpTransport(  # drained before the ticks that fuse: the core decides only in ticks
             opts.peers,
-            None,
             bind=opts.bind,
             max_datagram_bytes=opts.protocol.datagram_budget_bytes,
             accept_from=opts.accept_from or None,
-            polled=True,  # drained before the ticks that fuse: the core decides only in ticks
         )
         self.transport.on_error = lambda what, exc: self.log.warning("transport_error", what=what, detail=str(exc))
         self.vehicle = VehicleDriver(
@@ -247,7 +244,7 @@ class Daemon:
         for datas in self.transport.drain_batches(MAX_BATCH_DATAGRAMS):
             self.dropped_before_clock += len(datas)
 
-    def _on_sample(self, s: DriverSample) -> None:
+    def _on_sample(self, s: VehicleReport) -> None:
         if not self.clock.ready:
             return
         self.core.update_vehicle(self.clock.now(), VehicleSample(s.x, s.y, s.z, s.vx, s.vy, s.vz, s.airborne))

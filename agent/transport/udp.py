@@ -21,25 +21,23 @@ Addressing modes (``--peers``):
     ``--bind HOST:PORT`` both receives and sends; a datagram is sent to every peer except
     ourselves.
 
-Receiving is event-driven (a callback per datagram, from the event loop) or, with
-``polled=True``, left to the owner: ``drain()`` reads everything queued in the kernel
-since the last call and returns the accepted datagrams (``drain_batches()`` the same in
-bounded lists). The daemon polls on the ticks that fuse, because the core decides only in
-ticks: no wake-up per datagram. The receive buffer then holds what arrives between two
-fusions; it is grown to RECEIVE_BUFFER_BYTES, and overflows are counted (``kernel_drops``).
-On Linux a polled read takes a whole batch with one recvmmsg call (``agent.recvmmsg``),
-elsewhere, or where the system refuses that call, one recvfrom per datagram; the same
-datagrams are dropped and counted either way.
+Receiving is left to the owner: ``drain_batches()`` reads what the kernel queued since the
+last call and hands the accepted datagrams over in bounded lists. The daemon reads on the
+ticks that fuse, because the core decides only in ticks: no wake-up per datagram. The
+receive buffer then holds what arrives between two fusions; it is grown to
+RECEIVE_BUFFER_BYTES, and overflows are counted (``kernel_drops``). On Linux a read takes a
+whole batch with one recvmmsg call (``agent.transport.recvmmsg``), elsewhere, or where the
+system refuses that call, one recvfrom per datagram. Either way a batch goes through the
+same admission rules (``UdpTransport._admit``), so the same datagrams are dropped and counted.
 """
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import ipaddress
 import os
 import socket
 import struct
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -51,11 +49,13 @@ MAX_UDP_PAYLOAD = 65507
 # default (~208 KiB) overflows on bursts, so ask for more (capped by net.core.rmem_max).
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 _T = TypeVar("_T")
+_D = TypeVar("_D", bytes, memoryview)
 
 
-MAX_DRAIN_DATAGRAMS = 4096  # read per drain() at most: a flood must not stall the tick
-READ_BATCH = 128  # datagrams per batch of drain()
+MAX_DRAIN_DATAGRAMS = 4096  # read per drain at most: a flood must not stall the tick
+READ_BATCH = 128  # datagrams the batch reader holds at least
 MAX_BATCH_READ = 1024  # larger batches are read one recvfrom at a time
+_NAME_PAD = bytes(recvmmsg.SOCKADDR_IN_LEN - 8)  # sin_zero, after family, port and address
 MAX_SENDERS_COUNTED = 4096  # distinct sender addresses kept for the counters
 
 
@@ -80,10 +80,9 @@ class TransportCounters:
     own_ignored: int = 0
     dropped_oversize: int = 0
     dropped_unknown_sender: int = 0
-    dropped_malformed: int = 0  # raised by the consumer (the core rejected it with an exception)
     send_errors: int = 0
     receive_errors: int = 0
-    receive_calls: int = 0  # polled reads: system calls made (one recvmmsg reads a batch)
+    receive_calls: int = 0  # reads: system calls made (one recvmmsg reads a batch)
     kernel_drops: int = 0  # receive-queue overflows of our sockets (/proc/net/udp), -1 if unknown
     senders: set[Address] = field(default_factory=set)
 
@@ -96,8 +95,7 @@ class TransportCounters:
             "own_ignored": self.own_ignored,
             "dropped_oversize": self.dropped_oversize,
             "dropped_unknown_sender": self.dropped_unknown_sender,
-            "dropped_malformed": self.dropped_malformed,
-            "dropped": self.dropped_oversize + self.dropped_unknown_sender + self.dropped_malformed,
+            "dropped": self.dropped_oversize + self.dropped_unknown_sender,
             "send_errors": self.send_errors,
             "receive_errors": self.receive_errors,
             "receive_calls": self.receive_calls,
@@ -106,39 +104,19 @@ class TransportCounters:
         }
 
 
-class _Proto(asyncio.DatagramProtocol):
-    def __init__(self, owner: UdpTransport) -> None:
-        self.owner = owner
-
-    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        self.owner._on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        # ICMP errors (e.g. port unreachable for a unicast peer that is down): counted, not fatal.
-        self.owner.counters.receive_errors += 1
-
-
 class UdpTransport:
-    """Sends heartbeat datagrams to the peers and hands accepted ones over.
-
-    Event-driven, ``on_datagram(data, (host, port))`` is called synchronously from the event
-    loop; if it raises, the datagram is counted as malformed and the transport keeps running.
-    Polled, ``drain()`` returns them and ``on_datagram`` is not used (it may be None).
-    """
+    """Sends heartbeat datagrams to the peers; ``drain_batches()`` hands the accepted ones over."""
 
     def __init__(
         self,
         peers: PeerSpec,
-        on_datagram: Callable[[bytes, Address], None] | None,
         *,
         bind: Address | None = None,
         max_datagram_bytes: int = 1400,
         accept_from: list[str] | None = None,
         multicast_ttl: int = 1,
-        polled: bool = False,
     ) -> None:
         self.peers = peers
-        self.on_datagram = on_datagram
         self.bind_host, self.bind_port = bind if bind is not None else ("0.0.0.0", 0)
         self.max_datagram_bytes = max_datagram_bytes
         self.multicast_ttl = multicast_ttl
@@ -148,9 +126,6 @@ class UdpTransport:
         self._peer_hosts = {h for h, _ in peers.addresses}
         # whether a sender's host is checked: against --accept-from, or the unicast peers
         self._vets_senders = bool(self._accept_nets) or peers.mode == "unicast"
-        self.polled = polled
-        self._rx: asyncio.DatagramTransport | None = None
-        self._tx: asyncio.DatagramTransport | None = None
         self._rx_sock: socket.socket | None = None
         self._tx_sock: socket.socket | None = None
         self._own_port: int | None = None
@@ -159,12 +134,12 @@ class UdpTransport:
         self._batch_reads = recvmmsg.available()
         self._reader: recvmmsg.BatchReader | None = None
         self._senders_seen: set[tuple[bytes]] = set()
+        self._vetted: set[tuple[bytes]] = set()  # sender names whose host was found accepted
         self.on_error: Callable[[str, Exception], None] | None = None
 
     # -- set-up ------------------------------------------------------------------------
 
     async def start(self) -> None:
-        loop = asyncio.get_running_loop()
         mode = self.peers.mode
         if mode == "unicast":
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -173,9 +148,6 @@ class UdpTransport:
             _grow_receive_buffer(sock)
             sock.setblocking(False)
             self._rx_sock = self._tx_sock = sock
-            if not self.polled:
-                self._rx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=sock)
-                self._tx = self._rx
         else:
             group, port = self.peers.addresses[0]
             rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -193,25 +165,21 @@ class UdpTransport:
             rx.setblocking(False)
 
             tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            if mode == "broadcast":
-                tx.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
-            else:
-                tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, self.multicast_ttl)
-                tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-                if self.bind_host != "0.0.0.0":
-                    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(self.bind_host))
-            tx.bind((self.bind_host, self.bind_port if self.bind_port != port else 0))
-            tx.setblocking(False)
+            try:
+                if mode == "broadcast":
+                    tx.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+                else:
+                    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, self.multicast_ttl)
+                    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+                    if self.bind_host != "0.0.0.0":
+                        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(self.bind_host))
+                tx.bind((self.bind_host, self.bind_port if self.bind_port != port else 0))
+                tx.setblocking(False)
+            except BaseException:
+                rx.close()
+                tx.close()
+                raise
             self._rx_sock, self._tx_sock = rx, tx
-            if not self.polled:
-                try:
-                    self._rx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=rx)
-                    self._tx, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=tx)
-                except BaseException:
-                    rx.close()
-                    tx.close()
-                    self._rx_sock = self._tx_sock = None
-                    raise
         host, port = self._tx_sock.getsockname()[:2]
         self._own_port = port
         self._own_hosts = {host} if host != "0.0.0.0" else _local_ipv4_addresses()
@@ -223,13 +191,6 @@ class UdpTransport:
         if self._tx_sock is None:
             return None
         host, port = self._tx_sock.getsockname()[:2]
-        return (host, port)
-
-    @property
-    def receive_address(self) -> Address | None:
-        if self._rx_sock is None:
-            return None
-        host, port = self._rx_sock.getsockname()[:2]
         return (host, port)
 
     def refresh_kernel_drops(self) -> int:
@@ -257,27 +218,20 @@ class UdpTransport:
 
     def close(self) -> None:
         self.sending = False
-        # an event-driven endpoint closes its socket; a polled one is ours to close
-        for closable in _distinct(self._rx, self._tx) if not self.polled else self._sockets():
-            closable.close()
-        self._rx = self._tx = None
+        for sock in self._sockets():
+            sock.close()
         self._rx_sock = self._tx_sock = None
 
-    def drain(self, limit: int = MAX_DRAIN_DATAGRAMS) -> list[bytes]:
-        """Polled mode: read what the kernel has queued (at most ``limit`` datagrams) and
-        return the accepted ones, in order. Rejected ones are counted as they are read."""
-        return [bytes(d) for batch in self.drain_batches(READ_BATCH, limit) for d in batch]
-
-    def drain_batches(self, size: int, limit: int = MAX_DRAIN_DATAGRAMS) -> Iterator[list[bytes | memoryview]]:
-        """``drain``, handed over in lists of what each ``size`` datagrams read accepted.
+    def drain_batches(self, size: int, limit: int = MAX_DRAIN_DATAGRAMS) -> Iterator[list[bytes] | list[memoryview]]:
+        """Read what the kernel has queued (at most ``limit`` datagrams) and hand the accepted
+        ones over, in order, in lists of what each ``size`` datagrams read accepted. Refused
+        ones are counted as they are read.
 
         Each list is read only when the owner asks for the next, and its datagrams may be
         views into a buffer that the next read reuses: the owner fuses (or copies) a list
         before it asks for the next. So only one list of datagrams is alive at a time,
         whatever queued since the last drain.
         """
-        if not self.polled:
-            return
         # one byte over the limit is enough to see a datagram is oversize (the kernel cuts
         # the rest), and a read buffer of 64 KiB per datagram is most of a read's own cost
         bufsize = min(self.max_datagram_bytes + 1, MAX_UDP_PAYLOAD)
@@ -292,7 +246,7 @@ class UdpTransport:
                 if read < most:
                     break  # the socket is empty
 
-    def _read_batch(self, sock: socket.socket, most: int, bufsize: int) -> tuple[int, list]:
+    def _read_batch(self, sock: socket.socket, most: int, bufsize: int) -> tuple[int, list[bytes] | list[memoryview]]:
         """Read up to ``most`` datagrams: how many were read and the accepted ones."""
         if self._batch_reads and most <= MAX_BATCH_READ:
             try:
@@ -302,9 +256,12 @@ class UdpTransport:
         return self._read_each(sock, most, bufsize)
 
     def _read_each(self, sock: socket.socket, most: int, bufsize: int) -> tuple[int, list[bytes]]:
-        kept: list[bytes] = []
-        read, errors = 0, 0
-        while read < most and errors < most:
+        """One recvfrom per datagram, up to ``most``, then ``_admit``'s rules on them as a batch
+        (their senders written as recvmmsg writes them)."""
+        datagrams: list[bytes] = []
+        names: list[bytes] = []
+        errors = 0
+        while len(datagrams) < most and errors < most:
             self.counters.receive_calls += 1
             try:
                 data, addr = sock.recvfrom(bufsize)
@@ -314,10 +271,9 @@ class UdpTransport:
                 self.counters.receive_errors += 1
                 errors += 1
                 continue
-            read += 1
-            if self._admit(data, addr):
-                kept.append(data)
-        return read, kept
+            datagrams.append(data)
+            names.append(recvmmsg.sockaddr_in(addr[0], addr[1]) + _NAME_PAD)
+        return len(datagrams), self._kept(datagrams, [len(d) for d in datagrams], b"".join(names))
 
     def _read_many(self, sock: socket.socket, most: int, bufsize: int) -> tuple[int, list[memoryview]]:
         """One recvmmsg call, ``_admit``'s rules applied to the whole batch at once."""
@@ -336,45 +292,60 @@ class UdpTransport:
                 self.counters.receive_errors += 1
         if not got:
             return 0, []
-        lengths, names = reader.lengths(got), reader.names(got)
-        refused = self._refused(lengths, names)
-        kept = reader.datagrams(lengths)
-        if refused:
-            keep = [i for i in range(got) if i not in refused]
-            kept, lengths = [kept[i] for i in keep], [lengths[i] for i in keep]
-            names = b"".join([names[i * recvmmsg.SOCKADDR_IN_LEN : (i + 1) * recvmmsg.SOCKADDR_IN_LEN] for i in keep])
-        self.counters.datagrams_in += len(kept)
-        self.counters.bytes_in += sum(lengths)
-        self._count_senders(names)
-        return got, kept
+        lengths = reader.lengths(got)
+        return got, self._kept(reader.datagrams(lengths), lengths, reader.names(got))
 
-    def _refused(self, lengths: list[int], names: bytes) -> set[int]:
-        """Which datagrams of a batch ``_admit`` would refuse, counted: searched for in the
-        batch's bytes, as they are rare (our own echoes: one in N)."""
-        c, refused = self.counters, set()
-        for own in self._own_names:
-            at = names.find(own)
-            while at >= 0:
-                if at % recvmmsg.SOCKADDR_IN_LEN == 0:
-                    refused.add(at // recvmmsg.SOCKADDR_IN_LEN)
-                    c.own_ignored += 1
-                at = names.find(own, at + 1)
+    def _kept(self, datagrams: list[_D], lengths: list[int], names: bytes) -> list[_D]:
+        """The datagrams of a batch that ``_admit`` accepts, in order."""
+        if not datagrams:
+            return datagrams
+        refused = self._admit(lengths, names)
+        return [d for i, d in enumerate(datagrams) if i not in refused] if refused else datagrams
+
+    def _admit(self, lengths: list[int], names: bytes) -> set[int]:
+        """The admission rules, for a batch of datagrams read together (their lengths, and
+        their senders as struct sockaddr_in, SOCKADDR_IN_LEN bytes each): the positions of
+        those refused. Every datagram is counted, refused or accepted, and refused for the
+        first rule it breaks: our own (``own_ignored``), over the budget
+        (``dropped_oversize``), from a host outside the accepted set (``dropped_unknown_sender``).
+
+        Refusals are rare (our own echoes: one in N), so they are searched for in the batch as
+        a whole, by sender name and longest length: a clean batch takes no Python step per
+        datagram (where senders are vetted, one per sender not yet found accepted).
+        """
+        c, refused = self.counters, set[int]()
+        c.own_ignored += _mark(refused, names, self._own_names)
         if max(lengths) > self.max_datagram_bytes:
-            for i, n in enumerate(lengths):
-                if n > self.max_datagram_bytes and i not in refused:
-                    refused.add(i)
-                    c.dropped_oversize += 1
+            oversize = {i for i, n in enumerate(lengths) if n > self.max_datagram_bytes} - refused
+            c.dropped_oversize += len(oversize)
+            refused |= oversize
+        senders = recvmmsg.distinct_senders(names)
         if self._vets_senders:
-            for i in range(len(lengths)):
-                if i not in refused and not self._accepted_sender(recvmmsg.sender(names, i)[0]):
-                    refused.add(i)
-                    c.dropped_unknown_sender += 1
+            strangers = [key for (key,) in senders - self._vetted if not self._vet(key)]
+            if strangers:
+                c.dropped_unknown_sender += _mark(refused, names, strangers)
+        if refused:
+            kept = [i for i in range(len(lengths)) if i not in refused]
+            lengths = [lengths[i] for i in kept]
+            size = recvmmsg.SOCKADDR_IN_LEN
+            senders = recvmmsg.distinct_senders(b"".join([names[i * size : (i + 1) * size] for i in kept]))
+        c.datagrams_in += len(lengths)
+        c.bytes_in += sum(lengths)
+        self._count_senders(senders)
         return refused
 
-    def _count_senders(self, names: bytes) -> None:
+    def _vet(self, name: bytes) -> bool:
+        """Whether a sender (a struct sockaddr_in) is on an accepted host; accepted ones are
+        remembered, up to MAX_SENDERS_COUNTED of them."""
+        ok = self._accepted_sender(recvmmsg.sender(name, 0)[0])
+        if ok and len(self._vetted) < MAX_SENDERS_COUNTED:
+            self._vetted.add((name,))
+        return ok
+
+    def _count_senders(self, senders: set[tuple[bytes]]) -> None:
         if len(self.counters.senders) >= MAX_SENDERS_COUNTED:
             return
-        for key in recvmmsg.distinct_senders(names) - self._senders_seen:
+        for key in senders - self._senders_seen:
             self._senders_seen.add(key)
             if len(self.counters.senders) < MAX_SENDERS_COUNTED:
                 self.counters.senders.add(recvmmsg.sender(key[0], 0))
@@ -392,11 +363,8 @@ class UdpTransport:
         for addr in self.peers.addresses:
             if self.peers.mode == "unicast" and own is not None and self._is_own(addr):
                 continue
-            try:
-                if self._tx is not None:
-                    self._tx.sendto(data, addr)
-                else:  # polled: straight to the non-blocking socket; a full buffer loses this one
-                    self._tx_sock.sendto(data, addr)
+            try:  # straight to the non-blocking socket: a full buffer loses this one
+                self._tx_sock.sendto(data, addr)
             except OSError as exc:
                 self.counters.send_errors += 1
                 if self.on_error:
@@ -409,45 +377,24 @@ class UdpTransport:
         return addr[1] == self._own_port and addr[0] in self._own_hosts
 
     def _accepted_sender(self, host: str) -> bool:
-        if not self._vets_senders:
-            return True
+        """Whether a sender's host is accepted: in --accept-from, else a unicast peer host."""
         if self._accept_nets:
             ip = ipaddress.IPv4Address(host)
             return any(ip in n for n in self._accept_nets)
         return host in self._peer_hosts
 
-    def _admit(self, data: bytes, addr: tuple[Any, ...]) -> bool:
-        """Whether a datagram read from the socket goes to the core; counts it either way."""
-        c = self.counters
-        if self._is_own(addr):
-            c.own_ignored += 1
-            return False
-        n = len(data)
-        if n > self.max_datagram_bytes:
-            c.dropped_oversize += 1
-            return False
-        try:
-            ok = self._accepted_sender(addr[0])
-        except ValueError:
-            ok = False
-        if not ok:
-            c.dropped_unknown_sender += 1
-            return False
-        c.datagrams_in += 1
-        c.bytes_in += n
-        if len(c.senders) < MAX_SENDERS_COUNTED:
-            c.senders.add((addr[0], addr[1]))  # an IPv4 address, whatever the event loop handed over
-        return True
 
-    def _on_datagram(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        # only an event-driven transport, which has a consumer, installs the protocol calling this
-        assert self.on_datagram is not None
-        if not self._admit(data, addr):
-            return
-        try:
-            self.on_datagram(data, (addr[0], addr[1]))
-        except Exception:
-            self.counters.dropped_malformed += 1
+def _mark(refused: set[int], names: bytes, needles: Iterable[bytes]) -> int:
+    """Add to ``refused`` the datagrams whose sender name (SOCKADDR_IN_LEN bytes each in
+    ``names``) starts with one of ``needles``; how many were added (not refused before)."""
+    size, before = recvmmsg.SOCKADDR_IN_LEN, len(refused)
+    for needle in needles:
+        at = names.find(needle)
+        while at >= 0:
+            if at % size == 0:
+                refused.add(at // size)
+            at = names.find(needle, at + 1)
+    return len(refused) - before
 
 
 def _distinct(*items: _T | None) -> list[_T]:

@@ -30,7 +30,7 @@ from agent.vehicle.state import (
     Send,
     SetpointLike,
     VehicleCounters,
-    VehicleSample,
+    VehicleReport,
     VehicleState,
 )
 from mavkit.geo import Origin
@@ -43,7 +43,7 @@ class VehicleDriver:
     """Drives one vehicle over one MAVLink connection.
 
     Callbacks (all called from the event loop):
-    ``on_sample(VehicleSample)`` for each position report, ``on_link(up: bool)`` when the
+    ``on_sample(VehicleReport)`` for each position report, ``on_link(up: bool)`` when the
     vehicle link goes up or down, ``on_time(gps_unix_s, monotonic_s)`` for each GPS time.
     """
 
@@ -55,7 +55,7 @@ class VehicleDriver:
         takeoff_altitude_m: float,
         setpoint_period_s: float = 0.2,
         position_rate_hz: float = 10.0,
-        on_sample: Callable[[VehicleSample], None] | None = None,
+        on_sample: Callable[[VehicleReport], None] | None = None,
         on_link: Callable[[bool], None] | None = None,
         on_time: Callable[[float, float], None] | None = None,
         log: Log | None = None,
@@ -265,7 +265,7 @@ class VehicleDriver:
             item = outbox.popleft()
             if isinstance(item, Send):
                 self._send(item.message)
-            elif isinstance(item, VehicleSample):
+            elif isinstance(item, VehicleReport):
                 self._deliver_sample(item)
             elif isinstance(item, LinkChanged):
                 self.on_link(item.up)
@@ -274,7 +274,7 @@ class VehicleDriver:
             elif isinstance(item, Reconnect):
                 self._link_ended.set()
 
-    def _deliver_sample(self, sample: VehicleSample) -> None:
+    def _deliver_sample(self, sample: VehicleReport) -> None:
         try:
             self.on_sample(sample)
         except Exception as exc:  # the agent's failure must not stop the link

@@ -180,8 +180,9 @@ class SetpointLike(Protocol):
 
 
 @dataclass(frozen=True)
-class VehicleSample:
-    """Own position and velocity in the mission frame (ENU metres, m/s), as the core takes it."""
+class VehicleReport:
+    """What the vehicle reports: own position and velocity in the mission frame (ENU metres,
+    m/s). The daemon hands it on to the core as the core's own ``VehicleSample``."""
 
     x: float
     y: float
@@ -244,7 +245,7 @@ class Reconnect:
     reason: str
 
 
-Output = Send | VehicleSample | LinkChanged | GpsTime | Reconnect
+Output = Send | VehicleReport | LinkChanged | GpsTime | Reconnect
 
 
 @dataclass(frozen=True)
@@ -310,7 +311,7 @@ class VehicleState:
         self.gps_fix = 0
         self.ekf_flags: int | None = None
         self.landed_state: int | None = None
-        self.sample: VehicleSample | None = None
+        self.sample: VehicleReport | None = None
         self.relative_alt_m: float | None = None
         self.home_z: float | None = None
 
@@ -535,7 +536,7 @@ class VehicleState:
         else:
             airborne = self.armed and self.relative_alt_m > 0.5
         # NED cm/s to ENU m/s
-        self.sample = VehicleSample(x, y, z, m.vy / 100.0, m.vx / 100.0, -m.vz / 100.0, airborne)
+        self.sample = VehicleReport(x, y, z, m.vy / 100.0, m.vx / 100.0, -m.vz / 100.0, airborne)
         self.outbox.append(self.sample)
         self._reported = True
 

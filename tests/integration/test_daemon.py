@@ -13,7 +13,7 @@ from agent import daemon as daemon_mod
 from agent.cli import parse_options
 from agent.daemon import Daemon
 from agent.transport.udp import MAX_DRAIN_DATAGRAMS
-from agent.vehicle.driver import VehicleSample as DriverSample
+from agent.vehicle.driver import VehicleReport
 from tests.unit.wire import signed
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -106,7 +106,7 @@ async def test_ticks_lock_onto_position_reports_and_keep_time_without_them() -> 
         for _ in range(8):  # reports at the control rate, at a phase of their own
             await asyncio.sleep(period)
             reports.append(loop.time())
-            d._on_sample(DriverSample(0.0, 0.0, 10.0, 0.0, 0.0, 0.0, True))
+            d._on_sample(VehicleReport(0.0, 0.0, 10.0, 0.0, 0.0, 0.0, True))
             await asyncio.sleep(0)
     finally:
         task.cancel()
@@ -130,6 +130,6 @@ async def test_a_failing_tick_ends_the_tick_loop_with_its_error_and_ticks_stop()
     task = asyncio.create_task(d._tick_loop())
     with pytest.raises(RuntimeError, match="boom"):
         await asyncio.wait_for(task, 5 * daemon_mod.TICK_LATE * d.cfg.control_period_s)
-    d._on_sample(DriverSample(0.0, 0.0, 10.0, 0.0, 0.0, 0.0, True))  # a report after the failure runs no tick
+    d._on_sample(VehicleReport(0.0, 0.0, 10.0, 0.0, 0.0, 0.0, True))  # a report after the failure runs no tick
     await asyncio.sleep(2 * daemon_mod.TICK_LATE * d.cfg.control_period_s)
     assert len(calls) == 2

@@ -20,7 +20,7 @@ from agent.protocol.core import Setpoint
 from agent.vehicle.connection import parse_connection
 from agent.vehicle.driver import VehicleDriver
 from agent.vehicle.links import TcpLink
-from agent.vehicle.state import DriverPhase, VehicleSample
+from agent.vehicle.state import DriverPhase, VehicleReport
 from mavkit.geo import Origin
 from sitl.server import ServerConfig, Swarm
 from sitl.vehicle import VehicleConfig
@@ -50,7 +50,7 @@ class Watched:
     """A driver whose callbacks record what they get and wake the test."""
 
     def __init__(self, conn: str, **kw: Any) -> None:
-        self.samples: list[VehicleSample] = []
+        self.samples: list[VehicleReport] = []
         self.links: list[bool] = []
         self.times: list[float] = []
         self.log = RecordingLog()
@@ -61,7 +61,7 @@ class Watched:
             log=self.log, command_timeout_s=kw.pop("command_timeout_s", 0.5), max_backoff_s=0.5, **kw,
         )
 
-    def _sample(self, s: VehicleSample) -> None:
+    def _sample(self, s: VehicleReport) -> None:
         self.samples.append(s)
         self._changed.set()
 

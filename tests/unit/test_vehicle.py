@@ -28,7 +28,7 @@ from agent.vehicle.state import (
     LinkChanged,
     Reconnect,
     Send,
-    VehicleSample,
+    VehicleReport,
     VehicleState,
 )
 from mavkit.geo import Origin
@@ -116,7 +116,7 @@ class Bench:
         self.frozen = False  # the agent is stopped (SIGSTOP): it reads, runs and sends nothing
         self.received: list[tuple[float, Any]] = []  # what reached the vehicle
         self.sent_at: dict[str, list[float]] = {}  # when the vehicle sent each message type
-        self.samples: list[VehicleSample] = []
+        self.samples: list[VehicleReport] = []
         self.links: list[bool] = []
         self.gps_times: list[float] = []
         self.reconnects = 0
@@ -183,7 +183,7 @@ class Bench:
             item = self.state.outbox.popleft()
             if isinstance(item, Send):
                 self._to_vehicle(item.message.pack(self.agent_mav))
-            elif isinstance(item, VehicleSample):
+            elif isinstance(item, VehicleReport):
                 self.samples.append(item)
             elif isinstance(item, LinkChanged):
                 self.links.append(item.up)
