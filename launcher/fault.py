@@ -6,6 +6,7 @@
     uav-fault heal                         uav-fault vehicle-link cut|restore 515
     uav-fault freeze 515                   uav-fault thaw 515
     uav-fault crash 515 [--restart-after 10]
+    uav-fault stop --hold | --land         (every agent: hold, or land, where it is)
     uav-fault status
 
 Radio faults go to the medium's control interface, vehicle-link faults to the sitl's, and
@@ -15,6 +16,11 @@ launcher's, which owns the agent processes. Where they are: ``--run RUN_DIR`` (t
 ``--sitl-control HOST:PORT`` / ``--launcher-control HOST:PORT``, by default the medium's
 127.0.0.1:47900, the sitl's 127.0.0.1:5750 and the launcher's 127.0.0.1:47901 (which
 ``uav-launch`` takes when they are free).
+
+Every request that changes state is signed with the swarm key (``mavkit.control_auth``):
+``--key-file FILE``, else the run directory's ``swarm.key``. ``stop`` goes to every agent's
+status socket (control.json's ``agents``, or ``--agent HOST:PORT`` each) as a signed
+``{"op": "stop", "action": "hold" | "land"}``; it succeeds when every agent confirmed.
 
 The scenario files' events are these same actions; ``event_request`` and ``event_record``
 turn one into its control request and its record in ``events.jsonl``, for the launcher and
@@ -27,6 +33,7 @@ import argparse
 import json
 import math
 import re
+import socket
 import sys
 import time
 from pathlib import Path
@@ -45,7 +52,9 @@ from launcher.scenario import (
     PartitionEvent,
     VehicleLinkEvent,
 )
+from mavkit.control_auth import SimpleKeys, signed_now
 from mavkit.errors import UsageError
+from mavkit.keyfile import KeyFileError, load_keys
 from sitl.control import request_sync
 
 EXIT_FAILED = 1
@@ -167,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--launcher-control", type=hostport, default=argparse.SUPPRESS, metavar="HOST:PORT",
                        help="uav-launch's control interface (freeze, thaw, crash)")
     where.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print the reply as JSON")
+    where.add_argument("--key-file", type=Path, default=argparse.SUPPRESS, metavar="FILE",
+                       help="the swarm key that signs requests (default: RUN_DIR/swarm.key)")
     p = _Parser(prog="uav-fault", description="Inject radio and vehicle-link faults into a running swarm.", parents=[where])
     sub = p.add_subparsers(dest="action", required=True, parser_class=_Parser)
     for name in ("cut", "restore"):
@@ -193,6 +204,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("uav", type=uav_id)
     s.add_argument("--restart-after", dest="restart_after_s", type=seconds, default=None, metavar="S",
                    help="start the same agent again S seconds later")
+    s = sub.add_parser("stop", parents=[where], help="every agent holds, or lands, where its vehicle is (signed)")
+    how = s.add_mutually_exclusive_group(required=True)
+    how.add_argument("--hold", dest="stop_action", action="store_const", const="hold")
+    how.add_argument("--land", dest="stop_action", action="store_const", const="land")
+    s.add_argument("--agent", dest="agents", type=hostport, action="append", default=None, metavar="HOST:PORT",
+                   help="an agent's status socket (repeatable; default: every agent of --run)")
     sub.add_parser("status", parents=[where], help="what is in force")
     return p
 
@@ -219,7 +236,22 @@ def _endpoints(args: argparse.Namespace) -> tuple[dict[str, Address], Path | Non
     return {part: given[part] or defaults[part] for part in given}, run
 
 
-def _call(where: tuple[str, int], what: str, req: dict) -> dict:
+def _keys(args: argparse.Namespace, run_dir: Path | None) -> SimpleKeys | None:
+    """The swarm key that signs: --key-file, else the run's swarm.key, else none (a keyless swarm)."""
+    path = getattr(args, "key_file", None)
+    if path is None and run_dir is not None and (run_dir / "swarm.key").exists():
+        path = run_dir / "swarm.key"
+    if path is None:
+        return None
+    try:
+        return SimpleKeys(*load_keys(path))
+    except KeyFileError as exc:
+        raise UsageError(f"--key-file {exc}") from None
+
+
+def _call(where: tuple[str, int], what: str, req: dict, keys: SimpleKeys | None = None) -> dict:
+    if req.get("op") not in ("status", "ping"):
+        req = signed_now(keys, req)
     try:
         reply = request_sync(where[0], where[1], req, timeout=5.0)
     except (OSError, ValueError) as exc:
@@ -290,8 +322,53 @@ def _journal(run: Path | None, e: Any) -> None:
         pass
 
 
+STOP_TRIES = 5
+STOP_REPLY_S = 0.5
+
+
+def _agents(args: argparse.Namespace, run_dir: Path | None) -> dict[str, Address]:
+    """Every agent's status socket: --agent, else control.json's agents."""
+    if args.agents:
+        return {f"{h}:{p}": (h, p) for h, p in args.agents}
+    if run_dir is None:
+        raise UsageError("stop: give --run RUN_DIR or --agent HOST:PORT for each agent")
+    info = json.loads((run_dir / "control.json").read_text())
+    return {u: (a["status"][0], int(a["status"][1])) for u, a in info.get("agents", {}).items()}
+
+
+def stop_agent(where: Address, action: str, keys: SimpleKeys | None) -> dict | None:
+    """One agent's confirmed stop, or None. Each try is signed anew (a fresh nonce), since a
+    retry of the same request would be refused as a replay if the first one arrived."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(STOP_REPLY_S)
+        for _ in range(STOP_TRIES):
+            req = signed_now(keys, {"op": "stop", "action": action})
+            try:
+                s.sendto(json.dumps(req).encode(), where)
+                reply = json.loads(s.recvfrom(65536)[0])
+            except (OSError, ValueError):
+                continue
+            if reply.get("ok") or "refused" in str(reply.get("error", "")):
+                return reply
+    return None
+
+
+def swarm_stop(args: argparse.Namespace, run_dir: Path | None) -> str:
+    """Send the signed stop to every agent; ConnectionError unless every one confirmed."""
+    keys = _keys(args, run_dir)
+    replies = {u: stop_agent(at, args.stop_action, keys) for u, at in _agents(args, run_dir).items()}
+    failed = {u: (r or {}).get("error", "no reply") for u, r in replies.items() if not (r and r.get("ok"))}
+    if getattr(args, "json", False) and not failed:
+        return json.dumps(replies)
+    if failed:
+        raise ConnectionError(f"stop --{args.stop_action}: not confirmed by " + ", ".join(f"{u} ({e})" for u, e in failed.items()))
+    return f"stop --{args.stop_action}: confirmed by {', '.join(replies)}"
+
+
 def run(args: argparse.Namespace) -> str:
     at, run_dir = _endpoints(args)
+    if args.action == "stop":
+        return swarm_stop(args, run_dir)
     medium_at, sitl_at = at["medium"], at["sitl"]
     status = _call(medium_at, "medium", {"op": "status"})
     uavs = [int(u) for u in status["uavs"]]
@@ -304,7 +381,7 @@ def run(args: argparse.Namespace) -> str:
     _check_uavs(args, uavs)
     e = _event(args)
     target, req = event_request(e, sysid_map(uavs))
-    reply = _call(at[target], target, req)
+    reply = _call(at[target], target, req, _keys(args, run_dir))
     _journal(run_dir, e)
     if getattr(args, "json", False):
         return json.dumps(reply)

@@ -17,7 +17,11 @@ Control interface: JSON lines over TCP, like the sitl's (``sitl/control.py``)::
     {"op": "heal"}
     {"op": "ping"}
 
-Every reply has ``ok``; a failed request has ``"ok": false, "error": "..."``.
+Every reply has ``ok``; a failed request has ``"ok": false, "error": "..."``. With a swarm
+key (``--control-key FILE``, which ``uav-launch`` passes), every request but status and
+ping must carry a tag made with it inside the replay window (``mavkit.control_auth``);
+refusals are counted under ``control`` in the status and logged. Without a key the control
+interface binds loopback only.
 
     python -m launcher.medium --listen 127.0.0.1:47100 --control 127.0.0.1:47900 \\
         --agent 514=127.0.0.1:47514 --agent 515=127.0.0.1:47515 --latency 0.02 --jitter 0.01
@@ -39,7 +43,9 @@ import numpy as np
 
 from agent.protocol import heartbeat as hb
 from launcher.radio import LinkConditions, RadioModel
+from mavkit.control_auth import ControlGate, is_loopback
 from mavkit.errors import ControlError
+from mavkit.keyfile import KeyFileError, load_keys
 from sitl.control import serve_json_lines
 
 DEFAULT_CONTROL = ("127.0.0.1", 47900)
@@ -217,9 +223,9 @@ _OPS = {
 }
 
 
-async def serve_control(medium: Medium, host: str, port: int) -> asyncio.Server:
+async def serve_control(medium: Medium, host: str, port: int, gate: ControlGate | None = None) -> asyncio.Server:
     """JSON-lines control server, the same protocol as uav-sitl's; raises OSError when the port is taken."""
-    return await serve_json_lines(medium.handle, host, port)
+    return await serve_json_lines(medium.handle, host, port, gate)
 
 
 # -- command line ----------------------------------------------------------------------
@@ -256,7 +262,10 @@ def _nonneg(text: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m launcher.medium", description="Radio medium: relay heartbeats between agents with link faults.")
     p.add_argument("--listen", type=_hostport, default=DEFAULT_LISTEN, help="UDP address the agents send to (default %(default)s)")
-    p.add_argument("--control", type=_hostport, default=DEFAULT_CONTROL, help="JSON-lines TCP control address (default %(default)s)")
+    p.add_argument("--control", type=_hostport, default=DEFAULT_CONTROL,
+                   help="JSON-lines TCP control address (default %(default)s); a non-loopback one needs --control-key")
+    p.add_argument("--control-key", type=Path, default=None, metavar="FILE",
+                   help="swarm key file: every request but status and ping must be signed with it")
     p.add_argument("--agent", type=_agent, action="append", default=[], required=True, metavar="UAV=HOST:PORT",
                    help="an agent's heartbeat address (repeatable, one per UAV)")
     p.add_argument("--latency", type=_nonneg, default=0.0, metavar="S", help="one-way delay of every link")
@@ -275,6 +284,14 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ids = [u for u, _ in args.agent]
     if len(set(ids)) != len(ids):
         p.error("--agent: a UAV is given twice")
+    args.gate = None
+    if args.control_key is not None:
+        try:
+            args.gate = ControlGate(load_keys(args.control_key)[1])
+        except KeyFileError as exc:
+            p.error(f"--control-key {exc}")
+    elif not is_loopback(args.control[0]):
+        p.error(f"--control {args.control[0]}:{args.control[1]}: a non-loopback address needs --control-key")
     return args
 
 
@@ -285,7 +302,7 @@ async def run(args: argparse.Namespace) -> int:
     try:
         transport, _ = await loop.create_datagram_endpoint(lambda: medium, local_addr=args.listen)
         medium.listen = tuple(transport.get_extra_info("sockname")[:2])
-        server = await serve_control(medium, *args.control)
+        server = await serve_control(medium, args.control[0], args.control[1], gate=args.gate)
     except OSError as exc:
         print(f"medium: cannot open {exc}", file=sys.stderr)
         return 1

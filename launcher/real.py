@@ -42,6 +42,7 @@ from launcher.rundir import TelemetryRow, write_run
 from launcher.scenario import CrashEvent, EndEvent, FreezeEvent, InsertEvent, Scenario, load_scenario
 from launcher.separation import REAL_RATE_HZ, SeparationMeter
 from launcher.summary import summarize
+from mavkit.control_auth import signed_now
 from sitl.control import request_sync
 
 HOST = "127.0.0.1"
@@ -184,7 +185,7 @@ class RealRun:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((HOST, 0))
         self.swarm_key, self.vehicle_key = out / "swarm.key", out / "vehicle.key"
-        self.keys = None
+        self.keys: Any = None  # the run's SwarmKeys, made at start
 
     # -- start-up ----------------------------------------------------------------------
     def start(self) -> None:
@@ -254,7 +255,7 @@ class RealRun:
                 f"--origin={o.lat},{o.lon},{o.alt}", "--base-port", str(self.ports.sitl_base),
                 "--control", f"{HOST}:{self.ports.sitl_control}", "--tlog-dir", str(self.out / "tlogs"),
                 "--boot-delay", str(BOOT_DELAY_S), "--no-udp", "--seed", str(self.seed),
-                "--signing-key", str(self.vehicle_key)]
+                "--signing-key", str(self.vehicle_key), "--control-key", str(self.swarm_key)]
         argv += [f"--param={name}={value}" for name, value in SITL_PARAMS.items()]
         child = self.sup.spawn("uav-sitl", argv, self.out / "sitl.log")
         self._wait("uav-sitl ready", lambda: self._sitl_ready(), [child])
@@ -278,7 +279,7 @@ class RealRun:
         argv = [sys.executable, "-m", "launcher.medium", "--listen", f"{HOST}:{self.ports.medium_listen}",
                 "--control", f"{HOST}:{self.ports.medium_control}", "--latency", str(r.latency_s),
                 "--jitter", str(r.jitter_s), "--loss", str(r.loss), "--seed", str(self.seed),
-                "--stats-file", str(self.out / "medium.json")]
+                "--stats-file", str(self.out / "medium.json"), "--control-key", str(self.swarm_key)]
         for u in self.uavs:
             argv += ["--agent", f"{u}={HOST}:{self.ports.heartbeat[u]}"]
         child = self.sup.spawn("medium", argv, self.out / "medium.log")
@@ -385,6 +386,7 @@ class RealRun:
             self.companion(e.action, e.uav, restart)
         else:
             target, req = event_request(e, self.sysids)
+            req = signed_now(self.keys, req)  # the medium's and the sitl's control need the swarm key's tag
             reply = self.medium(req) if target == "medium" else _request(self.ports.sitl_control, req)
             if reply is None or not reply.get("ok"):
                 raise LaunchError(f"event {e.action} at {e.at_s} s failed: {reply and reply.get('error')}")

@@ -13,6 +13,7 @@ import signal
 import sys
 from pathlib import Path
 
+from mavkit.control_auth import ControlGate, is_loopback
 from mavkit.errors import UsageError
 from mavkit.geo import Origin
 from sitl import control
@@ -38,7 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out-host", default="127.0.0.1", help="where the UDP streams go")
     p.add_argument("--out-base-port", type=int, default=14550, help="UDP port of vehicle 0; vehicle i adds 10*i")
     p.add_argument("--no-udp", action="store_true", help="serve TCP only")
-    p.add_argument("--control", default="127.0.0.1:5750", help='control interface HOST:PORT, or "off"')
+    p.add_argument("--control", default="127.0.0.1:5750",
+                   help='control interface HOST:PORT, or "off"; a non-loopback HOST needs --control-key')
+    p.add_argument("--control-key", type=Path, metavar="FILE",
+                   help="swarm key file: fault and param requests must be signed with it (mavkit.control_auth)")
     p.add_argument("--tlog-dir", type=Path, help="write DIR/vehicle-<sysid>.tlog")
     p.add_argument("--boot-delay", type=float, default=3.0, help="seconds until GPS fix and EKF ready (default 3)")
     p.add_argument("--ready-after-s", type=float, metavar="S",
@@ -136,6 +140,22 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         tlog_dir=args.tlog_dir, seed=args.seed, signing_key=_signing_key(args.signing_key))
 
 
+def control_gate(args: argparse.Namespace) -> ControlGate | None:
+    """The control interface's gate from --control-key; a non-loopback bind without one is
+    refused, since anyone who reaches the port could cut vehicle links or set parameters."""
+    control_at = _parse_control(args.control)
+    if args.control_key is None:
+        if control_at is not None and not is_loopback(control_at[0]):
+            raise UsageError(f"--control {args.control}: a non-loopback address needs --control-key")
+        return None
+    from mavkit.keyfile import KeyFileError, load_keys
+    try:
+        _, accepted = load_keys(args.control_key)
+    except KeyFileError as exc:
+        raise UsageError(f"--control-key {exc}") from None
+    return ControlGate(accepted)
+
+
 def _vehicle(args: argparse.Namespace, sysid: int, home: tuple[float, float], origin: Origin,
              params: dict[str, float], gps_offset_s: float) -> VehicleConfig:
     """One vehicle's configuration, with the ArduCopter habits the options switch on."""
@@ -193,14 +213,14 @@ def _parse_control(text: str) -> tuple[str, int] | None:
     return host or "127.0.0.1", int(port)
 
 
-async def serve(config: ServerConfig) -> int:
+async def serve(config: ServerConfig, gate: ControlGate | None = None) -> int:
     """Run until SIGINT/SIGTERM; 2 if an endpoint cannot be opened."""
     swarm = Swarm(config)
     control_server = None
     try:
         await swarm.start()
         if config.control:
-            control_server = await control.serve(swarm, *config.control)
+            control_server = await control.serve(swarm, *config.control, gate=gate)
             log.info("control interface on %s:%d", *control_server.sockets[0].getsockname()[:2])
     except OSError as exc:
         print(f"uav-sitl: cannot open endpoint: {exc}", file=sys.stderr)
@@ -220,13 +240,13 @@ async def serve(config: ServerConfig) -> int:
     return 0
 
 
-def _run(config: ServerConfig) -> int:
+def _run(config: ServerConfig, gate: ControlGate | None = None) -> int:
     """uvloop when importable (it is faster at many small sends), asyncio otherwise."""
     try:
         import uvloop
     except ImportError:
-        return asyncio.run(serve(config))
-    return uvloop.run(serve(config))
+        return asyncio.run(serve(config, gate))
+    return uvloop.run(serve(config, gate))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -239,10 +259,11 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         config = config_from_args(args)
+        gate = control_gate(args)
     except (UsageError, ParamError) as exc:
         print(f"uav-sitl: error: {exc}", file=sys.stderr)
         return 2
-    return _run(config)
+    return _run(config, gate)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,10 @@ Requests::
     {"op": "param", "uav": 514, "name": "FS_GCS_ENABLE", "value": 1}
 
 ``uav`` is the MAVLink system ID; a fault or param request without it applies to every
-vehicle. Fault fields are optional and only those given change; ``restore`` clears
+vehicle. With a swarm key (``uav-sitl --control-key FILE``), fault and param must carry a
+tag made with it inside the replay window (``mavkit.control_auth``, the format of the
+agents' control requests); refusals are counted under ``control`` in the status and
+logged. Without a key the interface binds loopback only. Fault fields are optional and only those given change; ``restore`` clears
 everything first. Every reply has ``ok``; failures carry ``error`` and never stop the
 server. The clients at the bottom (``request``, ``request_sync``) are what the launcher
 and the fault CLI use.
@@ -18,11 +21,13 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import math
 import socket
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+from mavkit.control_auth import ControlGate
 from mavkit.errors import ControlError
 from mavkit.net import connected_to_itself
 from sitl.params import ParamError
@@ -32,6 +37,7 @@ if TYPE_CHECKING:
     from sitl.server import Swarm
 
 MAX_LINE = 64 * 1024
+log = logging.getLogger("sitl.control")
 
 
 def handle_request(swarm: Swarm, request: Any) -> dict[str, Any]:
@@ -104,17 +110,40 @@ def _param(swarm: Swarm, request: dict[str, Any]) -> dict[str, Any]:
     return {"ok": True, "values": stored}
 
 
-async def serve(swarm: Swarm, host: str, port: int) -> asyncio.Server:
+async def serve(swarm: Swarm, host: str, port: int, gate: ControlGate | None = None) -> asyncio.Server:
     """Start the control server; raises OSError when the port is taken."""
-    return await serve_json_lines(lambda request: handle_request(swarm, request), host, port)
+    return await serve_json_lines(lambda request: handle_request(swarm, request), host, port, gate)
 
 
-async def serve_json_lines(handle: Callable[[Any], dict[str, Any]], host: str, port: int) -> asyncio.Server:
+def gated(handle: Callable[[Any], dict[str, Any]], gate: ControlGate | None) -> Callable[[Any], dict[str, Any]]:
+    """``handle`` behind the gate: a state-changing request without a good, fresh tag is
+    refused (and logged) before it reaches the handler; a status reply shows the counts."""
+    if gate is None:
+        return handle
+
+    def checked(request: Any) -> dict[str, Any]:
+        if isinstance(request, dict):
+            reason = gate.refusal(request)
+            if reason is not None:
+                log.warning("control request refused: op %r, %s", request.get("op"), reason)
+                return {"ok": False, "error": f"refused: {reason} (state-changing requests need the swarm key's tag)"}
+        reply = handle(request)
+        if isinstance(request, dict) and request.get("op") == "status" and isinstance(reply, dict):
+            reply["control"] = gate.status()
+        return reply
+
+    return checked
+
+
+async def serve_json_lines(handle: Callable[[Any], dict[str, Any]], host: str, port: int,
+                           gate: ControlGate | None = None) -> asyncio.Server:
     """A TCP server answering each JSON line with ``handle(request)`` as one JSON line.
 
     A line that is not JSON gets an error reply; an over-long line or a broken connection
-    ends that client only. Raises OSError when the port is taken.
+    ends that client only. With a ``gate``, state-changing requests need a tag (``gated``).
+    Raises OSError when the port is taken.
     """
+    handle = gated(handle, gate)
 
     async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:

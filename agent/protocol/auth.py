@@ -14,16 +14,15 @@ roll over to a new key while the old one is still accepted.
 
 * :class:`OwnSends` tells our own datagrams and relayed entries from a twin's (another
   agent with our ID).
-* :func:`sign_request` and :class:`RequestVerifier`: tags and a replay window for the
-  state-changing requests of the control (status) socket.
+
+Control requests (the status socket's rtl, stop, release) are signed and checked by
+``mavkit.control_auth``, shared with the sitl and the medium, which must not import the agent.
 
 Key files are read by ``agent.keys`` (through ``mavkit.keyfile``); MAVLink signing of the vehicle link is ``mavkit.signing``.
 """
 from __future__ import annotations
 
 import hmac
-import json
-import math
 import struct
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -280,62 +279,3 @@ _SEQ = struct.Struct("<I")
 _SEQ_AT = 10  # magic, version, flags, key ID, reserved, sender, count come first (heartbeat.HEADER)
 _STAMP = struct.Struct("<Q")
 _STAMP_AT = 36  # the entry's gps_us field (heartbeat.ENTRY_DTYPE)
-
-
-# -- control requests ------------------------------------------------------------------
-CONTROL_DOMAIN = b"uav-swarm control v1\0"  # keeps a control tag from ever passing as a heartbeat's
-CONTROL_WINDOW_S = 30.0
-
-
-def _control_body(req: dict[str, Any]) -> bytes:
-    fields = {k: v for k, v in req.items() if k != "tag"}
-    return CONTROL_DOMAIN + json.dumps(fields, sort_keys=True, separators=(",", ":")).encode()
-
-
-def sign_request(keys: SwarmKeys, req: dict[str, Any], now: float, nonce: str) -> dict[str, Any]:
-    """``req`` with a time, a nonce (never reused: e.g. ``os.urandom(12).hex()``), the key
-    ID and a tag over all of them (HMAC-SHA256/128)."""
-    out = {**req, "t": round(now, 6), "nonce": nonce, "key_id": keys.signing_id}
-    out["tag"] = hmac.digest(keys.signing_key, _control_body(out), "sha256")[: hb.TAG_LEN].hex()
-    return out
-
-
-class RequestVerifier:
-    """``check(request, now) -> None | reason`` for state-changing control requests.
-
-    The tag covers every field; the time must lie within ``window_s`` of ``now`` (either
-    side, for clock disagreement), and a nonce is accepted once: it is remembered for twice
-    the window, after which the time alone refuses it. Reasons: 'unsigned', 'unknown_key',
-    'bad_tag', 'stale', 'replay'. The nonce memory is bounded (``max_nonces``); when full,
-    requests are refused ('busy') rather than forgetting a nonce still in its window.
-    """
-
-    def __init__(self, keys: SwarmKeys, window_s: float = CONTROL_WINDOW_S, max_nonces: int = 4096) -> None:
-        self.keys = keys
-        self.window_s = window_s
-        self.max_nonces = max_nonces
-        self._seen: OrderedDict[str, float] = OrderedDict()
-
-    def check(self, req: dict[str, Any], now: float) -> str | None:
-        tag, kid, t, nonce = req.get("tag"), req.get("key_id"), req.get("t"), req.get("nonce")
-        if not isinstance(tag, str) or not isinstance(nonce, str) or not isinstance(t, (int, float)):
-            return "unsigned"
-        key = self.keys.accepted.get(kid) if isinstance(kid, int) else None
-        if key is None:
-            return "unknown_key"
-        try:
-            given = bytes.fromhex(tag)
-        except ValueError:
-            return "bad_tag"
-        if not hmac.compare_digest(hmac.digest(key, _control_body(req), "sha256")[: hb.TAG_LEN], given):
-            return "bad_tag"
-        if not math.isfinite(t) or abs(now - t) > self.window_s:
-            return "stale"
-        while self._seen and next(iter(self._seen.values())) < now - 2 * self.window_s:
-            self._seen.popitem(last=False)
-        if nonce in self._seen:
-            return "replay"
-        if len(self._seen) >= self.max_nonces:
-            return "busy"
-        self._seen[nonce] = now
-        return None
