@@ -17,6 +17,8 @@ from typing import Any
 
 import pytest
 
+from mavkit.errors import UsageError
+
 jsonschema = pytest.importorskip("jsonschema")
 yaml = pytest.importorskip("yaml")
 
@@ -34,9 +36,31 @@ def compose() -> dict[str, Any]:
     return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 
 
+KEYS: dict[str, Path] = {}  # the keygen volume's stand-in, made once by the keys fixture
+
+
+@pytest.fixture(scope="module", autouse=True)
+def keys(tmp_path_factory: pytest.TempPathFactory, compose: dict[str, Any], monkeypatch_module: pytest.MonkeyPatch) -> Path:
+    """Run the keygen service's own command with /keys in a temporary directory."""
+    where = tmp_path_factory.mktemp("keys")
+    code = compose["services"]["keygen"]["command"][2].replace("/keys", str(where))
+    monkeypatch_module.setattr(os, "chown", lambda *a: None)  # the service runs as root; this test need not
+    exec(code, {})
+    KEYS["dir"] = where
+    return where
+
+
+@pytest.fixture(scope="module")
+def monkeypatch_module() -> Any:
+    mp = pytest.MonkeyPatch()
+    yield mp
+    mp.undo()
+
+
 def local(argv: list[str]) -> list[str]:
-    """The command as it would run in the image, with /app paths pointing at this checkout."""
-    return [a.replace("/app/configs", str(ROOT / "configs")) for a in argv]
+    """The command as it would run in the image, with /app paths pointing at this checkout and
+    /keys at the keys the keygen command made."""
+    return [a.replace("/app/configs", str(ROOT / "configs")).replace("/keys", str(KEYS["dir"])) for a in argv]
 
 
 def option(argv: list[str], name: str) -> str:
@@ -76,20 +100,23 @@ def test_image_runs_as_non_root() -> None:
 
 
 def test_sitl_command_parses(compose: dict[str, Any]) -> None:
-    from sitl.cli import build_parser, config_from_args
+    from sitl.cli import build_parser, config_from_args, control_gate
 
-    argv = compose["services"]["sitl"]["command"]
+    argv = local(compose["services"]["sitl"]["command"])
     assert argv[0] == "uav-sitl"
-    config = config_from_args(build_parser().parse_args(argv[1:]))
+    args = build_parser().parse_args(argv[1:])
+    config = config_from_args(args)
     assert len(config.vehicles) == len(agent_services(compose))
+    assert config.signing_key is not None and control_gate(args) is not None  # MAVLink signing, signed control
 
 
 def test_medium_command_parses(compose: dict[str, Any]) -> None:
     from launcher.medium import parse
 
-    argv = compose["services"]["medium"]["command"]
+    argv = local(compose["services"]["medium"]["command"])
     assert argv[:3] == ["python", "-m", "launcher.medium"]
     args = parse(argv[3:])
+    assert args.gate is not None and args.gate.signed  # control requests need the swarm key's tag
     agents = agent_services(compose)
     assert {u: f"{h}:{p}" for u, (h, p) in args.agent} == {u: option(a, "--bind") for u, a in agents.items()}
 
@@ -134,3 +161,44 @@ def test_agent_commands_parse_and_agree_with_the_scenario(compose: dict[str, Any
     sitl_ip = compose["services"]["sitl"]["networks"]["swarm"]["ipv4_address"]
     for i, u in enumerate(uavs):
         assert option(agents[u], "--mavlink") == f"tcp:{sitl_ip}:{base + 10 * i}"
+
+
+def test_a_swarm_key_per_deployment(compose: dict[str, Any], keys: Path) -> None:
+    """keygen writes both keys into the named volume once; every part starts after it, with them."""
+    from agent.keys import load_key_file
+    from mavkit.keyfile import load_single_key
+
+    keygen = compose["services"]["keygen"]
+    assert "keys:/keys" in keygen["volumes"] and "keys" in compose["volumes"]
+    assert load_key_file(keys / "swarm.key").ids == [1] and len(load_single_key(keys / "vehicle.key")) == 32
+    assert (keys / "swarm.key").stat().st_mode & 0o077 == 0
+    agents = agent_services(compose)
+    for name, svc in compose["services"].items():
+        if name == "keygen":
+            continue
+        assert svc["depends_on"]["keygen"] == {"condition": "service_completed_successfully"}, name
+        assert "keys:/keys:ro" in svc["volumes"], name
+    for argv in agents.values():
+        assert option(argv, "--key-file") == "/keys/swarm.key" and option(argv, "--vehicle-key-file") == "/keys/vehicle.key"
+    sitl = compose["services"]["sitl"]["command"]
+    assert option(sitl, "--signing-key") == "/keys/vehicle.key" and option(sitl, "--control-key") == "/keys/swarm.key"
+    assert option(compose["services"]["medium"]["command"], "--control-key") == "/keys/swarm.key"
+
+
+def test_control_ports_stay_on_the_internal_network(compose: dict[str, Any]) -> None:
+    assert all("ports" not in svc for svc in compose["services"].values())
+    assert compose["networks"]["swarm"]["internal"] is True
+    for argv in agent_services(compose).values():
+        assert option(argv, "--status").startswith("127.0.0.1:")  # an agent's status socket: its own container only
+
+
+def test_control_without_a_key_binds_loopback_only(compose: dict[str, Any]) -> None:
+    from launcher.medium import parse
+    from sitl.cli import build_parser, control_gate
+
+    medium = [a for a in compose["services"]["medium"]["command"][3:] if not a.startswith("--control-key")]
+    with pytest.raises(SystemExit):
+        parse(medium)
+    sitl = [a for a in local(compose["services"]["sitl"]["command"])[1:] if not a.startswith("--control-key")]
+    with pytest.raises(UsageError):
+        control_gate(build_parser().parse_args(sitl))
