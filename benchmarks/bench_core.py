@@ -37,10 +37,25 @@ def full_datagram(n_entries: int, sender: int = 1, gps_us: int = 10**15) -> byte
     return data
 
 
-def paper_agent(uav: int, **protocol) -> Agent:
-    """An agent on paper-case1's mission, with protocol fields changed as given."""
+def paper_agent(uav: int, listed: range | list[int] = (), **protocol) -> Agent:
+    """An agent on paper-case1's mission and protocol, with protocol fields changed as given.
+
+    Only the mission's UAV IDs are admitted (senders and entries), so the UAVs a benchmark
+    sends about (``listed``) and the agent itself are added to the mission's ``[[uavs]]``;
+    otherwise every entry would be refused and the benchmark would time the refusal.
+    """
     mf = load_scenario(ROOT / "configs" / "paper-case1.toml").mission_file
+    extra = [u for u in [uav, *listed] if u not in {v.id for v in mf.uavs}]
+    if extra:
+        template = mf.uavs[-1]
+        mf = mf.model_copy(update={"uavs": [*mf.uavs, *(template.model_copy(update={"id": u, "target": None}) for u in extra)]})
     return Agent(uav, Mission.from_file(mf), mf.protocol.model_copy(update=protocol))
+
+
+def now_after(gps_us: int) -> float:
+    """The receiver's time just after a datagram stamped ``gps_us`` was sent: fresh, as in flight
+    (an entry an hour, or 60 periods, old never creates a row)."""
+    return gps_us / 1e6 + 0.01
 
 
 def bench_fuse(repeat: int = 20000) -> dict[str, float]:
@@ -52,34 +67,43 @@ def bench_fuse(repeat: int = 20000) -> dict[str, float]:
     1000, so most come from main memory.
     """
     n = hb.max_entries(1400)
-    now = 10**15 / 1e6 + 1000
     out = {}
-    agent = paper_agent(9999)
+    agent = paper_agent(9999, range(1, 1 + n))
     template = bytearray(full_datagram(n))
     gps_at = [hb.HEADER_LEN + k * hb.ENTRY_LEN + 36 for k in range(n)]  # the entries' gps_us fields
-    agent.receive(now, [bytes(template)])
+    agent.receive(now_after(10**15), [bytes(template)])
     times = []
     for k in range(1, repeat + 1):
         for off in gps_at:
             struct.pack_into("<Q", template, off, 10**15 + k * 1000)
         data = bytes(template)
+        now = now_after(10**15 + k * 1000)
         t0 = time.perf_counter_ns()
         agent.receive(now, [data])
         times.append(time.perf_counter_ns() - t0)
-    assert agent.counters["datagrams_fused"] == repeat + 1, agent.counters
+    _fused_all(agent, repeat + 1, n)
     out["just received"] = statistics.median(times) / 1000
-    agent = paper_agent(9999)
+    agent = paper_agent(9999, range(1, 1 + n))
     datas = [full_datagram(n, gps_us=10**15 + k * 1000) for k in range(repeat)]
-    agent.receive(now, datas[:1])
+    agent.receive(now_after(10**15), datas[:1])
     samples = []
     for chunk in range(0, repeat, 1000):
+        now = now_after(10**15 + (chunk + 999) * 1000)
         t0 = time.perf_counter()
         for d in datas[chunk : chunk + 1000]:
             agent.receive(now, [d])
         samples.append((time.perf_counter() - t0) / 1000 * 1e6)
-    assert agent.counters["datagrams_fused"] == repeat + 1, agent.counters
+    _fused_all(agent, repeat + 1, n)
     out["pre-built"] = statistics.median(samples)
     return out
+
+
+def _fused_all(agent: Agent, datagrams: int, rows: int) -> None:
+    """The benchmark timed fusion: every datagram fused, every UAV a row, nothing refused."""
+    c = agent.status()["counters"]
+    assert c["datagrams_fused"] == datagrams and agent.table.n == rows, c
+    refused = {k: v for k, v in c.items() if k.startswith(("dropped_", "refused_"))}
+    assert not refused, refused
 
 
 def bench_batch(n_peers: int = 100, periods: int = 40, per_period: int = 5) -> float:
@@ -88,7 +112,7 @@ def bench_batch(n_peers: int = 100, periods: int = 40, per_period: int = 5) -> f
     n_peers peers each relay their whole table (n_peers entries, split by the budget) every
     period; a period's datagrams are cut into ``per_period`` batches (T = 0.5 s, 0.1 s ticks).
     """
-    agent = paper_agent(1, max_swarm_size=256)
+    agent = paper_agent(1, range(1000, 1000 + n_peers), max_swarm_size=256)
     e = hb.empty_entries(n_peers)
     e["uav"] = np.arange(1000, 1000 + n_peers)
     e["target"] = e["want"] = e["replacement"] = hb.NONE_ID
@@ -104,6 +128,7 @@ def bench_batch(n_peers: int = 100, periods: int = 40, per_period: int = 5) -> f
     for now, b in batches[1:]:
         agent.receive(now, b)
     dt = time.perf_counter() - t0
+    _fused_all(agent, sum(len(b) for _, b in batches), n_peers)
     return dt / sum(len(b) for _, b in batches[1:]) * 1e6
 
 
