@@ -1,6 +1,18 @@
-"""What authentication costs per heartbeat datagram.
+"""What authentication costs per heartbeat datagram, and a bounded flood of a real keyed agent.
 
     .venv/bin/python benchmarks/bench_security.py [--repeat 20000]
+    .venv/bin/python benchmarks/bench_security.py --flood 1000000 [--rate 40000]
+
+``--flood N`` starts uav-sitl (MAVLink signing on) and three keyed uav-agent processes on
+loopback (unicast), records real heartbeats of 515 and 516, then sends UAV 514's heartbeat
+port N hostile datagrams at ``--rate`` per second: forged (unsigned, made-up tags, an
+outsider's key under the right and a wrong key ID, the +1.9 s LOST claim, phantom IDs on
+T0), replays of the recorded heartbeats as they are and re-stamped or with the LOST bit
+set (tag kept), and malformed ones (truncated, bit-flipped, random bytes). It samples the
+agent's CPU time and RSS from /proc during the flood. Exit 0 when none was accepted (514
+fused no more datagrams than 515 and 516 sent it), nothing changed (every target, mode,
+peer list; no lost, cut-off, contention or duplicate-ID event anywhere) and no UAV was
+falsely held lost; 1 otherwise.
 
 Reports, in µs per datagram (median of batches of 1000), for a minimal datagram (one
 entry) and a full one (1400-byte budget): the tag check alone (HMAC-SHA256 + constant-time
@@ -12,6 +24,7 @@ at most 5 µs per datagram.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hmac
 import os
 import statistics
@@ -102,10 +115,241 @@ def bench_mavlink(repeat: int) -> float:
     return t_signed - t_plain
 
 
+# -- a bounded flood of a real keyed agent -------------------------------------------------
+FLOOD_IDS = (514, 515, 516)
+FLOOD_SCENARIO = """
+name = "flood"
+duration_s = 3600
+[origin]
+lat = 1.2966
+lon = 103.7764
+alt = 0.0
+[mission]
+altitude_m = 10.0
+[protocol]
+heartbeat_period_s = 0.5
+control_period_s = 0.1
+safe_altitude_m = 20.0
+cruise_speed_mps = 8.0
+""" + "".join(f"\n[[targets]]\nid = {i}\npriority = {1 if i == 0 else 3}\npoints = [[{30 * i}, 8]]\n" for i in range(3)) + "".join(
+    f"\n[[uavs]]\nid = {u}\nhome = [{30 * i}, 0]\ntarget = {i}\n" for i, u in enumerate(FLOOD_IDS))
+BAD_EVENTS = {"lost", "self_cut_off", "contention_entered", "target_taken", "claim_yielded", "duplicate_id", "suspected"}
+
+
+def _free_udp() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _status(port: int) -> dict | None:
+    import json
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(0.5)
+        try:
+            s.sendto(b'{"op":"status"}', ("127.0.0.1", port))
+            return json.loads(s.recvfrom(65536)[0])
+        except (OSError, ValueError):
+            return None
+
+
+def _steady(ports: dict[int, int]) -> dict[int, dict] | None:
+    st = {u: _status(p) for u, p in ports.items()}
+    for i, u in enumerate(FLOOD_IDS):
+        s = st[u]
+        if s is None or s["target"] != i or s["mode"] not in ("TRANSIT", "ON_TARGET") or s["lost"] or s["cut_off"] \
+                or s["vehicle"]["phase"] != "flying" or len(s["peers"]) != 2:
+            return None
+    return st  # type: ignore[return-value]
+
+
+class _Sampler:
+    """CPU seconds and RSS of one process from /proc, every ``period_s``, in a thread."""
+
+    def __init__(self, pid: int, period_s: float = 0.25) -> None:
+        import threading
+
+        self.pid, self.period_s, self.rss_kb = pid, period_s, []
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def cpu_s(self) -> float:
+        fields = Path(f"/proc/{self.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    def _run(self) -> None:
+        while not self.stop.wait(self.period_s):
+            for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    self.rss_kb.append(int(line.split()[1]))
+
+
+def _attack_pool(heard: list[bytes], n: int = 4000) -> list[bytes]:
+    """Forged, replayed and malformed datagrams to cycle through."""
+    import random
+    import struct
+
+    rng = random.Random(1)
+    outsider = [Tagger(SwarmKeys.single(bytes(range(101, 133)), k)) for k in (0, 1)]
+    pool: list[bytes] = []
+    while len(pool) < n:
+        t = int(time.time() * 1e6)
+        kind = len(pool) % 8
+        if kind < 3:  # forged: the LOST claim, a phantom on T0, with no tag / a made-up tag / an outsider's key
+            e = hb.empty_entries(2)
+            e["uav"] = [515, 514] if kind != 1 else [1 + rng.randrange(400), 514]
+            e["status"] = [0, int(hb.Status.LOST)]
+            e["target"] = [0, hb.NONE_ID]
+            e["want"] = e["replacement"] = hb.NONE_ID
+            e["gps_us"] = [t, t + 1_900_000]
+            tagger = [None, lambda b: os.urandom(hb.TAG_LEN), outsider[rng.randrange(2)]][rng.randrange(3)]
+            pool.append(hb.encode(int(e["uav"][0]), rng.randrange(2**32), t, e[:1], e[1:], tagger=tagger,
+                                    key_id=getattr(tagger, "key_id", 1))[0])
+        elif kind < 6 and heard:  # replays: as recorded, LOST bit set, re-stamped (tag kept)
+            b = bytearray(rng.choice(heard))
+            if kind == 4:
+                b[hb.HEADER_LEN + 7] |= int(hb.Status.LOST)
+            elif kind == 5:
+                struct.pack_into("<Q", b, hb.HEADER_LEN - 8, t + rng.randrange(2_000_000))
+            pool.append(bytes(b))
+        else:  # malformed: truncated, bit-flipped, noise
+            b = bytearray(rng.choice(heard)) if heard else bytearray(rng.randbytes(120))
+            if kind == 6:
+                b = b[: rng.randrange(len(b))]
+            else:
+                i = rng.randrange(len(b) * 8)
+                b[i >> 3] ^= 1 << (i & 7)
+            pool.append(bytes(b) if rng.random() < 0.9 else rng.randbytes(rng.randrange(1, 1500)))
+    return pool
+
+
+def run_flood(count: int, rate: float) -> int:
+    """The flood benchmark (module docstring); prints its figures, exit 0 when nothing passed."""
+    import socket
+    import subprocess
+    import tempfile
+
+    from mavkit.keyfile import generate_key_file
+
+    bin_dir = Path(sys.executable).parent
+    tmp = Path(tempfile.mkdtemp(prefix="uav-flood-"))
+    (tmp / "mission.toml").write_text(FLOOD_SCENARIO)
+    for name in ("swarm.key", "vehicle.key"):
+        generate_key_file(tmp / name, 1)
+    hb_ports = {u: _free_udp() for u in FLOOD_IDS}
+    st_ports = {u: _free_udp() for u in FLOOD_IDS}
+    rec = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rec.bind(("127.0.0.1", 0))
+    rec.settimeout(0.05)
+    base = 20000 + (os.getpid() % 2000) * 10
+    procs = [subprocess.Popen([str(bin_dir / "uav-sitl"), "--ids", "1,2,3", "--homes", "0,0;30,0;60,0", "--origin",
+                               "1.2966,103.7764,0", "--boot-delay", "1", "--base-port", str(base), "--no-udp", "--control",
+                               "off", "--param", "FS_GCS_ENABLE=0", "--signing-key", str(tmp / "vehicle.key")],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        time.sleep(1.5)
+        for i, u in enumerate(FLOOD_IDS):
+            peers = [f"127.0.0.1:{hb_ports[p]}" for p in FLOOD_IDS if p != u] + ([f"127.0.0.1:{rec.getsockname()[1]}"] if u != 514 else [])
+            procs.append(subprocess.Popen(
+                [str(bin_dir / "uav-agent"), "--id", str(u), "--mavlink", f"tcp:127.0.0.1:{base + 10 * i}", "--mission",
+                 str(tmp / "mission.toml"), "--peers", ",".join(peers), "--bind", f"127.0.0.1:{hb_ports[u]}", "--status",
+                 f"127.0.0.1:{st_ports[u]}", "--log-format", "json", "--log-file", str(tmp / f"agent-{u}.log"),
+                 "--key-file", str(tmp / "swarm.key"), "--vehicle-key-file", str(tmp / "vehicle.key")],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        deadline = time.monotonic() + 90
+        while (before := _steady(st_ports)) is None:
+            if time.monotonic() > deadline:
+                print("flood: the swarm did not settle", file=sys.stderr)
+                return 1
+            time.sleep(0.3)
+        heard: list[bytes] = []
+        while len(heard) < 40:
+            with contextlib.suppress(OSError):
+                heard.append(rec.recvfrom(2048)[0])
+        pool = _attack_pool(heard)
+        marks = {u: (tmp / f"agent-{u}.log").stat().st_size for u in FLOOD_IDS}
+        sampler = _Sampler(before[514]["daemon"]["pid"])
+        cpu0, t0 = sampler.cpu_s(), time.perf_counter()
+        sampler.thread.start()
+        _send_flood(pool, count, rate, ("127.0.0.1", hb_ports[514]))
+        wall = time.perf_counter() - t0
+        time.sleep(1.0)  # what is queued is read and judged
+        cpu = sampler.cpu_s() - cpu0
+        sampler.stop.set()
+        after = _steady(st_ports)
+        if after is None:
+            raw = {u: _status(p) for u, p in st_ports.items()}
+            print("flood: after:", {u: r and (r["mode"], r["target"], r["lost"], r["cut_off"]) for u, r in raw.items()}, file=sys.stderr)
+            for u in FLOOD_IDS:
+                with (tmp / f"agent-{u}.log").open() as f:
+                    f.seek(marks[u])
+                    print(u, [ln[:160] for ln in f if '"src":"protocol"' in ln][:6], file=sys.stderr)
+        return _flood_report(count, wall, cpu, sampler.rss_kb, before, after, tmp, marks)
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        rec.close()
+
+
+def _send_flood(pool: list[bytes], count: int, rate: float, to: tuple[str, int]) -> None:
+    """``count`` datagrams from the pool at ``rate`` per second, paced in slices of 1 ms."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        start, sent, n = time.perf_counter(), 0, len(pool)
+        while sent < count:
+            due = min(count, int((time.perf_counter() - start) * rate) + 64)
+            while sent < due:
+                s.sendto(pool[sent % n], to)
+                sent += 1
+            time.sleep(0.001)
+
+
+def _flood_report(count: int, wall: float, cpu: float, rss_kb: list[int], before: dict, after: dict | None,
+                  tmp: Path, marks: dict[int, int]) -> int:
+    import json
+
+    if after is None:
+        print("flood: the swarm changed (a target, mode, peer list, lost or cut-off)", file=sys.stderr)
+        return 1
+    c0, c1 = before[514]["counters"], after[514]["counters"]
+    delta = {k: c1.get(k, 0) - c0.get(k, 0) for k in c1 if c1.get(k, 0) != c0.get(k, 0)}
+    real = sum(after[u]["counters"]["datagrams_out"] - before[u]["counters"]["datagrams_out"] for u in (515, 516))
+    accepted = max(0, delta.get("datagrams_fused", 0) - real)
+    refused = {k: v for k, v in delta.items() if k.startswith(("dropped_", "refused_")) and k != "dropped_own"}
+    kernel = after[514]["transport"].get("kernel_drops", 0) - before[514]["transport"].get("kernel_drops", 0)
+    bad = []
+    for u in FLOOD_IDS:
+        with (tmp / f"agent-{u}.log").open() as f:
+            f.seek(marks[u])
+            bad += [(u, r["event"]) for r in map(json.loads, (ln for ln in f if ln.startswith("{"))) if r.get("event") in BAD_EVENTS]
+    same = all(after[u]["target"] == before[u]["target"] for u in FLOOD_IDS)
+    print(f"flood: {count} datagrams in {wall:.1f} s ({count / wall:.0f}/s) at UAV 514; read {delta.get('datagrams_in', 0)}, "
+          f"kernel drops {kernel}; fused {delta.get('datagrams_fused', 0)} (515 and 516 sent {real}): {accepted} accepted")
+    print(f"refused by reason: {dict(sorted(refused.items()))}")
+    print(f"agent 514 during the flood: CPU {cpu:.2f} s ({100 * cpu / wall:.0f} % of one core), "
+          f"RSS {min(rss_kb, default=0) / 1024:.1f}-{max(rss_kb, default=0) / 1024:.1f} MiB")
+    print(f"state: targets {'unchanged' if same else 'CHANGED'}, events {bad or 'none'}, lost {[after[u]['lost'] for u in FLOOD_IDS]}")
+    return 0 if accepted == 0 and same and not bad and sum(refused.values()) > 0 else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeat", type=int, default=20000)
+    p.add_argument("--flood", type=int, default=None, metavar="N", help="flood a real keyed agent with N datagrams")
+    p.add_argument("--rate", type=float, default=40000.0, help="flood datagrams per second (default 40000)")
     args = p.parse_args(argv)
+    if args.flood is not None:
+        return run_flood(args.flood, args.rate)
     if args.repeat < 1000:
         print("bench_security: error: --repeat must be at least 1000", file=sys.stderr)
         return 2
