@@ -13,6 +13,7 @@ import statistics
 import struct
 import sys
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ def full_datagram(n_entries: int, sender: int = 1, gps_us: int = 10**15) -> byte
     return data
 
 
-def paper_agent(uav: int, listed: range | list[int] = (), **protocol) -> Agent:
+def paper_agent(uav: int, listed: Iterable[int] = (), **protocol) -> Agent:
     """An agent on paper-case1's mission and protocol, with protocol fields changed as given.
 
     Only the mission's UAV IDs are admitted (senders and entries), so the UAVs a benchmark
@@ -89,10 +90,10 @@ def bench_fuse(repeat: int = 20000) -> dict[str, float]:
     samples = []
     for chunk in range(0, repeat, 1000):
         now = now_after(10**15 + (chunk + 999) * 1000)
-        t0 = time.perf_counter()
+        start = time.perf_counter()
         for d in datas[chunk : chunk + 1000]:
             agent.receive(now, [d])
-        samples.append((time.perf_counter() - t0) / 1000 * 1e6)
+        samples.append((time.perf_counter() - start) / 1000 * 1e6)
     _fused_all(agent, repeat + 1, n)
     out["pre-built"] = statistics.median(samples)
     return out

@@ -173,7 +173,8 @@ class _Sampler:
     def __init__(self, pid: int, period_s: float = 0.25) -> None:
         import threading
 
-        self.pid, self.period_s, self.rss_kb = pid, period_s, []
+        self.pid, self.period_s = pid, period_s
+        self.rss_kb: list[int] = []
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
 
