@@ -58,12 +58,13 @@ BOUNDS = {
                      "unless all k·⌊Δ/T⌋ heartbeats could be lost with probability loss^(k·⌊Δ/T⌋) ≥ 1e-6",
     "uniqueness": "two UAVs connected to each other never hold one target for longer than S = Δ + 2T + c + L + J "
                   "(S + Δ under loss); at the end the agents' targets are the ones the events say",
-    "coverage": "a high-priority target (priority above the lowest) with no holder in a connected group is re-held "
+    "coverage": "a high-priority target (priority above the lowest) with no holder in a connected group, whose holder "
+                "failed (cut, frozen, crashed, vehicle link down, cut off; a holder alive behind a partition still covers it), is re-held "
                 "within B = D + (s + 1)·T + I + max((1.5·d + 2(r + m))/v + v/a + |z − z_mission|/1.5, 2Δ + h/climb_rate) "
                 "(+ Δ + T for a UAV that joined or reconnected less than Δ + T before) of the moment the group's designated "
                 "UAVs (eligible: live, not cut off, not RTL, on a lower-priority target or unassigned; of these the lowest "
                 "tier, Fig. 4) became who they are; d, z: the nearest designated UAV's distance and height, a = 2.5 m/s²",
-    "recovery": "an unassigned UAV with a free lowest-priority target in its group takes one within B; a target_taken "
+    "recovery": "an unassigned UAV with a free lowest-priority target in its group (free as for coverage) takes one within B; a target_taken "
                 "is never of a target a connected UAV has held for longer than T + L + J + 2c (Δ under loss)",
     "insert": "a UAV inserted mid-run starts unassigned (its agent holds no target at spawn)",
     "separation": "every pair airborne (z > 0.5 m) with |Δz| < h keeps a horizontal distance ≥ 2r, "
@@ -954,7 +955,7 @@ def _check_groups(scn: Scenario, run_: SoakRun, tl: Timeline, prm: Params, proto
             held = _held(comp, ps)
             now_doubles |= {(tgt, frozenset(us)) for tgt, us in held.items() if len(us) > 1}
             if len(comp) > 1:
-                now_spells.update(_spells(comp, held, ps, ls, prio))
+                now_spells.update(_spells(comp, held | _held_behind_partition(comp, ps, ls), ps, ls, prio))
         out += _close_doubles(doubles, now_doubles, t, prm)
         out += _close_spells(spells, set(now_spells), t, prio)
         for pair in now_doubles - set(doubles):
@@ -970,6 +971,19 @@ def _held(comp: set[int], ps: ProtoState) -> dict[int, list[int]]:
     held: dict[int, list[int]] = defaultdict(list)
     for u in sorted(comp):
         if u in ps.holder and u not in ps.cut_off:
+            held[ps.holder[u]].append(u)
+    return held
+
+
+def _held_behind_partition(comp: set[int], ps: ProtoState, ls: LinkState) -> dict[int, list[int]]:
+    """Targets held by a live UAV outside the group that has not failed (not cut, frozen, crashed,
+    without its vehicle link, cut off or going home): it is alive behind a partition and still on
+    its target, so the target is covered, and a replacer of this group waiting at its standoff is
+    right. Coverage and recovery bounds apply to targets whose holder actually failed."""
+    held: dict[int, list[int]] = defaultdict(list)
+    for u in sorted(ps.holder):
+        if (u not in comp and u in ls.alive and u not in ls.cut and u not in ls.mute and u not in ps.cut_off
+                and u not in ps.rtl):
             held[ps.holder[u]].append(u)
     return held
 

@@ -8,7 +8,12 @@ contingencies it may be following (docs/protocol.md, "Silent UAVs"):
 (b) dead companion computer: the autopilot flies the last setpoint (a velocity target until
     GUID_TIMEOUT, a position target until it is reached), brakes and hovers;
 (c) the GCS failsafe (FS_GCS_ENABLE = 5): FS_GCS_TIMEOUT after the agent's last heartbeat
-    the vehicle lands where it is, at ArduCopter's LAND speeds.
+    the vehicle lands where it is, at ArduCopter's LAND speeds;
+(d) alive behind a partition: UAVs that fell silent together (last entries within 2T + c)
+    were hearing each other and may still be, so none of them cuts itself off. Each flies its
+    mission on: its last position and its known course (its target's waypoints in TRANSIT and
+    ON_TARGET, its want's in CONTENDING; home after the mission's end) stay covered while it
+    is silent. A lone silent UAV is either cut off or failed: (a)–(c) bound it.
 
 Each volume is a few discs (x, y, r), each with a z-range, evaluated at one instant: the
 silent time (our clock, since the row last got newer) is an argument, so the module is pure.
@@ -17,11 +22,14 @@ A disc on the mission layer clears when its contingency has provably left that l
 """
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from agent.protocol.contingency import FS_GCS_TIMEOUT_S, GUID_TIMEOUT_S, land_descent_mps, land_time_s
+from agent.protocol.heartbeat import Mode
+from agent.protocol.mission import Target
 
 ACCEL_MPS2 = 2.5  # the airframe's horizontal acceleration (ArduCopter WPNAV_ACCEL 250 cm/s²): braking distance v²/2a
 PAD_Z_M = 2.0  # vertical tracking error of a hold or a climb
@@ -43,6 +51,7 @@ class KeepOutParams:
     margin_m: float  # m: also the disc's position pad
     layer_separation_m: float  # h
     time_margin_s: float = 2.0  # added to every bound in time
+    clock_skew_s: float = 0.0  # max_clock_skew_s: how far two UAVs' GPS clocks may disagree
 
     @property
     def contact_m(self) -> float:
@@ -58,6 +67,13 @@ class KeepOutParams:
     def failsafe_by_s(self) -> float:
         """Latest silent time at which the GCS failsafe of a dead agent starts: T + c + FS_GCS_TIMEOUT."""
         return self.heartbeat_period_s + self.control_period_s + FS_GCS_TIMEOUT_S
+
+    @property
+    def together_s(self) -> float:
+        """Silent UAVs whose last entries are stamped (their own GPS clocks) within this of each
+        other fell silent together, as the far side of a partition does: 2T + c + 2·skew (one
+        heartbeat each, a tick, and the clocks' disagreement)."""
+        return 2 * self.heartbeat_period_s + self.control_period_s + 2 * self.clock_skew_s
 
     def slot_altitude_m(self, rank: int) -> float:
         """Altitude a cut-off UAV flies home at, blind: one slot per mission UAV above the safe layer."""
@@ -80,6 +96,7 @@ class Silent:
     homebound: bool  # flying home (RTL) when last heard
     home: tuple[float, float]
     rank: int  # its rank among the mission's UAV IDs
+    course: tuple[tuple[float, float], ...] = ()  # where it flies on if alive (``mission_course``)
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,10 +121,53 @@ def keepouts(silent: Sequence[Silent], p: KeepOutParams, ended: bool = False) ->
     a cut-off UAV applies to itself (``hold_point``), applied by everyone to everyone."""
     out: list[KeepOut] = []
     held: list[KeepOut] = []  # safe-layer holds of the UAVs silent before this one
+    group = fell_silent_together(silent, p)
     for s in sorted(silent, key=lambda s: (s.heard_us, s.uav)):
         mine = _volume(s, p, held, ended)
         held += [k for k in mine if k.z_hi >= p.safe_altitude_m]
         out += mine
+        if s.uav in group:
+            out += _alive(s, p, ended)
+    return out
+
+
+def fell_silent_together(silent: Sequence[Silent], p: KeepOutParams) -> set[int]:
+    """The silent UAVs, not cut off when last heard, whose last entries are stamped within
+    ``together_s`` of another such UAV's: the far side of a partition, alive and on its mission.
+    Stamps, not our receive times: stale rows relayed to us at once did not fall silent together."""
+    live = sorted((s.heard_us / 1e6, s.uav) for s in silent if not s.cut_off)
+    out: set[int] = set()
+    for (t0, u0), (t1, u1) in itertools.pairwise(live):
+        if t1 - t0 <= p.together_s:
+            out |= {u0, u1}
+    return out
+
+
+def mission_course(mode: int, target: int | None, want: int | None, targets: Mapping[int, Target],
+                   own_target: int | None) -> tuple[tuple[float, float], ...]:
+    """Where a UAV in ``mode`` (its heartbeat's mode) flies on if it is alive: its target's
+    waypoints (TRANSIT, ON_TARGET) or its want's (CONTENDING), a loop closed for patrols and
+    orbits. Never the observer's own target: a peer that heard us hold it yields it to us."""
+    goal = want if mode == Mode.CONTENDING else target if mode in (Mode.TRANSIT, Mode.ON_TARGET) else None
+    if goal is None or goal == own_target or goal not in targets:
+        return ()
+    wps = targets[goal].waypoints
+    return wps + wps[:1] if len(wps) > 1 else wps
+
+
+def _alive(s: Silent, p: KeepOutParams, ended: bool) -> list[KeepOut]:
+    """(d): its last position and its course on its layer, then (after the mission's end) the
+    way home from any point of it and the landing there; while it is silent."""
+    r = p.margin_m + _braking_m(_speed(s))
+    lo, hi = min(s.z, p.mission_altitude_m) - PAD_Z_M, max(s.z, p.mission_altitude_m) + PAD_Z_M
+    pts = [(s.x, s.y), *s.course]
+    discs = [(s.x, s.y, r)]
+    for (x0, y0), (x1, y1) in itertools.pairwise(pts):
+        discs += _capsule(x0, y0, x1, y1, r)
+    out = [KeepOut(s.uav, x, y, rr, lo, hi) for x, y, rr in discs]
+    if ended:
+        out += [KeepOut(s.uav, x, y, rr, 0.0, hi) for x0, y0 in dict.fromkeys(pts)
+                for x, y, rr in _capsule(x0, y0, s.home[0], s.home[1], r)]
     return out
 
 

@@ -63,6 +63,22 @@ def _bound_s(sw: _Watched, distance_m: float) -> float:
     return max(usual, standoff_bound_s(keep, max(v, 7.0), v)) + SLACK_S
 
 
+BACK = {"cut": "restore", "freeze": "thaw"}
+
+
+def _alone_from(sw: _Watched, fault) -> float:
+    """When the faulted UAV is silent alone: a UAV that fell silent together with it (a fault
+    within 2T + c) may be the far side of a partition with it, so its keep-out stays until that
+    UAV is heard again (docs/protocol.md, "Silent UAVs", rule (d)): the bound runs from its restore."""
+    keep = Agent(next(iter(sw.uavs)), sw.mission, sw.cfg)._keep
+    since = fault.at_s
+    for o in sw.scenario.events:
+        if getattr(o, "action", "") in FAULTS and o.uav != fault.uav and abs(o.at_s - fault.at_s) <= keep.together_s:
+            back = [b.at_s for b in sw.scenario.events if getattr(b, "action", "") == BACK.get(o.action) and b.uav == o.uav and b.at_s > o.at_s]
+            since = max(since, min(back, default=math.inf))
+    return since
+
+
 @pytest.mark.slow(seconds=60)
 @pytest.mark.parametrize("name", FILES)
 def test_silent_uav_scenarios_keep_separation_and_replace_once(name: str) -> None:
@@ -86,7 +102,8 @@ def test_silent_uav_scenarios_keep_separation_and_replace_once(name: str) -> Non
             assert arrived is not None, f"UAV {uav} never reached target {target}"
             x, y = sw.where[at][uav]
             rx, ry = sw.mission.targets[target].reference
-            assert arrived - at <= _bound_s(sw, math.hypot(rx - x, ry - y)), (uav, target, arrived - at)
+            since = _alone_from(sw, e)
+            assert arrived - since <= _bound_s(sw, math.hypot(rx - x, ry - y)), (uav, target, arrived - since)
             checked += 1
     assert checked >= 1
 

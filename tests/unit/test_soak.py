@@ -197,3 +197,12 @@ def test_a_crashed_agent_restarts_and_skewed_clocks_skew_every_input():
 def test_the_crash_fault_draws_restarts():
     crashes = [e for seed in range(300) for e in soak.generate(seed)["events"] if e["action"] == "crash"]
     assert crashes and any("restart_after_s" in e for e in crashes) and any("restart_after_s" not in e for e in crashes)
+
+
+def test_a_target_held_behind_a_partition_is_covered_and_a_cut_holders_is_not():
+    """Coverage binds targets whose holder failed: 1 alive behind a partition still covers T0
+    (the other side's replacer waits at its standoff, rightly); 1 cut off does not."""
+    part = _scenario([{"at_s": 10.0, "action": "partition", "groups": [[1], [2, 3]]}], duration_s=300)
+    assert "coverage" not in _kinds(soak.check(part, _record([])))
+    cut = _scenario([{"at_s": 10.0, "action": "cut", "uav": 1}], duration_s=300)
+    assert "coverage" in _kinds(soak.check(cut, _record([])))
