@@ -11,6 +11,9 @@ reply line per request, every reply has ``ok``::
 
 Requests are served by a thread but carried out by the launcher's own loop (``serve``), so
 no process is signalled from two threads and each fault is recorded on the scenario clock.
+A state-changing request carries the run's swarm-key tag (``mavkit.control_auth``), as on
+the medium's and the sitl's sockets: one that does not, or a replay, is refused and counted
+(``status``'s ``control``).
 """
 from __future__ import annotations
 
@@ -20,6 +23,8 @@ import socketserver
 import threading
 from collections.abc import Callable
 from typing import Any
+
+from mavkit.control_auth import ControlGate
 
 DEFAULT_CONTROL = ("127.0.0.1", 47901)
 REPLY_TIMEOUT_S = 5.0
@@ -64,7 +69,8 @@ class _Server(socketserver.ThreadingTCPServer):
 class LauncherControl:
     """The control server; ``serve(handler)`` from the launcher's loop carries requests out."""
 
-    def __init__(self, host: str, port: int) -> None:
+    def __init__(self, host: str, port: int, accepted: dict[int, bytes] | None = None) -> None:
+        self.gate = ControlGate(accepted)  # no key: every request passes (a keyless swarm on loopback)
         self._queue: queue.Queue[_Pending] = queue.Queue()
         self._server = _Server((host, port), self)
         self.address = self._server.server_address[:2]
@@ -85,6 +91,9 @@ class LauncherControl:
         """From a connection's thread: queue the request and wait for the loop's reply."""
         if not isinstance(req, dict):
             return {"ok": False, "error": "a request is a JSON object with an 'op'"}
+        refused = self.gate.refusal(req)
+        if refused is not None:
+            return {"ok": False, "error": f"refused: {refused} (sign with the run's swarm.key)"}
         p = _Pending(req)
         self._queue.put(p)
         if not p.done.wait(REPLY_TIMEOUT_S) or p.reply is None:

@@ -242,9 +242,9 @@ class RealRun:
     def _start_control(self) -> None:
         """The launcher's control socket (uav-fault freeze/thaw/crash); another port if ours was taken meanwhile."""
         try:
-            self.control = LauncherControl(HOST, self.ports.launcher_control)
+            self.control = LauncherControl(HOST, self.ports.launcher_control, self.keys.accepted)
         except OSError:
-            self.control = LauncherControl(HOST, 0)
+            self.control = LauncherControl(HOST, 0, self.keys.accepted)
             self.ports.launcher_control = int(self.control.address[1])
         self.control.start()
 
@@ -438,7 +438,7 @@ class RealRun:
         if op == "status":
             return {"ok": True, "uavs": self.uavs, "frozen": sorted(self.frozen), "crashed": sorted(self.crashed),
                     "pids": {str(u): c.pid for u, c in self.agents.items()},
-                    "t": round(self.now(), 3) if self.t0 is not None else None}
+                    "t": round(self.now(), 3) if self.t0 is not None else None, "control": self.control.gate.status() if self.control is not None else None}
         if op not in ("freeze", "thaw", "crash"):
             raise ValueError(f"unknown op {op!r} (expected freeze, thaw, crash, status or ping)")
         uav = req.get("uav")

@@ -13,11 +13,14 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
 
+from launcher.control import LauncherControl
+from mavkit.control_auth import SimpleKeys, signed_now
 from sitl.control import request_sync
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow(45)]
@@ -137,3 +140,41 @@ def test_a_crashed_agent_is_killed_and_started_again_on_its_flying_vehicle(tmp_p
     restart_t = next(r["t"] for r in records if r.get("action") == "restart")
     assert 3.9 <= restart_t - crash_t <= 5.0
     assert any(r["uav"] == 1 and r.get("kind") == "lost" and r.get("subject") == 2 for r in records)
+
+
+
+def test_the_launcher_control_refuses_unsigned_and_replayed_faults() -> None:
+    """A freeze without the run's swarm-key tag, or a signed one sent twice, changes nothing;
+    reading (ping, status) stays open."""
+    key = bytes(range(1, 33))
+    control = LauncherControl("127.0.0.1", 0, {1: key})
+    control.start()
+    served: list[dict] = []
+    stop = threading.Event()
+
+    def loop() -> None:  # the launcher's loop, carrying requests out
+        while not stop.is_set():
+            control.serve(lambda r: served.append(r) or {"ok": True})
+            stop.wait(0.02)
+
+    def ask(req: dict) -> dict:
+        with socket.create_connection(control.address, timeout=5) as s:
+            s.sendall(json.dumps(req).encode() + b"\n")
+            return json.loads(s.makefile().readline())
+
+    server_loop = threading.Thread(target=loop, daemon=True)
+    server_loop.start()
+    try:
+        assert ask({"op": "ping"})["ok"]
+        unsigned = ask({"op": "freeze", "uav": 2})
+        assert not unsigned["ok"] and "refused" in unsigned["error"]
+        signed = signed_now(SimpleKeys(1, {1: key}), {"op": "freeze", "uav": 2})
+        assert ask(signed)["ok"]
+        again = ask(signed)
+        assert not again["ok"] and "replay" in again["error"]
+        assert [r["op"] for r in served] == ["ping", "freeze"]
+        assert control.gate.status() == {"signed": True, "refused_unsigned": 1, "refused_replay": 1}
+    finally:
+        stop.set()
+        server_loop.join(2)
+        control.close()
