@@ -11,6 +11,7 @@ import asyncio
 import logging
 import random
 import struct
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -109,6 +110,7 @@ class VehicleLink:
         self.garbled_bytes = 0
         self.signing_key: bytes | None = None  # MAVLink 2 signing: commands must carry a good signature
         self.signature_rejected = 0
+        self._rejected_logged_at = -1e9  # wall-clock seconds: one log line a second at most
         self._streams: dict = {}  # signing timestamps per (link, system, component), shared by every client
         self.rx_messages = 0
         self.tx_messages = 0
@@ -203,11 +205,11 @@ class VehicleLink:
         for msg in messages:
             if msg.get_type() == "BAD_DATA":
                 if self.signing_key is not None and getattr(msg, "reason", "") == "Invalid signature":
-                    self.signature_rejected += 1
+                    self._reject(key)
                 else:
                     self.garbled_bytes += len(msg.data)
             elif self.signing_key is not None and not msg.get_signed():
-                self.signature_rejected += 1  # e.g. an unknown message ID, which pymavlink passes unchecked
+                self._reject(key)  # unsigned, or an unknown message ID, which pymavlink passes unchecked
             elif self.faults.any:
                 if not self._passes():
                     self.dropped += 1
@@ -218,6 +220,16 @@ class VehicleLink:
             else:
                 self._accept(msg)
 
+
+    def _reject(self, source: object) -> None:
+        """A frame without a good signature: counted, and logged at most once a second, so an
+        attack on the vehicle port shows in the log without flooding it."""
+        self.signature_rejected += 1
+        now = time.monotonic()
+        if now - self._rejected_logged_at >= 1.0:
+            self._rejected_logged_at = now
+            log.warning("vehicle %d: frame without a good signature refused (from %s; %d so far)",
+                        self.vehicle.sysid, source, self.signature_rejected)
     def _accept(self, msg: mavlink.MAVLink_message) -> None:
         if self.faults.cut:
             return

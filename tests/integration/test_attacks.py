@@ -377,6 +377,7 @@ def test_unsigned_set_mode_land_on_the_vehicle_port(keyed: Swarm) -> None:
         time.sleep(0.5)
     v = next(v for v in request_sync(host, ctl, {"op": "status"})["vehicles"] if v["sysid"] == sysid)
     assert v["signature_rejected"] >= rejected + 6 and v["mode"] == "GUIDED" and v["armed"]
+    assert keyed.run is not None and "frame without a good signature refused" in (keyed.run / "sitl.log").read_text()
     st = poll(keyed.steady, 3, "swarm unchanged")
     assert st[514]["vehicle"]["mode"] == "GUIDED" and st[514]["target"] == before[514]["target"]
 
