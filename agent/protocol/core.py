@@ -24,7 +24,17 @@ from agent.protocol.detection import LostClaims, SelfWatch, own_echoes, suspect_
 from agent.protocol.events import Event, EventKind, FlightPhase, SetpointKind
 from agent.protocol.fusion import HeartbeatTable
 from agent.protocol.heartbeat import COST, NONE_ID, VX, VY, VZ, Mode, Status, X, Y, Z
-from agent.protocol.keepout import KeepOut, KeepOutParams, Silent, hold_point, keepouts, occupied, standoff_goal
+from agent.protocol.keepout import (
+    KeepOut,
+    KeepOutParams,
+    Silent,
+    hold_point,
+    keepouts,
+    layers_crossed,
+    mission_course,
+    occupied,
+    standoff_goal,
+)
 from agent.protocol.mission import Mission, TargetTracker
 from agent.protocol.recovery import Recovery, StartGate
 from agent.protocol.replacement import Peer, Replacement
@@ -149,6 +159,7 @@ class Agent:
             safe_altitude_m=config.safe_altitude_m, climb_rate_mps=config.climb_rate_mps,
             max_speed_mps=max(config.cruise_speed_mps, self._fastest.max_speed_mps), safety_radius_m=config.safety_radius_m,
             margin_m=config.avoidance_margin_m, layer_separation_m=config.layer_separation_m,
+            clock_skew_s=config.max_clock_skew_s,
         )
         self._rank = {u: k for k, u in enumerate(sorted(mission.homes))}
         self._keepouts: list[KeepOut] = []  # this tick's keep-out discs of silent UAVs (keepout.py)
@@ -628,7 +639,8 @@ class Agent:
         s = self.sample
         if not self.cfg.avoidance_enabled or sp.kind is not SetpointKind.GOTO or s is None or not s.airborne:
             return sp
-        if abs(s.z - sp.z) > self.cfg.layer_separation_m / 2 and self._layer_occupied(s.x, s.y, sp.z):
+        if abs(s.z - sp.z) > self.cfg.layer_separation_m / 2 and (self._layer_occupied(s.x, s.y, sp.z) or any(
+                self._climb_blocked(s.x, s.y, z) for z in layers_crossed(s.z, sp.z, self._keep))):
             sp = replace(sp, z=s.z)  # velocity obstacles are horizontal: enter a layer (up or down) only where it is clear
         if self._keepouts:
             gx, gy = standoff_goal(sp.x, sp.y, sp.z, (s.x, s.y), self._keepouts, self._keep)
@@ -812,6 +824,7 @@ class Agent:
                 uav, x, y, z, vx, vy, now - int(t.fresh_us[i]) / US, int(t.gps[i]),
                 cut_off=bool(st & _CUT_OFF) or mode == _SAFE_HOLD, homebound=mode == _RTL,
                 home=mission.homes.get(uav, (x, y)), rank=self._rank.get(uav, len(self._rank)),
+                course=mission_course(mode, int(rows["target"][i]), int(rows["want"][i]), mission.targets, self.target),
             ))
         return keepouts(silent, self._keep, ended=self.phase.homebound)
 

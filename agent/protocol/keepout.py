@@ -71,9 +71,9 @@ class KeepOutParams:
     @property
     def together_s(self) -> float:
         """Silent UAVs whose last entries are stamped (their own GPS clocks) within this of each
-        other fell silent together, as the far side of a partition does: 2T + c + 2·skew (one
+        other fell silent together, as the far side of a partition does: 2T + c + skew (one
         heartbeat each, a tick, and the clocks' disagreement)."""
-        return 2 * self.heartbeat_period_s + self.control_period_s + 2 * self.clock_skew_s
+        return 2 * self.heartbeat_period_s + self.control_period_s + self.clock_skew_s
 
     def slot_altitude_m(self, rank: int) -> float:
         """Altitude a cut-off UAV flies home at, blind: one slot per mission UAV above the safe layer."""
@@ -321,6 +321,16 @@ def standoff_bound_s(p: KeepOutParams, speed_mps: float, cruise_mps: float) -> f
     reach = speed_mps * max(GUID_TIMEOUT_S, p.failsafe_by_s) + _braking_m(speed_mps)
     fly = (reach + p.margin_m + p.contact_m) / cruise_mps + 2 * cruise_mps / ACCEL_MPS2
     return layer_clear_s(p.mission_altitude_m, p.mission_altitude_m, p) + fly
+
+
+def layers_crossed(z0: float, z1: float, p: KeepOutParams) -> list[float]:
+    """The swarm's layers (mission, safe) a vertical move from z0 to z1 passes through on the way
+    (more than h/2 from both ends): a climb back from a failsafe's partial landing, a thaw or a
+    restored vehicle link to the safe layer crosses the mission layer, and must enter it only
+    where it is clear, as any layer entry."""
+    lo, hi = min(z0, z1), max(z0, z1)
+    half = p.layer_separation_m / 2
+    return [z for z in (p.mission_altitude_m, p.safe_altitude_m) if lo + half < z < hi - half]
 
 
 def occupied(x: float, y: float, z: float, discs: Sequence[KeepOut], p: KeepOutParams) -> bool:

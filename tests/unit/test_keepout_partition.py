@@ -10,6 +10,7 @@ from agent.protocol.keepout import (
     fell_silent_together,
     keepouts,
     layer_clear_s,
+    layers_crossed,
     mission_course,
     occupied,
 )
@@ -77,3 +78,11 @@ def test_the_course_is_the_target_or_the_want_and_never_the_observers_own_target
     assert mission_course(int(Mode.CONTENDING), 1, 0, targets, 0) == ()  # it heard us hold T0: it yields to us
     assert mission_course(int(Mode.UNASSIGNED), None, None, targets, None) == ()
     assert mission_course(int(Mode.ON_TARGET), 0xFFFF, None, targets, None) == ()
+
+
+def test_a_climb_from_below_the_mission_layer_to_the_safe_layer_crosses_the_mission_layer() -> None:
+    assert layers_crossed(5.0, 75.0, P) == [60.0]  # after a partial failsafe landing: enter 60 m only where clear
+    assert layers_crossed(60.0, 75.0, P) == []  # a cut-off climb starts in the mission layer
+    assert layers_crossed(75.0, 60.0, P) == []
+    assert layers_crossed(0.0, 60.0, P) == []
+    assert layers_crossed(90.0, 5.0, P) == [60.0, 75.0]
