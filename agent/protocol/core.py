@@ -824,7 +824,7 @@ class Agent:
                 uav, x, y, z, vx, vy, now - int(t.fresh_us[i]) / US, int(t.gps[i]),
                 cut_off=bool(st & _CUT_OFF) or mode == _SAFE_HOLD, homebound=mode == _RTL,
                 home=mission.homes.get(uav, (x, y)), rank=self._rank.get(uav, len(self._rank)),
-                course=mission_course(mode, int(rows["target"][i]), int(rows["want"][i]), mission.targets, self.target),
+                course=mission_course(mode, int(rows["target"][i]), int(rows["want"][i]), mission.targets),
             ))
         return keepouts(silent, self._keep, ended=self.phase.homebound)
 

@@ -143,13 +143,13 @@ def fell_silent_together(silent: Sequence[Silent], p: KeepOutParams) -> set[int]
     return out
 
 
-def mission_course(mode: int, target: int | None, want: int | None, targets: Mapping[int, Target],
-                   own_target: int | None) -> tuple[tuple[float, float], ...]:
+def mission_course(mode: int, target: int | None, want: int | None, targets: Mapping[int, Target]) -> tuple[tuple[float, float], ...]:
     """Where a UAV in ``mode`` (its heartbeat's mode) flies on if it is alive: its target's
     waypoints (TRANSIT, ON_TARGET) or its want's (CONTENDING), a loop closed for patrols and
-    orbits. Never the observer's own target: a peer that heard us hold it yields it to us."""
+    orbits. Our own target too: each side of a partition may take the other side's targets,
+    so both wait at the standoff (the uniqueness rule settles it at the heal)."""
     goal = want if mode == Mode.CONTENDING else target if mode in (Mode.TRANSIT, Mode.ON_TARGET) else None
-    if goal is None or goal == own_target or goal not in targets:
+    if goal is None or goal not in targets:
         return ()
     wps = targets[goal].waypoints
     return wps + wps[:1] if len(wps) > 1 else wps
@@ -157,8 +157,10 @@ def mission_course(mode: int, target: int | None, want: int | None, targets: Map
 
 def _alive(s: Silent, p: KeepOutParams, ended: bool) -> list[KeepOut]:
     """(d): its last position and its course on its layer, then (after the mission's end) the
-    way home from any point of it and the landing there; while it is silent."""
-    r = p.margin_m + _braking_m(_speed(s))
+    way home from any point of it and the landing there; while it is silent. The radius adds
+    the contact distance and a margin to the braking distance: avoiding the other side's
+    keep-outs (ours, to it) takes a UAV up to that far off its straight course."""
+    r = p.margin_m + _braking_m(_speed(s)) + p.contact_m + p.margin_m  # plus what avoiding others may take it off its course
     lo, hi = min(s.z, p.mission_altitude_m) - PAD_Z_M, max(s.z, p.mission_altitude_m) + PAD_Z_M
     pts = [(s.x, s.y), *s.course]
     discs = [(s.x, s.y, r)]
@@ -294,7 +296,10 @@ def hold_point(x: float, y: float, held: Sequence[KeepOut], p: KeepOutParams,
 def standoff_goal(gx: float, gy: float, z: float, here: tuple[float, float], discs: Sequence[KeepOut],
                   p: KeepOutParams) -> tuple[float, float]:
     """A goal inside a keep-out (grown by contact distance) moved to its edge,
-    on the side we come from: the replacer's approach holds there until the disc clears."""
+    on the side we come from: the replacer's approach holds there until the disc clears.
+    Where the discs of a capsule push the goal from one into the next, the first clear point
+    on the way from the goal back to us, else here: never a goal inside a keep-out."""
+    g0 = (gx, gy)
     for _ in range(4):
         moved = False
         for k in discs:
@@ -308,8 +313,16 @@ def standoff_goal(gx: float, gy: float, z: float, here: tuple[float, float], dis
             dx, dy, d = (dx, dy, d) if d > 1e-6 else (*_EAST, 1.0)
             gx, gy, moved = k.x + dx / d * need, k.y + dy / d * need, True
         if not moved:
-            break
-    return gx, gy
+            return gx, gy
+    if not occupied(gx, gy, z, discs, p):
+        return gx, gy
+    gx, gy = g0
+    n = max(1, math.ceil(math.hypot(here[0] - gx, here[1] - gy) / (p.contact_m / 2)))
+    for j in range(1, n + 1):
+        x, y = gx + (here[0] - gx) * j / n, gy + (here[1] - gy) * j / n
+        if not occupied(x, y, z, discs, p):
+            return x, y
+    return here
 
 
 def standoff_bound_s(p: KeepOutParams, speed_mps: float, cruise_mps: float) -> float:

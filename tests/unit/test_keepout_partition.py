@@ -13,6 +13,7 @@ from agent.protocol.keepout import (
     layers_crossed,
     mission_course,
     occupied,
+    standoff_goal,
 )
 from agent.protocol.mission import Target, TargetMode
 
@@ -58,6 +59,7 @@ def test_a_partitioned_uav_in_transit_covers_its_way_to_its_target_and_the_targe
     ks = keepouts([a, silent(2, -400.0, 0.0, LATE)], P)
     for x in (100.0, 300.0, 500.0):
         assert occupied(x, 0.0, 60.0, ks, P), x
+    assert occupied(300.0, 40.0, 60.0, ks, P)  # avoiding others may take it off the line by contact distance
     assert not occupied(300.0, 120.0, 60.0, ks, P)
     assert not occupied(300.0, 0.0, 90.0, ks, P)  # its layer only
 
@@ -68,16 +70,15 @@ def test_after_the_end_a_partitioned_uav_is_covered_on_its_way_home() -> None:
     assert occupied(0.0, -300.0, 10.0, ks, P)  # and its landing there
 
 
-def test_the_course_is_the_target_or_the_want_and_never_the_observers_own_target() -> None:
+def test_the_course_is_the_target_or_the_want() -> None:
     hover = Target(0, 1, TargetMode.HOVER, ((10.0, 20.0),), (10.0, 20.0), "T0")
     patrol = Target(1, 3, TargetMode.PATROL, ((0.0, 0.0), (50.0, 0.0)), (0.0, 0.0), "T1")
     targets = {0: hover, 1: patrol}
-    assert mission_course(int(Mode.ON_TARGET), 0, None, targets, None) == ((10.0, 20.0),)
-    assert mission_course(int(Mode.TRANSIT), 1, None, targets, None) == ((0.0, 0.0), (50.0, 0.0), (0.0, 0.0))
-    assert mission_course(int(Mode.CONTENDING), 1, 0, targets, None) == ((10.0, 20.0),)
-    assert mission_course(int(Mode.CONTENDING), 1, 0, targets, 0) == ()  # it heard us hold T0: it yields to us
-    assert mission_course(int(Mode.UNASSIGNED), None, None, targets, None) == ()
-    assert mission_course(int(Mode.ON_TARGET), 0xFFFF, None, targets, None) == ()
+    assert mission_course(int(Mode.ON_TARGET), 0, None, targets) == ((10.0, 20.0),)
+    assert mission_course(int(Mode.TRANSIT), 1, None, targets) == ((0.0, 0.0), (50.0, 0.0), (0.0, 0.0))
+    assert mission_course(int(Mode.CONTENDING), 1, 0, targets) == ((10.0, 20.0),)
+    assert mission_course(int(Mode.UNASSIGNED), None, None, targets) == ()
+    assert mission_course(int(Mode.ON_TARGET), 0xFFFF, None, targets) == ()
 
 
 def test_a_climb_from_below_the_mission_layer_to_the_safe_layer_crosses_the_mission_layer() -> None:
@@ -86,3 +87,13 @@ def test_a_climb_from_below_the_mission_layer_to_the_safe_layer_crosses_the_miss
     assert layers_crossed(75.0, 60.0, P) == []
     assert layers_crossed(0.0, 60.0, P) == []
     assert layers_crossed(90.0, 5.0, P) == [60.0, 75.0]
+
+
+def test_a_standoff_goal_is_never_left_inside_a_capsule() -> None:
+    """Approaching a partitioned UAV's target from beside its course: the discs of the capsule
+    push the goal from one into the next; the goal is the first clear point on the way back."""
+    a = silent(1, 100.0, 0.0, LATE, vx=8.0, course=((100.0, 400.0),))
+    ks = keepouts([a, silent(2, -900.0, 0.0, LATE)], P)
+    for here in ((200.0, 400.0), (160.0, 390.0), (100.0, 700.0)):
+        g = standoff_goal(100.0, 400.0, 60.0, here, ks, P)
+        assert not occupied(*g, 60.0, ks, P), (here, g)
