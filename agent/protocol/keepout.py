@@ -157,10 +157,10 @@ def mission_course(mode: int, target: int | None, want: int | None, targets: Map
 
 def _alive(s: Silent, p: KeepOutParams, ended: bool) -> list[KeepOut]:
     """(d): its last position and its course on its layer, then (after the mission's end) the
-    way home from any point of it and the landing there; while it is silent. The radius adds
-    the contact distance and a margin to the braking distance: avoiding the other side's
-    keep-outs (ours, to it) takes a UAV up to that far off its straight course."""
-    r = p.margin_m + _braking_m(_speed(s)) + p.contact_m + p.margin_m  # plus what avoiding others may take it off its course
+    way home from any point of it and the landing there; while it is silent. Its avoidance
+    detours are not covered: widening the capsule by contact distance trapped live UAVs
+    between keep-outs (the campaign's avoidance failures doubled)."""
+    r = p.margin_m + _braking_m(_speed(s))
     lo, hi = min(s.z, p.mission_altitude_m) - PAD_Z_M, max(s.z, p.mission_altitude_m) + PAD_Z_M
     pts = [(s.x, s.y), *s.course]
     discs = [(s.x, s.y, r)]

@@ -59,7 +59,6 @@ def test_a_partitioned_uav_in_transit_covers_its_way_to_its_target_and_the_targe
     ks = keepouts([a, silent(2, -400.0, 0.0, LATE)], P)
     for x in (100.0, 300.0, 500.0):
         assert occupied(x, 0.0, 60.0, ks, P), x
-    assert occupied(300.0, 40.0, 60.0, ks, P)  # avoiding others may take it off the line by contact distance
     assert not occupied(300.0, 120.0, 60.0, ks, P)
     assert not occupied(300.0, 0.0, 90.0, ks, P)  # its layer only
 
