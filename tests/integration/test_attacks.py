@@ -38,8 +38,11 @@ from tests.integration.swarmkit import _reap, free_port_block, poll, port_is_fre
 pytestmark = [pytest.mark.integration, pytest.mark.slow(60)]
 BIN = Path(sys.executable).parent
 IDS = [514, 515, 516]
-HOMES = [(0.0, 0.0), (30.0, 0.0), (60.0, 0.0)]
-TARGETS = [(0, 1, (0.0, 8.0)), (1, 3, (30.0, 8.0)), (2, 3, (60.0, 8.0))]  # 514 holds the priority-1 T0
+# 45 m apart, beyond the 36 m contact distance of two 15 m safety radii plus margins: a UAV
+# that gave a target back (a forged LOST believed for a moment) flies home to its own
+# between two hovering neighbours instead of being held off by both.
+HOMES = [(0.0, 0.0), (45.0, 0.0), (90.0, 0.0)]
+TARGETS = [(0, 1, (0.0, 8.0)), (1, 3, (45.0, 8.0)), (2, 3, (90.0, 8.0))]  # 514 holds the priority-1 T0
 US = 1_000_000
 SETTLE_S = 60.0
 
@@ -393,6 +396,13 @@ def test_far_stamps_id_0_and_absurd_positions(keyed: Swarm) -> None:
 
 
 # -- the unkeyed swarm: the rules that hold without a key ------------------------------
+def quiet_echoes(swarm: Swarm, for_s: float) -> bool:
+    """514's count of copies of its entry that it never sent has not moved for ``for_s``."""
+    first = (status(swarm.st[514]) or {}).get("counters", {}).get("foreign_echoes")
+    time.sleep(for_s)
+    return first is not None and (status(swarm.st[514]) or {}).get("counters", {}).get("foreign_echoes") == first
+
+
 def test_unkeyed_forged_lost_claims_never_cut_off(plain: Swarm) -> None:
     before = plain.mark()
     send(plain.hb[514], [lost_claim(515) for _ in range(3)], spread_s=1.0)
@@ -409,6 +419,7 @@ def test_unkeyed_forged_lost_claims_never_cut_off(plain: Swarm) -> None:
         assert s is not None and s["target"] == 0 and not s["cut_off"] and s["mode"] in ("TRANSIT", "ON_TARGET"), s
         time.sleep(0.1)
     assert s["counters"].get("foreign_echoes", 0) > before[514]["counters"].get("foreign_echoes", 0)
+    poll(lambda: quiet_echoes(plain, 2.0), 15, "the forged copies no longer relayed")  # a loaded machine relays late
     assert (status(plain.st[514], {"op": "release"}) or {}).get("ok")
     poll(plain.steady, 10, "the lie outlived, the swarm back as it was")
     assert not any(r.get("event") in ("self_cut_off", "claim_yielded", "target_taken") for r in plain.log_since(514))
