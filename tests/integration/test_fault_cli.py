@@ -174,7 +174,8 @@ def test_live_cut_and_restore_change_the_outcome(swarm) -> None:
     proc.communicate(timeout=30)
     events = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
     live = [(e["action"], e.get("uav"), e.get("state")) for e in events if e.get("kind") == "fault"]
-    assert live == [("vehicle-link", 4, "cut"), ("vehicle-link", 4, "restore"), ("cut", victim, None), ("restore", victim, None)]
+    # the radio faults of this test, in order (the shared swarm may carry an earlier test's vehicle-link faults)
+    assert [f for f in live if f[0] in ("cut", "restore")] == [("cut", victim, None), ("restore", victim, None)]
     assert all(e["source"] == "uav-fault" for e in events if e.get("kind") == "fault")
     assert any(e["kind"] == "target_taken" and e["uav"] == taker and e["target"] == target for e in events)
 
