@@ -117,6 +117,7 @@ def bench_mavlink(repeat: int) -> float:
 
 # -- a bounded flood of a real keyed agent -------------------------------------------------
 FLOOD_IDS = (514, 515, 516)
+SPACING_M = 45  # homes and targets beyond the 36 m contact distance, so the swarm settles on its points
 FLOOD_SCENARIO = """
 name = "flood"
 duration_s = 3600
@@ -131,8 +132,8 @@ heartbeat_period_s = 0.5
 control_period_s = 0.1
 safe_altitude_m = 20.0
 cruise_speed_mps = 8.0
-""" + "".join(f"\n[[targets]]\nid = {i}\npriority = {1 if i == 0 else 3}\npoints = [[{30 * i}, 8]]\n" for i in range(3)) + "".join(
-    f"\n[[uavs]]\nid = {u}\nhome = [{30 * i}, 0]\ntarget = {i}\n" for i, u in enumerate(FLOOD_IDS))
+""" + "".join(f"\n[[targets]]\nid = {i}\npriority = {1 if i == 0 else 3}\npoints = [[{SPACING_M * i}, 8]]\n" for i in range(3)) + "".join(
+    f"\n[[uavs]]\nid = {u}\nhome = [{SPACING_M * i}, 0]\ntarget = {i}\n" for i, u in enumerate(FLOOD_IDS))
 BAD_EVENTS = {"lost", "self_cut_off", "contention_entered", "target_taken", "claim_yielded", "duplicate_id", "suspected"}
 
 
@@ -247,7 +248,7 @@ def run_flood(count: int, rate: float) -> int:
     rec.bind(("127.0.0.1", 0))
     rec.settimeout(0.05)
     base = 20000 + (os.getpid() % 2000) * 10
-    procs = [subprocess.Popen([str(bin_dir / "uav-sitl"), "--ids", "1,2,3", "--homes", "0,0;30,0;60,0", "--origin",
+    procs = [subprocess.Popen([str(bin_dir / "uav-sitl"), "--ids", "1,2,3", "--homes", ";".join(f"{SPACING_M * i},0" for i in range(3)), "--origin",
                                "1.2966,103.7764,0", "--boot-delay", "1", "--base-port", str(base), "--no-udp", "--control",
                                "off", "--param", "FS_GCS_ENABLE=0", "--signing-key", str(tmp / "vehicle.key")],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
