@@ -107,15 +107,20 @@ def event_record(e: Any) -> dict[str, Any]:
 
 
 # -- argument types ----------------------------------------------------------------------
-def duration(text: str) -> float:
-    """``200ms``, ``0.2s`` or ``0.2`` (seconds) to seconds."""
+def _time_span(text: str, what: str, example: str, limit_s: float) -> float:
+    """``200ms``, ``0.2s`` or ``0.2`` (seconds) to seconds, at most ``limit_s``."""
     m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*(ms|s)?\s*", text)
     if not m:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a duration (e.g. 200ms, 0.2s)")
+        raise argparse.ArgumentTypeError(f"{text!r} is not a {what} (e.g. {example})")
     v = float(m.group(1)) / (1000.0 if m.group(2) == "ms" else 1.0)
-    if v > 10:
-        raise argparse.ArgumentTypeError(f"{text!r}: at most 10 s")
+    if v > limit_s:
+        raise argparse.ArgumentTypeError(f"{text!r}: at most {limit_s:g} s")
     return v
+
+
+def duration(text: str) -> float:
+    """A latency or jitter: ``200ms``, ``0.2s`` or ``0.2`` (seconds), at most 10 s."""
+    return _time_span(text, "duration", "200ms, 0.2s", 10.0)
 
 
 def probability(text: str) -> float:
@@ -130,13 +135,7 @@ def probability(text: str) -> float:
 
 def seconds(text: str) -> float:
     """A delay in seconds (``10``, ``10s``, ``500ms``), at most an hour."""
-    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*(ms|s)?\s*", text)
-    if not m:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a delay (e.g. 10, 10s)")
-    v = float(m.group(1)) / (1000.0 if m.group(2) == "ms" else 1.0)
-    if v > 3600:
-        raise argparse.ArgumentTypeError(f"{text!r}: at most 3600 s")
-    return v
+    return _time_span(text, "delay", "10, 10s", 3600.0)
 
 
 def uav_id(text: str) -> int:
