@@ -193,6 +193,8 @@ class RealRun:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "tlogs").mkdir(exist_ok=True)
         (self.out / "faults.jsonl").unlink(missing_ok=True)
+        for uav in self.uavs:  # an agent appends to its log (a restart keeps its history); a new run starts afresh
+            (self.out / f"agent-{uav}.log").unlink(missing_ok=True)
         self._make_keys()
         self._retry(self._start_sitl, lambda: self.ports.move_sitl(len(self.uavs)))
         self._retry(self._start_medium, self.ports.move_medium)
