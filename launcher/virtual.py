@@ -131,9 +131,7 @@ class VirtualSwarm:
         elif isinstance(e, VehicleLinkEvent):
             u = self.uavs.get(e.uav)
             if u:
-                u.vehicle_link = e.state == "restore"
-                if not u.vehicle_link:
-                    u.agent.set_vehicle_link(self._gps(e.uav), False)
+                self._vehicle_link(u, e.state == "restore")
             rec.update(uav=e.uav, state=e.state)
         elif isinstance(e, FreezeEvent | CrashEvent):
             self._companion_fault(e)
@@ -159,6 +157,20 @@ class VirtualSwarm:
         the summary reads assignments from the events alone."""
         self.record.events.append({"t": round(self.t, 6), "kind": "agent_started", "uav": uav, "target": self.uavs[uav].agent.target})
 
+    def _vehicle_link(self, u: SimUav, up: bool) -> None:
+        """The link between companion computer and autopilot goes down or comes back. The
+        autopilot hears its GCS (the agent) no more, so its GCS failsafe counts as for a silent
+        agent (a real ArduCopter lands FS_GCS_TIMEOUT later); back up, the agent's driver takes
+        a vehicle still in the air back, as after a thaw."""
+        if up == u.vehicle_link:
+            return
+        u.vehicle_link = up
+        if not up:
+            u.agent.set_vehicle_link(self._gps(u.uav), False)
+            u.autopilot.agent_stopped(self.t)
+        elif u.process is AgentProcess.RUNNING:
+            u.autopilot.agent_back(restarted=False)
+
     def _companion_fault(self, e: FreezeEvent | CrashEvent) -> None:
         """Pause, resume or kill an agent; its vehicle flies on under its own autopilot."""
         u = self.uavs.get(e.uav)
@@ -167,7 +179,8 @@ class VirtualSwarm:
         if e.action == "thaw":
             if u.process is AgentProcess.FROZEN:
                 u.process = AgentProcess.RUNNING
-                u.autopilot.agent_back(restarted=False)
+                if u.vehicle_link:
+                    u.autopilot.agent_back(restarted=False)
             return
         u.autopilot.agent_stopped(self.t)
         if e.action == "freeze":

@@ -106,3 +106,19 @@ def test_a_velocity_target_is_flown_until_the_guided_timeout_then_the_copter_bra
     assert ap.command(10.0 + GUID_TIMEOUT_S + 1, goto, s) == goto  # a position target is held
     land = ap.command(10.0 + FS_GCS_TIMEOUT_S, goto, s)
     assert land == model.velocity(0.0, 0.0, -LAND_SPEED_HIGH_MPS)
+
+
+def test_a_cut_vehicle_link_leaves_the_vehicle_to_its_gcs_failsafe_and_a_restored_one_is_taken_back():
+    """The autopilot's GCS is the agent: with the link between them down it hears no GCS, and
+    lands FS_GCS_TIMEOUT later as for a frozen agent (the keep-out's contingency (c) assumes
+    it). A link back before the failsafe leaves the vehicle in the agent's hands."""
+    cut = [{"at_s": FREEZE_AT, "action": "vehicle-link", "uav": 1, "state": "cut"}]
+    sw, track = _swarm(cut)
+    up = _at(track, FREEZE_AT)
+    assert _at(track, FREEZE_AT + FS_GCS_TIMEOUT_S - 0.5).z == pytest.approx(up.z, abs=0.5)
+    end = sw.uavs[1].state
+    assert end.z == 0.0 and math.hypot(end.x - up.x, end.y - up.y) < 1.0
+    short = [*cut, {"at_s": FREEZE_AT + FS_GCS_TIMEOUT_S - 2.0, "action": "vehicle-link", "uav": 1, "state": "restore"}]
+    sw, track = _swarm(short)
+    assert min(r[1].z for r in track if r[0] > FREEZE_AT) > up.z - 1.0
+    assert sw.uavs[1].agent.target == 0 and not sw.uavs[1].autopilot.failsafe
