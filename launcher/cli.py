@@ -18,6 +18,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--virtual", action="store_true", help="run in virtual time (no processes, seconds of wall time)")
     p.add_argument("--seed", type=int, default=None, help="random seed of the radio (default: the scenario's)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--autopilot", choices=["sitl", "arducopter"], default="sitl",
+                   help="real mode's vehicles: one uav-sitl (default) or one ArduCopter SITL process per UAV "
+                        "(docs/ardupilot.md)")
+    p.add_argument("--arducopter", type=Path, metavar="PATH",
+                   help="the ArduCopter SITL binary (default: $UAV_ARDUCOPTER)")
+    p.add_argument("--arducopter-defaults", type=Path, metavar="FILE",
+                   help="its defaults file (default: copter.parm beside the binary)")
     return p
 
 
@@ -44,14 +51,24 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     mode = "virtual" if args.virtual else "real"
+    if args.autopilot == "arducopter" and args.virtual:
+        print("uav-launch: --autopilot arducopter flies real firmware: it cannot run with --virtual", file=sys.stderr)
+        return 2
     out = args.out or Path("runs") / f"{args.scenario.stem}-{mode}"
     try:
         if args.virtual:
             summary = run_virtual(args.scenario, out, args.seed, not args.no_plots)
         else:
+            from launcher.ardupilot import ArduPilotError, ArduPilotSetup
             from launcher.real import run_real
 
-            summary = run_real(args.scenario, out, args.seed, not args.no_plots)
+            try:
+                setup = (ArduPilotSetup.resolve(args.arducopter, args.arducopter_defaults)
+                         if args.autopilot == "arducopter" else None)
+            except ArduPilotError as err:
+                print(f"uav-launch: {err}", file=sys.stderr)
+                return 2
+            summary = run_real(args.scenario, out, args.seed, not args.no_plots, arducopter=setup)
     except MissionFileError as err:
         print(f"uav-launch: {err}", file=sys.stderr)
         return 2

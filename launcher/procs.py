@@ -39,6 +39,7 @@ class Child:
     argv: list[str] = field(default_factory=list)  # the command line as asked for (before the shim), to restart it
     log_path: Path | None = None
     env: dict | None = None
+    cwd: Path | None = None  # its working directory (ArduCopter SITL writes its eeprom and logs there)
 
     @property
     def pid(self) -> int:
@@ -57,13 +58,15 @@ class Supervisor:
         self.term_timeout_s = term_timeout_s
         atexit.register(self.stop_all)
 
-    def spawn(self, name: str, argv: list[str], log_path: Path | None = None, env: dict | None = None) -> Child:
+    def spawn(self, name: str, argv: list[str], log_path: Path | None = None, env: dict | None = None,
+              cwd: Path | None = None) -> Child:
         """Start ``argv`` in a new session with stdout/stderr to ``log_path`` (or /dev/null)."""
         run = [sys.executable, "-c", _DEATH_SIGNAL_SHIM, str(os.getpid()), *argv] if sys.platform.startswith("linux") else argv
         # the child writes to its own copy of the descriptor: ours is closed once it has started
         with open(log_path or os.devnull, "ab", buffering=0) as out:
-            proc = subprocess.Popen(run, stdin=subprocess.DEVNULL, stdout=out, stderr=out, start_new_session=True, env=env)
-        child = Child(name, proc, argv=list(argv), log_path=log_path, env=env)
+            proc = subprocess.Popen(run, stdin=subprocess.DEVNULL, stdout=out, stderr=out, start_new_session=True, env=env,
+                                    cwd=cwd)
+        child = Child(name, proc, argv=list(argv), log_path=log_path, env=env, cwd=cwd)
         self.children.append(child)
         return child
 
@@ -83,7 +86,7 @@ class Supervisor:
 
     def restart(self, child: Child) -> Child:
         """The same command line again (same log, appended to), as a new child."""
-        return self.spawn(child.name, child.argv, child.log_path, child.env)
+        return self.spawn(child.name, child.argv, child.log_path, child.env, child.cwd)
 
     def crashed(self) -> list[Child]:
         """Children that have exited although nobody asked them to."""

@@ -7,10 +7,14 @@ telemetry at 1 Hz, reads the vehicles' true positions at 10 Hz for separation an
 builds the run directory exactly as the virtual mode does
 (``launcher.summary.summarize`` and ``launcher.rundir.write_run``).
 
-Clocks: the sitl's GPS time is the UTC wall clock at speed-up 1, and the agents stamp their
-protocol events with it, so scenario time is ``time.time() - t0`` with ``t0`` the wall
-clock when the agents are started; event times in the agents' logs are converted with the
-same ``t0``. The sitl's offset from the wall clock is measured at every poll and recorded.
+Clocks: scenario time is ``time.time() - t0``, ``t0`` the wall clock when every vehicle is
+armed. The agents stamp their protocol events with their vehicle's GPS time, which need not
+be the wall clock (ArduCopter SITL's lags it by 1-2.5 s, and two vehicles may disagree by a
+second), so each agent's event times are converted with that agent's own offset, measured
+from its log: every line carries the GPS time ``t`` and the wall-clock ``ts`` it was written
+at. Telemetry and separation are stamped with the wall clock when the vehicles' state was
+read. With ``--autopilot arducopter`` the vehicles are ArduCopter SITL processes
+(:mod:`launcher.ardupilot`) instead of one ``uav-sitl``; everything else is the same.
 
 Telemetry comes from polling while the run goes on, not from the ``.tlog`` files: one
 ``status`` request to the sitl gives every vehicle's position on one instant, and the
@@ -27,10 +31,13 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from launcher.ardupilot import ArduCopterFleet, ArduPilotError, ArduPilotSetup
 from launcher.control import DEFAULT_CONTROL as LAUNCHER_CONTROL
 from launcher.control import LauncherControl
 from launcher.fault import event_record, event_request
@@ -39,10 +46,11 @@ from launcher.medium import DEFAULT_CONTROL as MEDIUM_CONTROL
 from launcher.medium import sysid_map
 from launcher.procs import Child, ChildCrashed, Supervisor, free_port, free_port_block, prefer_port
 from launcher.rundir import TelemetryRow, write_run
-from launcher.scenario import CrashEvent, EndEvent, FreezeEvent, InsertEvent, Scenario, load_scenario
+from launcher.scenario import CrashEvent, EndEvent, FreezeEvent, InsertEvent, Scenario, VehicleLinkEvent, load_scenario
 from launcher.separation import REAL_RATE_HZ, SeparationMeter
 from launcher.summary import summarize
 from mavkit.control_auth import signed_now
+from mavkit.geo import Origin
 from sitl.control import request_sync
 
 HOST = "127.0.0.1"
@@ -54,6 +62,7 @@ TELEMETRY_PERIOD_S = 1.0
 SITL_PARAMS = {"LAND_SPEED": 150}
 LAND_WAIT_S = 60.0  # after the scenario's duration, how long to wait for every vehicle to land
 START_TIMEOUT_S = 30.0
+ARDUCOPTER_ARM_TIMEOUT_S = 150.0  # ArduCopter SITL's EKF takes ~40 s to use GPS; three vehicles boot together
 START_ATTEMPTS = 3
 STATUS_TIMEOUT_S = 0.4
 
@@ -118,8 +127,9 @@ class SeparationSampler:
     counts, whatever its agent does (frozen, crashed, cut off): the sitl is the sky.
     """
 
-    def __init__(self, port: int, sysids: dict[int, int], meter: SeparationMeter, t0: float) -> None:
-        self.port, self.meter, self.t0 = port, meter, t0
+    def __init__(self, status: Callable[[], dict | None], sysids: dict[int, int], meter: SeparationMeter,
+                 t0: float) -> None:
+        self.status, self.meter, self.t0 = status, meter, t0
         self.uav_of = {sid: u for u, sid in sysids.items()}
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -137,14 +147,15 @@ class SeparationSampler:
         period = 1.0 / REAL_RATE_HZ
         next_at = time.monotonic()
         while not self._stop.is_set():
-            st = _request(self.port, {"op": "status"})
+            st = self.status()
             if st is not None:
-                self.observe(st)
+                self.observe(st, time.time())
             next_at += period
             self._stop.wait(max(0.0, next_at - time.monotonic()))
 
-    def observe(self, st: dict) -> None:
-        """One sitl status: all vehicles at the sitl's one instant (its GPS time)."""
+    def observe(self, st: dict, wall: float) -> None:
+        """One status: all vehicles at the autopilots' one instant, stamped with the wall clock ``wall``
+        when it was read (not the sitl's GPS time, which need not be the wall clock)."""
         p = self.meter.positions()
         for v in st["vehicles"]:
             u = self.uav_of.get(v["sysid"])
@@ -152,13 +163,14 @@ class SeparationSampler:
                 loc = v["local"]
                 p[self.meter.index[u]] = (loc["x"], loc["y"], loc["z"])
         with self._lock:
-            self.meter.observe(st["time_unix_us"] / 1e6 - self.t0, p)
+            self.meter.observe(wall - self.t0, p)
 
 
 class RealRun:
     """One real-mode run: its children, ports, clock and records."""
 
-    def __init__(self, scn: Scenario, out: Path, seed: int, view: LiveView | None = None) -> None:
+    def __init__(self, scn: Scenario, out: Path, seed: int, view: LiveView | None = None,
+                 arducopter: ArduPilotSetup | None = None) -> None:
         self.scn = scn
         self.mf = scn.mission_file
         self.out = out
@@ -186,6 +198,21 @@ class RealRun:
         self._sock.bind((HOST, 0))
         self.swarm_key, self.vehicle_key = out / "swarm.key", out / "vehicle.key"
         self.keys: Any = None  # the run's SwarmKeys, made at start
+        self.fleet: ArduCopterFleet | None = None
+        if arducopter is not None:
+            self._refuse_sitl_only_events()
+            homes = [(u.home[0], u.home[1]) for u in self.mf.uavs]
+            o = self.mf.origin
+            self.fleet = ArduCopterFleet(arducopter, [self.sysids[u] for u in self.uavs], homes,
+                                         Origin(o.lat, o.lon, o.alt), out, self.ports.taken)
+        self.clock_offsets: dict[int, float] = {}  # per UAV: its agent's GPS clock minus the wall clock, s
+
+    def _refuse_sitl_only_events(self) -> None:
+        """A vehicle-link fault is carried out by uav-sitl; ArduCopter SITL has no such control."""
+        for e in self.scn.events:
+            if isinstance(e, VehicleLinkEvent):
+                raise LaunchError(f"{self.scn.path}: event {e.action!r} at {e.at_s} s needs uav-sitl's control "
+                                  f"(not available with --autopilot arducopter)")
 
     # -- start-up ----------------------------------------------------------------------
     def start(self) -> None:
@@ -196,17 +223,31 @@ class RealRun:
         for uav in self.uavs:  # an agent appends to its log (a restart keeps its history); a new run starts afresh
             (self.out / f"agent-{uav}.log").unlink(missing_ok=True)
         self._make_keys()
-        self._retry(self._start_sitl, lambda: self.ports.move_sitl(len(self.uavs)))
+        if self.fleet is not None:
+            self._start_fleet()
+        else:
+            self._retry(self._start_sitl, lambda: self.ports.move_sitl(len(self.uavs)))
         self._retry(self._start_medium, self.ports.move_medium)
         self._start_control()
         self._write_control()
         for u in self.uavs:
             if u not in self.scn.inserted:
                 self.start_agent(u)
-        self._wait("every agent's vehicle armed", self._all_armed, list(self.agents.values()))
+        arm_timeout = ARDUCOPTER_ARM_TIMEOUT_S if self.fleet is not None else START_TIMEOUT_S
+        self._wait("every agent's vehicle armed", self._all_armed, list(self.agents.values()) + self._fleet_children(),
+                   arm_timeout)
         self.t0 = time.time()
-        self.sampler = SeparationSampler(self.ports.sitl_control, self.sysids, self.separation, self.t0)
+        self.sampler = SeparationSampler(self.sitl_status, self.sysids, self.separation, self.t0)
         self.sampler.start()
+
+    def _start_fleet(self) -> None:
+        """One ArduCopter SITL per UAV, all started and tapped at once; waited for until each is heard."""
+        assert self.fleet is not None
+        self.fleet.start(self.sup)
+        self._wait("every ArduCopter SITL heard", self.fleet.ready, self._fleet_children())
+
+    def _fleet_children(self) -> list[Child]:
+        return self.fleet.children if self.fleet is not None else []
 
     def _all_armed(self) -> bool:
         """Scenario time 0 is when the swarm takes off, as in the virtual swarm (not process start-up)."""
@@ -230,7 +271,7 @@ class RealRun:
     def _write_control(self) -> None:
         """control.json: where uav-fault finds this run's control interfaces."""
         p = self.ports
-        info = {
+        info: dict[str, Any] = {
             "medium": {"control": [HOST, p.medium_control], "listen": [HOST, p.medium_listen]},
             "sitl": {"control": [HOST, p.sitl_control], "base_port": p.sitl_base},
             "uavs": self.uavs,
@@ -239,6 +280,10 @@ class RealRun:
             "launcher": {"control": [HOST, p.launcher_control]},
             "launcher_pid": os.getpid(),
         }
+        if self.fleet is not None:  # no uav-sitl: the vehicles are ArduCopter SITL processes
+            del info["sitl"]
+            info["arducopter"] = {"binary": str(self.fleet.setup.binary), "serial0_base_port": self.fleet.base,
+                                  "agent_ports": [self.fleet.agent_port(i) for i in range(len(self.uavs))]}
         (self.out / "control.json").write_text(json.dumps(info, indent=2) + "\n")
 
     def _start_control(self) -> None:
@@ -289,27 +334,33 @@ class RealRun:
 
     def start_agent(self, uav: int) -> None:
         i = self.uavs.index(uav)
-        argv = [_bin("uav-agent"), "--id", str(uav), "--mavlink", f"tcp:{HOST}:{self.ports.sitl_base + 10 * i}",
+        port = self.fleet.agent_port(i) if self.fleet is not None else self.ports.sitl_base + 10 * i
+        argv = [_bin("uav-agent"), "--id", str(uav), "--mavlink", f"tcp:{HOST}:{port}",
                 "--mission", str(self.out / "scenario.toml"), "--peers", f"{HOST}:{self.ports.medium_listen}",
                 "--bind", f"{HOST}:{self.ports.heartbeat[uav]}", "--status", f"{HOST}:{self.ports.status[uav]}",
                 "--log-format", "json", "--log-file", str(self.out / f"agent-{uav}.log"),
-                "--key-file", str(self.swarm_key), "--vehicle-key-file", str(self.vehicle_key)]
+                "--key-file", str(self.swarm_key)]
+        if self.fleet is None:  # ArduCopter SITL is not set up for MAVLink signing (docs/ardupilot.md)
+            argv += ["--vehicle-key-file", str(self.vehicle_key)]
         self.agents[uav] = self.sup.spawn(f"uav-agent {uav}", argv, self.out / f"agent-{uav}.stderr")
         if self.t0 is not None:
             self.awaiting_start[uav] = self.now()
 
-    def _wait(self, what: str, pred, children: list[Child]) -> None:
-        deadline = time.monotonic() + START_TIMEOUT_S
+    def _wait(self, what: str, pred, children: list[Child], timeout_s: float = START_TIMEOUT_S) -> None:
+        deadline = time.monotonic() + timeout_s
         while not pred():
             for c in children:
                 if c.proc.poll() is not None:
                     raise _ExitedEarly(f"{c.name} exited with code {c.proc.returncode} before {what} (see {self.out})")
             if time.monotonic() > deadline:
-                raise LaunchError(f"{what}: not reached within {START_TIMEOUT_S:.0f} s (see {self.out})")
+                raise LaunchError(f"{what}: not reached within {timeout_s:.0f} s (see {self.out})")
             time.sleep(0.1)
 
     # -- control interfaces -------------------------------------------------------------
     def sitl_status(self) -> dict | None:
+        """Every vehicle's state: uav-sitl's control status, or the ArduCopter fleet's in the same shape."""
+        if self.fleet is not None:
+            return self.fleet.status()
         return _request(self.ports.sitl_control, {"op": "status"})
 
     def medium(self, req: dict) -> dict | None:
@@ -475,9 +526,10 @@ class RealRun:
                     self.rec.events.append({"t": round(self.awaiting_start.pop(u), 6), "kind": "agent_started", "uav": u,
                                             "target": s.get("target")})
         if st is not None:
-            gps = st["time_unix_us"] / 1e6
-            self.rec.clock_offsets.append(round(gps - time.time(), 4))
-            t = round(gps - (self.t0 or 0.0), 3)
+            wall = time.time()
+            if self.fleet is None:
+                self.rec.clock_offsets.append(round(st["time_unix_us"] / 1e6 - wall, 4))
+            t = round(wall - (self.t0 or 0.0), 3)
             by_sysid = {v["sysid"]: v for v in st["vehicles"]}
             for u in self.uavs:
                 v = by_sysid.get(self.sysids[u])
@@ -543,6 +595,8 @@ class RealRun:
         try:
             if self.sampler is not None:
                 self.sampler.stop()
+            if self.fleet is not None:
+                self.fleet.stop()
             if self.control is not None:
                 self.control.close()
             self.sup.stop_all()
@@ -558,7 +612,10 @@ class RealRun:
         for u in self.agents:
             path = self.out / f"agent-{u}.log"
             if path.exists():
-                out += parse_agent_log(path, self.t0 or 0.0)
+                events, offset = parse_agent_log(path, self.t0 or 0.0)
+                out += events
+                if offset is not None:
+                    self.clock_offsets[u] = offset
         return out
 
     def _log(self, text: str) -> None:
@@ -576,20 +633,49 @@ def _row(t: float, uav: int, v: dict, st: dict | None) -> TelemetryRow:
 LOG_ONLY_KEYS = ("event", "level", "ts", "src")
 
 
-def parse_agent_log(path: Path, t0: float) -> list[dict]:
-    """Protocol events (``src == "protocol"``) of one agent log, ``t`` made scenario seconds."""
-    out = []
+def parse_agent_log(path: Path, t0: float) -> tuple[list[dict], float | None]:
+    """Protocol events (``src == "protocol"``) of one agent log, ``t`` made scenario seconds,
+    and the agent's clock offset (its GPS time minus the wall clock, s; None if unmeasured).
+
+    The agent's ``t`` is its vehicle's GPS time, which need not be the wall clock: ArduCopter
+    SITL's lags it by 1-2.5 s. Every line also has ``ts``, the wall clock it was written at,
+    a few ms after the event; the median of ``t - ts`` over the log is the offset, and
+    scenario time is ``t - offset - t0``. Each log gives its own offset: two vehicles'
+    clocks may disagree by a second.
+    """
+    recs = []
     for line in path.read_text(errors="replace").splitlines():
         try:
             rec = json.loads(line)
         except json.JSONDecodeError:
             continue
-        if not isinstance(rec, dict) or rec.get("src") != "protocol" or "t" not in rec:
-            continue
+        if isinstance(rec, dict) and rec.get("src") == "protocol" and isinstance(rec.get("t"), int | float):
+            recs.append(rec)
+    offset = _clock_offset(recs)
+    out = []
+    for rec in recs:
         ev = {k: v for k, v in rec.items() if k not in LOG_ONLY_KEYS}
-        ev["t"] = round(float(rec["t"]) - t0, 6)
+        ev["t"] = round(float(rec["t"]) - (offset or 0.0) - t0, 6)
         out.append(ev)
-    return out
+    return out, offset
+
+
+def _clock_offset(recs: list[dict]) -> float | None:
+    """Median of GPS time minus wall-clock write time over the records that have both."""
+    diffs = []
+    for rec in recs:
+        ts = rec.get("ts")
+        if not isinstance(ts, str):
+            continue
+        try:
+            wall = datetime.fromisoformat(ts).timestamp()
+        except ValueError:
+            continue
+        diffs.append(float(rec["t"]) - wall)
+    if not diffs:
+        return None
+    diffs.sort()
+    return round(diffs[len(diffs) // 2], 4)
 
 
 def live_faults(out: Path, t0: float) -> list[dict]:
@@ -630,8 +716,12 @@ def _on_sigterm(signum, frame) -> None:
     raise _Terminated()
 
 
-def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = True) -> dict:
-    """Run the scenario with real processes; write the run directory and return its summary."""
+def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = True,
+             arducopter: ArduPilotSetup | None = None) -> dict:
+    """Run the scenario with real processes; write the run directory and return its summary.
+
+    ``arducopter``: fly ArduCopter SITL processes (one per UAV) instead of uav-sitl.
+    """
     scn = load_scenario(scenario_path)
     seed = scn.mission_file.seed if seed is None else seed
     out.mkdir(parents=True, exist_ok=True)
@@ -639,7 +729,12 @@ def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = Tru
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     wall0 = time.perf_counter()
     view = LiveView(scn.name, scn.mission_file.duration_s)
-    run = RealRun(scn, out, seed, view)
+    try:
+        run = RealRun(scn, out, seed, view, arducopter)
+    except (LaunchError, ArduPilotError) as err:
+        signal.signal(signal.SIGTERM, old)
+        print(f"uav-launch: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
     interrupted = None
     try:
         with view:
@@ -672,7 +767,11 @@ def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, plots: bool) -
     write_run(run.out, summary, events, run.rec.telemetry)
     offs = run.rec.clock_offsets
     info = {"t0_unix": run.t0, "wall_time_s": summary.get("wall_time_s"), "telemetry_rows": len(run.rec.telemetry),
-            "sitl_clock_minus_wall_s": {"min": min(offs), "max": max(offs), "samples": offs} if offs else None}
+            "sitl_clock_minus_wall_s": {"min": min(offs), "max": max(offs), "samples": offs} if offs else None,
+            "agent_clock_minus_wall_s": {str(u): off for u, off in sorted(run.clock_offsets.items())},
+            "autopilot": "arducopter" if run.fleet is not None else "uav-sitl"}
+    if run.fleet is not None:
+        info["arducopter_clock_minus_wall_s"] = run.fleet.clock_report()
     (run.out / "run.json").write_text(json.dumps(info, indent=2) + "\n")
     if plots:
         from launcher.plots import render_all
