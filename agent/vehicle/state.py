@@ -24,7 +24,12 @@ Bring-up, with every command waiting for its COMMAND_ACK (timeout, retries):
 6. NAV_TAKEOFF to the mission altitude and wait for the climb;
 7. fly: send SET_POSITION_TARGET_GLOBAL_INT as the core gives setpoints (again after
    ``setpoint_period_s`` if it falls silent), re-set GUIDED if the vehicle falls back to
-   another mode (seen in its HEARTBEAT), switch to LAND when asked.
+   another mode (seen in its HEARTBEAT), switch to LAND when asked. A LAND setpoint with a
+   speed (the core's landing at home) is first flown as a position target at its point on
+   the altitude the vehicle had, and LAND is set once the vehicle is within
+   ``LAND_ALIGN_RADIUS_M`` of it and slow: ArduCopter's LAND lands where it starts, and the
+   core asks for it anywhere within its arrival radius (3 m). A LAND setpoint without a
+   speed (an operator's stop) lands at once where the vehicle is.
 
 A refusal (DENIED, TEMPORARILY_REJECTED, FAILED, UNSUPPORTED) or a missing ACK is logged
 with the vehicle's latest STATUSTEXT and the step is retried with back-off; it is never
@@ -50,6 +55,7 @@ from enum import StrEnum
 from typing import Any, Protocol, TypeVar
 
 from agent.errors import AgentError
+from agent.protocol.contingency import LAND_SWITCH_MAX_SPEED_MPS
 from agent.vehicle.messages import (
     COMMAND_NAMES,
     EKF_BAD,
@@ -80,6 +86,10 @@ GCS_SYSID_NAMES = ("MAV_GCS_SYSID", "SYSID_MYGCS")  # ArduCopter 4.8's name firs
 FS_GCS_ENABLE_LAND = 5
 FS_GCS_TIMEOUT_S = 5.0
 PARAM_TOLERANCE = 1e-3
+# A landing at home starts within this horizontal distance of the land point: the swarm's
+# guarantee is within 2 m of home, and LAND drifts a few decimetres on its way down.
+LAND_ALIGN_RADIUS_M = 1.0
+LAND_ALIGN_TIMEOUT_S = 20.0  # a vehicle that cannot settle over the point (wind, a bad position) lands anyway
 _AIRBORNE_STATES = (
     mavlink.MAV_LANDED_STATE_IN_AIR,
     mavlink.MAV_LANDED_STATE_TAKEOFF,
@@ -334,6 +344,9 @@ class VehicleState:
         self._param_types: dict[str, int] = {}  # as the vehicle reported them
         self.failsafe: dict[str, Any] | None = None  # what the failsafe set-up found and set
         self._caused: CopterMode | None = None  # the mode we last put the vehicle in
+        self._land_over: tuple[float, float, float] | None = None  # a landing's point, flown to first (x, y, z)
+        self._land_now = False  # over the land point (or told to land where it is): LAND, never back to GUIDED
+        self._land_asked_at = 0.0
         self._released = False  # the safe stop ran: no more commands
 
     # -- inputs ------------------------------------------------------------------------
@@ -387,6 +400,7 @@ class VehicleState:
         """
         self.now = now
         self.setpoint = setpoint
+        self._track_landing(setpoint)
         if self.phase is not DriverPhase.FLYING or self._released:
             return
         want = self._desired_mode()
@@ -537,6 +551,7 @@ class VehicleState:
             airborne = self.armed and self.relative_alt_m > 0.5
         # NED cm/s to ENU m/s
         self.sample = VehicleReport(x, y, z, m.vy / 100.0, m.vx / 100.0, -m.vz / 100.0, airborne)
+        self._check_over_land_point()
         self.outbox.append(self.sample)
         self._reported = True
 
@@ -729,7 +744,9 @@ class VehicleState:
 
     def _run_session(self) -> Steps[None]:
         self.phase = DriverPhase.WAITING_HEARTBEAT
-        if self.settings.target_system is None:
+        if self.settings.target_system is None and not self.link_up:
+            # a new link may lead to another vehicle; but a HEARTBEAT may have come before the
+            # session started (a busy autopilot on a second port talks at once): it named ours
             self.target_system = None
         yield from self._wait(lambda: self.link_up, None)
         self.phase = DriverPhase.REQUESTING_STREAMS
@@ -916,8 +933,40 @@ class VehicleState:
         if kind in ("goto", "velocity"):
             return CopterMode.GUIDED
         if kind == "land":
-            return CopterMode.LAND
+            return CopterMode.LAND if self._land_now else CopterMode.GUIDED
         return None
+
+    def _track_landing(self, sp: SetpointLike | None) -> None:
+        """A new landing: where to fly before LAND (its point at today's altitude), or LAND at once.
+
+        Without a speed (an operator's stop), on the ground, or without a position, it is LAND
+        where the vehicle is. The altitude is the one the vehicle had when the landing was
+        asked for: its layer, which the core has kept clear on the way home.
+        """
+        if sp is None or sp.kind != "land":
+            self._land_over, self._land_now = None, False
+            return
+        if self._land_now or self._land_over is not None:
+            return
+        s = self.sample
+        if sp.speed is None or s is None or not self.airborne():
+            self._land_now = True
+            return
+        self._land_over = (float(sp.x), float(sp.y), s.z)
+        self._land_asked_at = self.now
+        self._check_over_land_point()
+
+    def _check_over_land_point(self) -> None:
+        """On each position report: once within LAND_ALIGN_RADIUS_M of the land point and slow, LAND
+        (or after LAND_ALIGN_TIMEOUT_S, wherever it is: a landing must never be put off for good)."""
+        s, over = self.sample, self._land_over
+        if self._land_now or over is None or s is None:
+            return
+        near = math.hypot(s.x - over[0], s.y - over[1]) <= LAND_ALIGN_RADIUS_M
+        if (near and math.hypot(s.vx, s.vy) <= LAND_SWITCH_MAX_SPEED_MPS) or self.now - self._land_asked_at > LAND_ALIGN_TIMEOUT_S:
+            self._land_now = True
+            self._fly_wake = True
+            self.log.info("vehicle_over_land_point", x=round(s.x, 2), y=round(s.y, 2))
 
     def _fly(self) -> Steps[None]:
         """Keep the vehicle in the mode the setpoint needs.
@@ -964,10 +1013,17 @@ class VehicleState:
 
     def _send_setpoint(self) -> None:
         sp = self.setpoint
-        if sp is None or sp.kind not in ("goto", "velocity"):
+        if sp is None or sp.kind not in ("goto", "velocity", "land") or (sp.kind == "land" and self._land_over is None):
             return
         boot_ms = int((self.now - self._boot) * 1000) & 0xFFFFFFFF
-        if sp.kind == "velocity":
+        if sp.kind == "land":  # on the way to the land point, before LAND
+            assert self._land_over is not None
+            lat, lon, alt = self.origin.to_global(*self._land_over)
+            msg = mavlink.MAVLink_set_position_target_global_int_message(
+                boot_ms, self.target_system, self.target_component, mavlink.MAV_FRAME_GLOBAL_INT, MASK_POSITION,
+                round(lat * 1e7), round(lon * 1e7), float(alt), 0, 0, 0, 0, 0, 0, 0, 0,
+            )
+        elif sp.kind == "velocity":
             msg = mavlink.MAVLink_set_position_target_global_int_message(
                 boot_ms, self.target_system, self.target_component, mavlink.MAV_FRAME_GLOBAL_INT, MASK_VELOCITY,
                 0, 0, 0.0, float(sp.vy), float(sp.vx), float(-sp.vz), 0, 0, 0, 0, 0,

@@ -690,3 +690,47 @@ def test_gps_clock_follows_earliest_reports_and_ignores_stale_ones() -> None:
     # a jump forward is stepped at once
     c.observe(5000.0, 40.0)
     assert c.offset == 4960.0 and c.steps == 2
+
+
+def _land(x: float, y: float, speed: float | None) -> Setpoint:
+    return Setpoint("land", x=x, y=y, z=0.0, speed=speed)  # type: ignore[arg-type]
+
+
+def test_a_landing_at_home_flies_over_the_land_point_first_and_lands_on_it() -> None:
+    """The core asks for LAND anywhere within its 3 m arrival radius; LAND lands where it starts."""
+    bench = flying_bench()
+    v, st = bench.vehicle, bench.state
+    bench.set_setpoint(goto(40.0, -25.0, 30.0, speed=8.0))
+    bench.fly_until(lambda: math.hypot(bench.samples[-1].x - 40.0, bench.samples[-1].y + 25.0) < 0.1, what="arrival")
+    home = (42.6, -25.0)  # 2.6 m away: inside the core's arrival radius
+    bench.set_setpoint(_land(*home, speed=8.0))
+    bench.run(0.5)
+    assert v.mode == "GUIDED"  # not yet: it is flown over the point on its altitude first
+    m = bench.targets()[-1]
+    x, y, _ = ORIGIN.to_local(m.lat_int / 1e7, m.lon_int / 1e7, m.alt)
+    assert (x, y) == pytest.approx(home, abs=0.05) and m.alt == pytest.approx(ORIGIN.alt + 30.0, abs=0.5)
+    bench.fly_until(lambda: v.mode == "LAND", 20.0, "LAND")
+    s = bench.samples[-1]
+    assert math.hypot(s.x - home[0], s.y - home[1]) <= 1.0 and math.hypot(s.vx, s.vy) <= 0.5
+    assert s.z > 25.0  # switched high up, over the point
+    bench.fly_until(lambda: not v.armed, what="landed and disarmed")
+    s = bench.samples[-1]
+    assert math.hypot(s.x - home[0], s.y - home[1]) <= 1.0
+    bench.set_setpoint(_land(*home, speed=8.0))  # the core goes on asking: nothing flies again
+    bench.run(2.0)
+    assert not v.armed and st.counters.mode_fallbacks == 0
+
+
+
+def test_a_vehicle_heard_before_the_session_starts_is_brought_up() -> None:
+    """ArduCopter SITL's second port streams as soon as it is connected: its HEARTBEAT may be
+    read before the driver starts the session. That HEARTBEAT names the vehicle; forgetting it
+    left the bring-up asking "no vehicle" for its streams and waiting for a fix for ever."""
+    bench = Bench()
+    st = bench.state
+    st.link_dropped(bench.t)
+    bench.run(1.5)  # the vehicle's HEARTBEATs arrive on a link the state does not know is open yet
+    assert st.link_up and st.target_system == 1
+    st.link_opened(bench.t)
+    bench.fly_until(bench.flying, 60.0, "flying")
+    assert st.counters.commands_sent > 0 and st.last_error is None
