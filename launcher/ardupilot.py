@@ -288,6 +288,15 @@ class ArduCopterFleet:
                              "position_age_s": None if r.position_at is None else round(now - r.position_at, 3)})
         return {"ok": True, "time_unix_us": int(now * 1e6), "vehicles": vehicles}
 
+    def tap_report(self) -> dict[str, Any]:
+        """What each tap heard, for run.json: position reports, those without a fix (lat = lon = 0), bad frames."""
+        out: dict[str, Any] = {}
+        for tap in self.taps:
+            r = tap.snapshot()
+            out[str(tap.sysid)] = {"positions": r.positions, "positions_without_fix": r.positions_without_fix,
+                                   "bad_frames": r.bad_frames}
+        return out
+
     def clock_report(self) -> dict[str, Any]:
         """Each vehicle's GPS clock minus the wall clock (SYSTEM_TIME on arrival), for run.json."""
         out: dict[str, Any] = {}

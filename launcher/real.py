@@ -772,6 +772,7 @@ def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, plots: bool) -
             "autopilot": "arducopter" if run.fleet is not None else "uav-sitl"}
     if run.fleet is not None:
         info["arducopter_clock_minus_wall_s"] = run.fleet.clock_report()
+        info["arducopter_taps"] = run.fleet.tap_report()
     (run.out / "run.json").write_text(json.dumps(info, indent=2) + "\n")
     if plots:
         from launcher.plots import render_all
