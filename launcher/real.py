@@ -173,6 +173,8 @@ class RealRun:
                  arducopter: ArduPilotSetup | None = None) -> None:
         self.scn = scn
         self.mf = scn.mission_file
+        if arducopter is not None:
+            self._refuse_sitl_only_events()
         self.out = out
         self.seed = seed
         self.uavs = [u.id for u in self.mf.uavs]
@@ -200,7 +202,6 @@ class RealRun:
         self.keys: Any = None  # the run's SwarmKeys, made at start
         self.fleet: ArduCopterFleet | None = None
         if arducopter is not None:
-            self._refuse_sitl_only_events()
             homes = [(u.home[0], u.home[1]) for u in self.mf.uavs]
             o = self.mf.origin
             self.fleet = ArduCopterFleet(arducopter, [self.sysids[u] for u in self.uavs], homes,

@@ -17,7 +17,6 @@ import structlog
 
 from agent import log as agent_log
 from agent.protocol.events import Event, EventKind
-from launcher.ardupilot import ArduPilotError, ArduPilotSetup
 from launcher.real import parse_agent_log
 
 
@@ -59,27 +58,3 @@ def test_a_log_without_wall_clock_stamps_keeps_its_gps_times(tmp_path: Path) -> 
     events, measured = parse_agent_log(path, 1000.0)
     assert measured is None and events == [{"t": 0.5, "kind": "lost", "uav": 1, "subject": 2}]
 
-
-def test_the_arducopter_binary_and_defaults_are_checked_before_anything_starts(tmp_path: Path) -> None:
-    for binary, env, fragment in ((None, {}, "$UAV_ARDUCOPTER"),
-                                  (None, {"UAV_ARDUCOPTER": str(tmp_path / "nope")}, "nope: no such file")):
-        try:
-            ArduPilotSetup.resolve(binary, None, env)
-        except ArduPilotError as err:
-            assert fragment in str(err)
-        else:
-            raise AssertionError("no error")
-    exe = tmp_path / "arducopter"
-    exe.write_text("#!/bin/sh\n")
-    try:
-        ArduPilotSetup.resolve(exe, None, {})
-    except ArduPilotError as err:
-        assert "not executable" in str(err)
-    exe.chmod(0o755)
-    try:
-        ArduPilotSetup.resolve(exe, None, {})
-    except ArduPilotError as err:
-        assert str(tmp_path / "copter.parm") in str(err) and "--arducopter-defaults" in str(err)
-    (tmp_path / "copter.parm").write_text("FS_THR_ENABLE 1\n")
-    setup = ArduPilotSetup.resolve(None, None, {"UAV_ARDUCOPTER": str(exe)})
-    assert setup.binary == exe and setup.defaults == tmp_path / "copter.parm"

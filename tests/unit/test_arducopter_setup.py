@@ -1,0 +1,61 @@
+"""uav-launch --autopilot arducopter: its inputs are checked before any process starts.
+
+A missing or unusable binary or defaults file is named with what is wrong (uav-launch exits
+2); a scenario that needs uav-sitl's vehicle-link control is refused by name (exits 1).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from launcher.ardupilot import ArduPilotError, ArduPilotSetup
+from launcher.cli import main as launch
+from launcher.real import LaunchError, RealRun
+from launcher.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_arducopter_binary_and_defaults_are_checked_before_anything_starts(tmp_path: Path) -> None:
+    for binary, env, fragment in ((None, {}, "$UAV_ARDUCOPTER"),
+                                  (None, {"UAV_ARDUCOPTER": str(tmp_path / "nope")}, "nope: no such file")):
+        try:
+            ArduPilotSetup.resolve(binary, None, env)
+        except ArduPilotError as err:
+            assert fragment in str(err)
+        else:
+            raise AssertionError("no error")
+    exe = tmp_path / "arducopter"
+    exe.write_text("#!/bin/sh\n")
+    try:
+        ArduPilotSetup.resolve(exe, None, {})
+    except ArduPilotError as err:
+        assert "not executable" in str(err)
+    exe.chmod(0o755)
+    try:
+        ArduPilotSetup.resolve(exe, None, {})
+    except ArduPilotError as err:
+        assert str(tmp_path / "copter.parm") in str(err) and "--arducopter-defaults" in str(err)
+    (tmp_path / "copter.parm").write_text("FS_THR_ENABLE 1\n")
+    setup = ArduPilotSetup.resolve(None, None, {"UAV_ARDUCOPTER": str(exe)})
+    assert setup.binary == exe and setup.defaults == tmp_path / "copter.parm"
+
+
+def test_a_vehicle_link_fault_is_refused_by_name_with_arducopter(tmp_path: Path) -> None:
+    text = (ROOT / "configs" / "ardupilot-3uav.toml").read_text()
+    path = tmp_path / "s.toml"
+    path.write_text(text + '\n[[events]]\nat_s = 25\naction = "vehicle-link"\nuav = 1\nstate = "cut"\n')
+    exe = tmp_path / "arducopter"
+    exe.write_text("#!/bin/sh\n")
+    exe.chmod(0o755)
+    (tmp_path / "copter.parm").write_text("")
+    with pytest.raises(LaunchError, match=r"vehicle-link.*25.*uav-sitl"):
+        RealRun(load_scenario(path), tmp_path / "run", 1, arducopter=ArduPilotSetup.resolve(exe, None, {}))
+
+
+def test_uav_launch_exits_2_naming_a_missing_binary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = launch([str(ROOT / "configs" / "ardupilot-3uav.toml"), "--autopilot", "arducopter",
+                 "--arducopter", str(tmp_path / "arducopter"), "--out", str(tmp_path / "run")])
+    assert rc == 2 and f"{tmp_path / 'arducopter'}: no such file" in capsys.readouterr().err
+    assert launch([str(ROOT / "configs" / "ardupilot-3uav.toml"), "--autopilot", "arducopter", "--virtual"]) == 2
