@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import random
 import socket
 import statistics
 import threading
@@ -37,12 +38,13 @@ from typing import IO, Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from launcher.procs import Child, Supervisor, free_port, free_port_block
+from launcher.procs import Child, Supervisor, free_port, port_free
 from mavkit.geo import Origin
 
 ENV_BINARY = "UAV_ARDUCOPTER"
 DEFAULTS_NAME = "copter.parm"
 SERIAL1_OFFSET = 2  # SITL: SERIAL0 on the base port, SERIAL1 on base + 2, SERIAL2 on base + 3
+SERIAL_OFFSETS = (0, 2, 3)  # every TCP port an instance binds, from its base port
 PORT_STEP = 10  # base ports of successive vehicles, as ArduPilot's -I instances
 TAP_SYSTEM, TAP_COMPONENT = 253, mavlink.MAV_COMP_ID_LOG  # who the tap is on the link (it never beats)
 POSITION_HZ = 10.0
@@ -117,7 +119,7 @@ class VehicleTap:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._sock: socket.socket | None = None
-        self._tlog: IO[bytes] | None = tlog.open("ab") if tlog is not None else None
+        self._tlog: IO[bytes] | None = tlog.open("wb") if tlog is not None else None  # a new start, a new log
         self._mav = mavlink.MAVLink(None, srcSystem=TAP_SYSTEM, srcComponent=TAP_COMPONENT)
         self._mav.robust_parsing = True
         self._asked = False
@@ -232,12 +234,17 @@ class ArduCopterFleet:
     def __init__(self, setup: ArduPilotSetup, sysids: list[int], homes: list[tuple[float, float]], origin: Origin,
                  out: Path, taken: set[int]) -> None:
         self.setup, self.sysids, self.homes, self.origin, self.out = setup, sysids, homes, origin, out
-        self.base = free_port_block(len(sysids), PORT_STEP, taken)
-        for i in range(len(sysids)):  # SERIAL1 and SERIAL2 are bound too
-            taken.update({self.base + PORT_STEP * i + 2, self.base + PORT_STEP * i + 3})
-        self.rc_in = [free_port(taken=taken) for _ in sysids]
+        self.taken = taken
         self.children: list[Child] = []
         self.taps: list[VehicleTap] = []
+        self.base = 0
+        self.rc_in: list[int] = []
+        self.move_ports()
+
+    def move_ports(self) -> None:
+        """Free ports for every instance: SERIAL0-2 (TCP, on all interfaces as the firmware binds them) and RC in (UDP)."""
+        self.base = _free_serial_block(len(self.sysids), self.taken)
+        self.rc_in = [free_port(taken=self.taken) for _ in self.sysids]
 
     def agent_port(self, i: int) -> int:
         """The TCP port of vehicle ``i``'s SERIAL1, where its agent connects."""
@@ -265,6 +272,13 @@ class ArduCopterFleet:
             tap = VehicleTap(sysid, self.base + PORT_STEP * i, self.origin, self.out / "tlogs" / f"vehicle-{sysid}.tlog")
             tap.start()
             self.taps.append(tap)
+
+    def abandon(self, sup: Supervisor) -> None:
+        """A start that failed (a port taken meanwhile): its processes and taps go, for a start on new ports."""
+        self.stop()
+        for child in self.children:
+            sup.kill(child)
+        self.children, self.taps = [], []
 
     def ready(self) -> bool:
         """Every vehicle tapped and heard (a HEARTBEAT): its agent may connect."""
@@ -306,3 +320,15 @@ class ArduCopterFleet:
                 out[str(tap.sysid)] = {"median": round(statistics.median(offs), 4), "min": min(offs), "max": max(offs),
                                        "samples": len(offs)}
         return out
+
+
+def _free_serial_block(n: int, taken: set[int]) -> int:
+    """A base port b whose instances' serial ports b + 10 i + {0, 2, 3} are all free, on loopback and on all interfaces."""
+    for _ in range(500):
+        base = random.randrange(20000, 60000 - n * PORT_STEP)
+        ports = [base + PORT_STEP * i + k for i in range(n) for k in SERIAL_OFFSETS]
+        if not taken.intersection(ports) and all(
+                port_free(p, socket.SOCK_STREAM) and port_free(p, socket.SOCK_STREAM, "0.0.0.0") for p in ports):
+            taken.update(ports)
+            return base
+    raise RuntimeError("no free block of ports for ArduCopter SITL")

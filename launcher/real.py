@@ -242,10 +242,24 @@ class RealRun:
         self.sampler.start()
 
     def _start_fleet(self) -> None:
-        """One ArduCopter SITL per UAV, all started and tapped at once; waited for until each is heard."""
-        assert self.fleet is not None
-        self.fleet.start(self.sup)
-        self._wait("every ArduCopter SITL heard", self.fleet.ready, self._fleet_children())
+        """One ArduCopter SITL per UAV, all started and tapped at once; waited for until each is heard.
+
+        An instance that exits at start-up (a port bound meanwhile by another process: the
+        firmware exits on a failed bind) takes the whole fleet to new ports, at most
+        START_ATTEMPTS times: the vehicles must boot together.
+        """
+        fleet = self.fleet
+        assert fleet is not None
+        for attempt in range(START_ATTEMPTS):
+            fleet.start(self.sup)
+            try:
+                self._wait("every ArduCopter SITL heard", fleet.ready, fleet.children)
+                return
+            except _ExitedEarly:
+                if attempt == START_ATTEMPTS - 1:
+                    raise
+                fleet.abandon(self.sup)
+                fleet.move_ports()
 
     def _fleet_children(self) -> list[Child]:
         return self.fleet.children if self.fleet is not None else []

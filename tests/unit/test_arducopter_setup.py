@@ -59,3 +59,27 @@ def test_uav_launch_exits_2_naming_a_missing_binary(tmp_path: Path, capsys: pyte
                  "--arducopter", str(tmp_path / "arducopter"), "--out", str(tmp_path / "run")])
     assert rc == 2 and f"{tmp_path / 'arducopter'}: no such file" in capsys.readouterr().err
     assert launch([str(ROOT / "configs" / "ardupilot-3uav.toml"), "--autopilot", "arducopter", "--virtual"]) == 2
+
+
+def test_every_serial_port_of_an_instance_is_free_not_only_its_base(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The firmware binds SERIAL0, SERIAL1 (+2) and SERIAL2 (+3) and exits if one is taken."""
+    import socket
+
+    from launcher import ardupilot
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        held = probe.getsockname()[1]
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", held))
+    holder.listen()
+    try:
+        blocked = held - 10 - 3  # the second instance's SERIAL2 is the held port
+        picks = iter([blocked] + [blocked + 200 + 40 * k for k in range(50)])  # then blocks clear of it
+        monkeypatch.setattr(ardupilot.random, "randrange", lambda a, b: next(picks))
+        taken: set[int] = set()
+        base = ardupilot._free_serial_block(2, taken)
+        assert base != blocked and held not in taken
+        assert {base, base + 2, base + 3, base + 10, base + 12, base + 13} <= taken
+    finally:
+        holder.close()
