@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import shutil
 import sys
 import time
@@ -25,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the ArduCopter SITL binary (default: $UAV_ARDUCOPTER)")
     p.add_argument("--arducopter-defaults", type=Path, metavar="FILE",
                    help="its defaults file (default: copter.parm beside the binary)")
+    p.add_argument("--sitl-options", metavar="OPTIONS", default="",
+                   help='more uav-sitl options, one string after "=", e.g. --sitl-options="--arducopter-like '
+                        '--ready-after-s 5 --gps-offset -1.2,-1.2,-2.2" (docs/sitl.md)')
     return p
 
 
@@ -54,21 +58,29 @@ def main(argv: list[str] | None = None) -> int:
     if args.autopilot == "arducopter" and args.virtual:
         print("uav-launch: --autopilot arducopter flies real firmware: it cannot run with --virtual", file=sys.stderr)
         return 2
+    sitl_options = shlex.split(args.sitl_options)
+    if sitl_options and (args.virtual or args.autopilot != "sitl"):
+        print("uav-launch: --sitl-options is for real mode's uav-sitl (not --virtual, not --autopilot arducopter)",
+              file=sys.stderr)
+        return 2
     out = args.out or Path("runs") / f"{args.scenario.stem}-{mode}"
     try:
         if args.virtual:
             summary = run_virtual(args.scenario, out, args.seed, not args.no_plots)
         else:
             from launcher.ardupilot import ArduPilotError, ArduPilotSetup
-            from launcher.real import run_real
+            from launcher.real import check_sitl_options, run_real
+            from mavkit.errors import UsageError
 
             try:
                 setup = (ArduPilotSetup.resolve(args.arducopter, args.arducopter_defaults)
                          if args.autopilot == "arducopter" else None)
-            except ArduPilotError as err:
+                check_sitl_options(sitl_options, len(load_scenario(args.scenario).mission_file.uavs))
+            except (ArduPilotError, UsageError) as err:
                 print(f"uav-launch: {err}", file=sys.stderr)
                 return 2
-            summary = run_real(args.scenario, out, args.seed, not args.no_plots, arducopter=setup)
+            summary = run_real(args.scenario, out, args.seed, not args.no_plots, arducopter=setup,
+                               sitl_options=sitl_options)
     except MissionFileError as err:
         print(f"uav-launch: {err}", file=sys.stderr)
         return 2

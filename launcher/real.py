@@ -170,9 +170,11 @@ class RealRun:
     """One real-mode run: its children, ports, clock and records."""
 
     def __init__(self, scn: Scenario, out: Path, seed: int, view: LiveView | None = None,
-                 arducopter: ArduPilotSetup | None = None) -> None:
+                 arducopter: ArduPilotSetup | None = None, sitl_options: list[str] | None = None) -> None:
         self.scn = scn
         self.mf = scn.mission_file
+        self.sitl_options = list(sitl_options or [])
+        self.sitl_ready_s = check_sitl_options(self.sitl_options, len(self.mf.uavs))  # the slowest vehicle's readiness, s
         if arducopter is not None:
             self._refuse_sitl_only_events()
         self.out = out
@@ -234,7 +236,7 @@ class RealRun:
         for u in self.uavs:
             if u not in self.scn.inserted:
                 self.start_agent(u)
-        arm_timeout = ARDUCOPTER_ARM_TIMEOUT_S if self.fleet is not None else START_TIMEOUT_S
+        arm_timeout = ARDUCOPTER_ARM_TIMEOUT_S if self.fleet is not None else START_TIMEOUT_S + self.sitl_ready_s
         self._wait("every agent's vehicle armed", self._all_armed, list(self.agents.values()) + self._fleet_children(),
                    arm_timeout)
         self.t0 = time.time()
@@ -319,8 +321,9 @@ class RealRun:
                 "--boot-delay", str(BOOT_DELAY_S), "--no-udp", "--seed", str(self.seed),
                 "--signing-key", str(self.vehicle_key), "--control-key", str(self.swarm_key)]
         argv += [f"--param={name}={value}" for name, value in SITL_PARAMS.items()]
+        argv += self.sitl_options
         child = self.sup.spawn("uav-sitl", argv, self.out / "sitl.log")
-        self._wait("uav-sitl ready", lambda: self._sitl_ready(), [child])
+        self._wait("uav-sitl ready", lambda: self._sitl_ready(), [child], START_TIMEOUT_S + self.sitl_ready_s)
 
     def _sitl_ready(self) -> bool:
         """Our sitl (its TCP ports, not another run's on a contested control port) has booted."""
@@ -648,6 +651,43 @@ def _row(t: float, uav: int, v: dict, st: dict | None) -> TelemetryRow:
 LOG_ONLY_KEYS = ("event", "level", "ts", "src")
 
 
+# uav-sitl options the launcher sets itself: --sitl-options may not change them
+LAUNCHER_SITL_OPTIONS = ("--ids", "--homes", "--origin", "--base-port", "--control", "--control-key", "--tlog-dir",
+                         "--no-udp", "--signing-key", "--count", "--scenario", "--seed")
+
+
+def check_sitl_options(options: list[str], count: int) -> float:
+    """Extra uav-sitl options (``uav-launch --sitl-options``), checked by uav-sitl's own parser
+    before anything starts, for ``count`` vehicles; returns the slowest vehicle's readiness (s) they ask for.
+
+    Raises UsageError naming the option: one the launcher sets itself, or one uav-sitl refuses.
+    """
+    import argparse
+    import contextlib
+    import io
+
+    from mavkit.errors import UsageError
+    from sitl.cli import build_parser, config_from_args
+
+    for opt in options:
+        if opt.split("=", 1)[0] in LAUNCHER_SITL_OPTIONS:
+            raise UsageError(f"--sitl-options: {opt.split('=', 1)[0]} is set by uav-launch itself")
+    parser: argparse.ArgumentParser = build_parser()
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            ids = ",".join(str(i) for i in range(1, count + 1))
+            homes = ";".join(f"{10 * i},0" for i in range(count))
+            args = parser.parse_args(["--ids", ids, f"--homes={homes}", *options])
+    except SystemExit:
+        raise UsageError(f"--sitl-options {' '.join(options)!r}: {err.getvalue().strip().splitlines()[-1]}") from None
+    try:
+        config = config_from_args(args)
+    except UsageError as exc:
+        raise UsageError(f"--sitl-options: {exc}") from None
+    return max(v.ready_s for v in config.vehicles)
+
+
 def parse_agent_log(path: Path, t0: float) -> tuple[list[dict], float | None]:
     """Protocol events (``src == "protocol"``) of one agent log, ``t`` made scenario seconds,
     and the agent's clock offset (its GPS time minus the wall clock, s; None if unmeasured).
@@ -732,10 +772,11 @@ def _on_sigterm(signum, frame) -> None:
 
 
 def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = True,
-             arducopter: ArduPilotSetup | None = None) -> dict:
+             arducopter: ArduPilotSetup | None = None, sitl_options: list[str] | None = None) -> dict:
     """Run the scenario with real processes; write the run directory and return its summary.
 
     ``arducopter``: fly ArduCopter SITL processes (one per UAV) instead of uav-sitl.
+    ``sitl_options``: more uav-sitl options (its ArduCopter habits, GPS clock offsets).
     """
     scn = load_scenario(scenario_path)
     seed = scn.mission_file.seed if seed is None else seed
@@ -745,7 +786,7 @@ def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = Tru
     wall0 = time.perf_counter()
     view = LiveView(scn.name, scn.mission_file.duration_s)
     try:
-        run = RealRun(scn, out, seed, view, arducopter)
+        run = RealRun(scn, out, seed, view, arducopter, sitl_options)
     except (LaunchError, ArduPilotError) as err:
         signal.signal(signal.SIGTERM, old)
         print(f"uav-launch: {err}", file=sys.stderr)
