@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import shutil
 import sys
 import time
@@ -18,6 +19,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--virtual", action="store_true", help="run in virtual time (no processes, seconds of wall time)")
     p.add_argument("--seed", type=int, default=None, help="random seed of the radio (default: the scenario's)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--autopilot", choices=["sitl", "arducopter"], default="sitl",
+                   help="real mode's vehicles: one uav-sitl (default) or one ArduCopter SITL process per UAV "
+                        "(docs/ardupilot.md)")
+    p.add_argument("--arducopter", type=Path, metavar="PATH",
+                   help="the ArduCopter SITL binary (default: $UAV_ARDUCOPTER)")
+    p.add_argument("--arducopter-defaults", type=Path, metavar="FILE",
+                   help="its defaults file (default: copter.parm beside the binary)")
+    p.add_argument("--sitl-options", metavar="OPTIONS", default="",
+                   help='more uav-sitl options, one string after "=", e.g. --sitl-options="--arducopter-like '
+                        '--ready-after-s 5 --gps-offset -1.2,-1.2,-2.2" (docs/sitl.md)')
     return p
 
 
@@ -44,14 +55,32 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     mode = "virtual" if args.virtual else "real"
+    if args.autopilot == "arducopter" and args.virtual:
+        print("uav-launch: --autopilot arducopter flies real firmware: it cannot run with --virtual", file=sys.stderr)
+        return 2
+    sitl_options = shlex.split(args.sitl_options)
+    if sitl_options and (args.virtual or args.autopilot != "sitl"):
+        print("uav-launch: --sitl-options is for real mode's uav-sitl (not --virtual, not --autopilot arducopter)",
+              file=sys.stderr)
+        return 2
     out = args.out or Path("runs") / f"{args.scenario.stem}-{mode}"
     try:
         if args.virtual:
             summary = run_virtual(args.scenario, out, args.seed, not args.no_plots)
         else:
-            from launcher.real import run_real
+            from launcher.ardupilot import ArduPilotError, ArduPilotSetup
+            from launcher.real import check_sitl_options, run_real
+            from mavkit.errors import UsageError
 
-            summary = run_real(args.scenario, out, args.seed, not args.no_plots)
+            try:
+                setup = (ArduPilotSetup.resolve(args.arducopter, args.arducopter_defaults)
+                         if args.autopilot == "arducopter" else None)
+                check_sitl_options(sitl_options, len(load_scenario(args.scenario).mission_file.uavs))
+            except (ArduPilotError, UsageError) as err:
+                print(f"uav-launch: {err}", file=sys.stderr)
+                return 2
+            summary = run_real(args.scenario, out, args.seed, not args.no_plots, arducopter=setup,
+                               sitl_options=sitl_options)
     except MissionFileError as err:
         print(f"uav-launch: {err}", file=sys.stderr)
         return 2
