@@ -35,7 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="uav-agent", description="UAV swarm agent: loss detection and auto-replacement daemon")
     p.add_argument("--id", required=True, help="this UAV's ID (as in the mission file's [[uavs]])")
     p.add_argument("--mavlink", required=True, metavar="CONN",
-                   help="vehicle connection: udp:/udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, DEVICE,BAUD")
+                   help="vehicle connection: udp:/udpin:HOST:PORT, udpout:HOST:PORT, udpbcast:BCAST:PORT, tcp:HOST:PORT, "
+                        "tcpin:HOST:PORT, DEVICE,BAUD, or MAVSDK's udp://[HOST]:PORT, udpout://, tcp://HOST:PORT, "
+                        "tcpin://, serial:///dev/DEVICE:BAUD")
     p.add_argument("--mission", required=True, metavar="FILE", help="mission/scenario TOML file")
     p.add_argument("--peers", default=DEFAULT_PEERS,
                    help=f"heartbeat destination: broadcast A.B.C.255:PORT, multicast group 239.x.y.z:PORT, "

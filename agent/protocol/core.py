@@ -877,6 +877,8 @@ class Agent:
             return Mode.RTL
         if self.phase is FlightPhase.SAFE_HOLD:
             return Mode.SAFE_HOLD
+        if self.sample is None:
+            return Mode.GROUND  # no vehicle report yet: nothing says the UAV is flying anywhere
         if self.replacement.contention is not None:
             return Mode.CONTENDING
         if self.start.pending and self.sample is not None and not self.sample.airborne:
@@ -941,7 +943,7 @@ class Agent:
             "cut_off": self.cut_off,
             "peers": sorted(int(u) for u in self.table.view["uav"]),
             "lost": sorted(self.lost()),
-            "vehicle_link": self.link_up,
+            "vehicle_link": self.link_up and self.sample is not None,  # up once the vehicle has reported
             "duplicate_id": None if self.twin is None else dict(self.twin),
             "counters": {**self.counters, **{k: v for k, v in self.table.counters().items() if v}},
         }

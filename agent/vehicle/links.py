@@ -51,14 +51,18 @@ class _UdpProto(asyncio.DatagramProtocol):
 
 
 class UdpLink(Link):
-    """udpin: listen and answer the last sender; udpout: send to a fixed address."""
+    """udpin: listen and answer the last sender; udpout: send to a fixed address; udpbcast:
+    send to a broadcast address until the vehicle is heard, then to the vehicle (as
+    pymavlink's udpbcast, so a companion computer finds an autopilot whose address it does
+    not know)."""
 
     datagram = True
 
     def __init__(self, spec: ConnectionSpec, on_bytes: BytesHandler, on_closed: ClosedHandler) -> None:
         super().__init__(on_bytes, on_closed)
         self.spec = spec
-        self.remote: tuple[str, int] | None = (spec.host, spec.port) if spec.kind == "udpout" else None
+        self.remote: tuple[str, int] | None = (spec.host, spec.port) if spec.kind in ("udpout", "udpbcast") else None
+        self._locked = spec.kind != "udpbcast"  # a broadcast link locks onto the first sender it hears
         self.transport: asyncio.DatagramTransport | None = None
 
     async def open(self) -> None:
@@ -68,11 +72,14 @@ class UdpLink(Link):
                 lambda: _UdpProto(self), local_addr=(self.spec.host, self.spec.port), reuse_port=True
             )
         else:
-            self.transport, _ = await loop.create_datagram_endpoint(lambda: _UdpProto(self), local_addr=("0.0.0.0", 0))
+            self.transport, _ = await loop.create_datagram_endpoint(
+                lambda: _UdpProto(self), local_addr=("0.0.0.0", 0), allow_broadcast=self.spec.kind == "udpbcast"
+            )
 
     def received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
-        if self.spec.kind == "udpin":
+        if self.spec.kind == "udpin" or not self._locked:
             self.remote = (addr[0], addr[1])
+            self._locked = self.spec.kind != "udpin"
         self.on_bytes(data)
 
     def send(self, data: bytes) -> bool:
@@ -232,7 +239,7 @@ def _set_raw(fd: int, baud: int) -> None:
 
 def make_link(spec: ConnectionSpec, on_bytes: BytesHandler, on_closed: ClosedHandler) -> Link:
     """The transport for ``spec``, not yet open."""
-    if spec.kind in ("udpin", "udpout"):
+    if spec.kind in ("udpin", "udpout", "udpbcast"):
         return UdpLink(spec, on_bytes, on_closed)
     if spec.kind in ("tcp", "tcpin"):
         return TcpLink(spec, on_bytes, on_closed)

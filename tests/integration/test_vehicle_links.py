@@ -19,7 +19,7 @@ import pytest
 from agent.protocol.core import Setpoint
 from agent.vehicle.connection import parse_connection
 from agent.vehicle.driver import VehicleDriver
-from agent.vehicle.links import TcpLink
+from agent.vehicle.links import TcpLink, UdpLink
 from agent.vehicle.state import DriverPhase, VehicleReport
 from mavkit.geo import Origin
 from sitl.server import ServerConfig, Swarm
@@ -270,3 +270,33 @@ async def test_a_tcp_link_that_reaches_itself_is_refused_and_reports_nothing(mon
         await link.open()
     await asyncio.sleep(0)  # the aborted transport's connection_lost runs on the next loop pass
     assert closed == [] and link.transport is None
+
+
+async def test_udpbcast_broadcasts_until_the_vehicle_answers_then_sends_to_it() -> None:
+    """pymavlink's udpbcast: the autopilot's address is not known, so the first frames go to
+    the broadcast address; once the autopilot is heard, they go to it alone."""
+    port = free_udp_port()
+    got: list[bytes] = []
+    link = UdpLink(parse_connection(f"udpbcast:127.255.255.255:{port}"), got.append, lambda reason: None)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as vehicle, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as answering:
+        vehicle.bind(("0.0.0.0", port))  # listens on the broadcast port, as an autopilot's UDP input
+        vehicle.settimeout(5.0)
+        answering.bind(("127.0.0.1", 0))
+        answering.settimeout(5.0)
+        await link.open()
+        try:
+            assert link.send(b"hello")
+            data, sender = await asyncio.to_thread(vehicle.recvfrom, 100)
+            assert data == b"hello"
+            answering.sendto(b"reply", sender)  # the vehicle answers from its own address
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + 5.0
+            while not got and loop.time() < deadline:
+                await asyncio.sleep(0.01)
+            assert got == [b"reply"]
+            assert link.send(b"unicast")
+            data, _ = await asyncio.to_thread(answering.recvfrom, 100)
+            assert data == b"unicast"
+        finally:
+            link.close()

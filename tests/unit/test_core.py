@@ -208,3 +208,15 @@ def test_the_fusion_period_is_the_configs():
     a.tick(T0)
     assert cfg.fusion_every_s == 0.0 and a.fusion_due(T0 + cfg.control_period_s)
     assert pair()[1].fusion_every_s == cfg.heartbeat_period_s / 2
+
+
+def test_status_before_any_vehicle_report_says_no_vehicle_link_and_ground():
+    """An agent whose vehicle never answered must not report a live link and a UAV in transit."""
+    scn = build(uavs=[(1, (0.0, 0.0), 0)], targets=[(0, 1, (50.0, 0.0))])
+    a = Agent(1, Mission.from_file(scn.mission_file), scn.mission_file.protocol)
+    a.tick(T0)
+    st = a.status()
+    assert (st["vehicle_link"], st["mode"]) == (False, "GROUND")
+    a.update_vehicle(T0 + 0.1, VehicleSample(0.0, 0.0, 60.0))
+    st = a.status()
+    assert st["vehicle_link"] is True and st["mode"] != "GROUND"  # airborne at 60 m: flying, whatever its target

@@ -270,6 +270,42 @@ def test_parse_connection() -> None:
 
 
 @pytest.mark.parametrize(
+    "url, same_as",
+    [
+        ("tcp://127.0.0.1:5770", "tcp:127.0.0.1:5770"),
+        ("tcpout://127.0.0.1:5770", "tcp:127.0.0.1:5770"),
+        ("tcpin://0.0.0.0:5760", "tcpin:0.0.0.0:5760"),
+        ("udp://:14540", "udpin:0.0.0.0:14540"),
+        ("udpin://127.0.0.1:14540", "udpin:127.0.0.1:14540"),
+        ("udpout://10.0.0.2:14550", "udpout:10.0.0.2:14550"),
+        ("serial:///dev/ttyUSB0:57600", "/dev/ttyUSB0,57600"),
+    ],
+)
+def test_mavsdk_urls_name_the_same_link_as_pymavlink_strings(url: str, same_as: str) -> None:
+    """MAVSDK's spelling was read as host '//127.0.0.1' and retried forever; now it is the link it names."""
+    assert parse_connection(url) == parse_connection(same_as)
+
+
+def test_udpbcast_is_a_broadcast_link() -> None:
+    s = parse_connection("udpbcast:192.168.1.255:14550")
+    assert (s.kind, s.host, s.port) == ("udpbcast", "192.168.1.255", 14550)
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("http://127.0.0.1:80", "unknown scheme 'http://'"),
+        ("tcp://:5760", "destination"),
+        ("serial://COM1:57600", "serial:///dev/DEVICE:BAUD"),
+        ("udpbcast::14550", "destination"),
+    ],
+)
+def test_urls_that_name_no_link_are_refused_with_the_right_spelling(text: str, fragment: str) -> None:
+    with pytest.raises(ConnectionStringError, match=fragment):
+        parse_connection(text)
+
+
+@pytest.mark.parametrize(
     "text, fragment",
     [
         ("", "empty"),
