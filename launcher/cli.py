@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import time
@@ -9,6 +10,19 @@ from pathlib import Path
 
 from agent.protocol.mission import MissionFileError
 from launcher.scenario import load_scenario
+
+GCS_DEFAULT = "127.0.0.1:14550"  # where QGroundControl, Mission Planner and MAVProxy listen by default
+GCS_ENV = "UAV_LAUNCH_GCS"  # the default of --gcs, e.g. "off" in a test suite or on a shared machine
+
+
+def gcs_address(text: str) -> tuple[str, int] | None:
+    """--gcs: HOST:PORT, or "off"."""
+    if text.strip().lower() == "off":
+        return None
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f'expected HOST:PORT or "off", got {text!r}')
+    return host, int(port)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,6 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--virtual", action="store_true", help="run in virtual time (no processes, seconds of wall time)")
     p.add_argument("--seed", type=int, default=None, help="random seed of the radio (default: the scenario's)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    default_gcs = os.environ.get(GCS_ENV) or GCS_DEFAULT
+    p.add_argument("--gcs", type=gcs_address, default=gcs_address(default_gcs), metavar="HOST:PORT|off",
+                   help=f"real mode: every vehicle's MAVLink stream (all system IDs) to this UDP address, where a "
+                        f"ground station listens; commands back must be signed with the run's vehicle.key "
+                        f"(default {default_gcs}, from ${GCS_ENV} when set, else {GCS_DEFAULT})")
     return p
 
 
@@ -51,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             from launcher.real import run_real
 
-            summary = run_real(args.scenario, out, args.seed, not args.no_plots)
+            summary = run_real(args.scenario, out, args.seed, not args.no_plots, gcs=args.gcs)
     except MissionFileError as err:
         print(f"uav-launch: {err}", file=sys.stderr)
         return 2

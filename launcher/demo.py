@@ -17,8 +17,9 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="uav-demo", description=__doc__.splitlines()[0])
     p.add_argument("--virtual", action="store_true", help="run in virtual time instead (a second of wall time)")
-    p.add_argument("--scenario", type=Path, default=CONFIGS / "quick.toml")
-    p.add_argument("--out", type=Path, default=Path("runs") / "quick")
+    p.add_argument("--scenario", type=Path, default=CONFIGS / "quick.toml",
+                   help="scenario TOML file to fly instead (default: the packaged configs/quick.toml)")
+    p.add_argument("--out", type=Path, default=Path("runs") / "quick", help="run directory (default runs/quick)")
     args = p.parse_args(argv)
     from launcher.cli import main as launch
 

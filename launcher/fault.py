@@ -364,8 +364,25 @@ def swarm_stop(args: argparse.Namespace, run_dir: Path | None) -> str:
     return f"stop --{args.stop_action}: confirmed by {', '.join(replies)}"
 
 
+def _hint(args: argparse.Namespace, run_dir: Path | None) -> str:
+    """What to try when the swarm cannot be reached at the default addresses."""
+    if run_dir is not None:
+        return " (has that run ended?)"
+    return (" (is a swarm running? give its run directory, --run RUN_DIR, and uav-fault reads every "
+            "address from its control.json)")
+
+
 def run(args: argparse.Namespace) -> str:
     at, run_dir = _endpoints(args)
+    try:
+        return _run(args, at, run_dir)
+    except ConnectionError as exc:
+        if "cannot reach" in str(exc):
+            raise ConnectionError(f"{exc}{_hint(args, run_dir)}") from None
+        raise
+
+
+def _run(args: argparse.Namespace, at: dict[str, Address], run_dir: Path | None) -> str:
     if args.action == "stop":
         return swarm_stop(args, run_dir)
     medium_at, sitl_at = at["medium"], at["sitl"]

@@ -46,23 +46,12 @@ from launcher.radio import LinkConditions, RadioModel
 from mavkit.control_auth import ControlGate, is_loopback
 from mavkit.errors import ControlError
 from mavkit.keyfile import KeyFileError, load_keys
+from mavkit.sysids import sysid_map  # noqa: F401  (re-exported: the launcher and uav-fault import it from here)
 from sitl.control import serve_json_lines
 
 DEFAULT_CONTROL = ("127.0.0.1", 47900)
 DEFAULT_LISTEN = ("127.0.0.1", 47100)
 EXIT_USAGE = 2
-
-
-def sysid_map(uavs: list[int]) -> dict[int, int]:
-    """MAVLink system ID of each UAV's vehicle in the sitl.
-
-    A system ID is one byte, UAV IDs need not be: UAV IDs are used as they are when all fit
-    in 1..255, else the 1-based position in the scenario's UAV list. The launcher and
-    ``uav-fault`` both use this one rule.
-    """
-    if all(1 <= u <= 255 for u in uavs):
-        return {u: u for u in uavs}
-    return {u: i + 1 for i, u in enumerate(uavs)}
 
 
 class Medium(asyncio.DatagramProtocol):

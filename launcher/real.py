@@ -158,8 +158,10 @@ class SeparationSampler:
 class RealRun:
     """One real-mode run: its children, ports, clock and records."""
 
-    def __init__(self, scn: Scenario, out: Path, seed: int, view: LiveView | None = None) -> None:
+    def __init__(self, scn: Scenario, out: Path, seed: int, view: LiveView | None = None,
+                 gcs: tuple[str, int] | None = None) -> None:
         self.scn = scn
+        self.gcs = gcs  # where every vehicle's UDP stream goes for a ground station; None: no stream
         self.mf = scn.mission_file
         self.out = out
         self.seed = seed
@@ -200,6 +202,7 @@ class RealRun:
         self._retry(self._start_medium, self.ports.move_medium)
         self._start_control()
         self._write_control()
+        self._announce_gcs()
         for u in self.uavs:
             if u not in self.scn.inserted:
                 self.start_agent(u)
@@ -238,8 +241,18 @@ class RealRun:
             "agents": {str(u): {"heartbeat": [HOST, p.heartbeat[u]], "status": [HOST, p.status[u]]} for u in self.uavs},
             "launcher": {"control": [HOST, p.launcher_control]},
             "launcher_pid": os.getpid(),
+            "gcs": None if self.gcs is None else {"udp": list(self.gcs), "vehicle_key": str(self.vehicle_key)},
         }
         (self.out / "control.json").write_text(json.dumps(info, indent=2) + "\n")
+
+    def _announce_gcs(self) -> None:
+        """Tell the user where a ground station sees the swarm, and how to connect one."""
+        if self.gcs is None:
+            return
+        host, port = self.gcs
+        ids = ",".join(str(self.sysids[u]) for u in self.uavs)
+        self._log(f"MAVLink for a ground station: UDP {host}:{port}, system IDs {ids} (QGroundControl listens there; "
+                  f"mavproxy.py --master=udpin:{host}:{port}); commands need signing with {self.vehicle_key}")
 
     def _start_control(self) -> None:
         """The launcher's control socket (uav-fault freeze/thaw/crash); another port if ours was taken meanwhile."""
@@ -256,7 +269,8 @@ class RealRun:
         argv = [_bin("uav-sitl"), "--ids", ",".join(str(self.sysids[u]) for u in self.uavs), f"--homes={homes}",
                 f"--origin={o.lat},{o.lon},{o.alt}", "--base-port", str(self.ports.sitl_base),
                 "--control", f"{HOST}:{self.ports.sitl_control}", "--tlog-dir", str(self.out / "tlogs"),
-                "--boot-delay", str(BOOT_DELAY_S), "--no-udp", "--seed", str(self.seed),
+                "--boot-delay", str(BOOT_DELAY_S), "--seed", str(self.seed),
+                *(["--gcs", f"{self.gcs[0]}:{self.gcs[1]}"] if self.gcs else ["--no-udp"]),
                 "--signing-key", str(self.vehicle_key), "--control-key", str(self.swarm_key)]
         argv += [f"--param={name}={value}" for name, value in SITL_PARAMS.items()]
         child = self.sup.spawn("uav-sitl", argv, self.out / "sitl.log")
@@ -630,8 +644,10 @@ def _on_sigterm(signum, frame) -> None:
     raise _Terminated()
 
 
-def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = True) -> dict:
-    """Run the scenario with real processes; write the run directory and return its summary."""
+def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = True,
+             gcs: tuple[str, int] | None = None) -> dict:
+    """Run the scenario with real processes; write the run directory and return its summary.
+    ``gcs``: the UDP address every vehicle's MAVLink stream goes to, for a ground station."""
     scn = load_scenario(scenario_path)
     seed = scn.mission_file.seed if seed is None else seed
     out.mkdir(parents=True, exist_ok=True)
@@ -639,7 +655,7 @@ def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = Tru
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     wall0 = time.perf_counter()
     view = LiveView(scn.name, scn.mission_file.duration_s)
-    run = RealRun(scn, out, seed, view)
+    run = RealRun(scn, out, seed, view, gcs=gcs)
     interrupted = None
     try:
         with view:

@@ -23,7 +23,8 @@ def print_summary(summary: dict, run_dir: Path | None = None, console: Console |
         t.add_row(f"T{tgt}", "-" if uav is None else str(uav))
     c.print(t)
     for L in summary["losses"]:
-        lt = Table(title=f"Loss of UAV {L['uav']} (target {L['target']}) cut at {L['cut_at_s']} s, restored at {L['restored_at_s']}")
+        restored = "never restored" if L["restored_at_s"] is None else f"restored at {L['restored_at_s']} s"
+        lt = Table(title=f"Loss of UAV {L['uav']} (target {L['target']}) cut at {L['cut_at_s']} s, {restored}")
         lt.add_column("what")
         lt.add_column("value")
         det = L["detected_at_s"]
@@ -46,13 +47,19 @@ def print_summary(summary: dict, run_dir: Path | None = None, console: Console |
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="uav-report", description="Render a run directory's plots and print its summary.")
-    p.add_argument("run_dir", type=Path)
-    p.add_argument("--no-plots", action="store_true")
+    p = argparse.ArgumentParser(prog="uav-report", description="Render a run directory's plots and print its summary. "
+                                "Exit codes as uav-launch's: 0 no violations, 1 violations, 2 no run directory.")
+    p.add_argument("run_dir", type=Path, help="a run directory that uav-launch wrote (its summary.json)")
+    p.add_argument("--no-plots", action="store_true", help="print the summary only, leave the PNG plots as they are")
     args = p.parse_args(argv)
     f = args.run_dir / "summary.json"
+    if not args.run_dir.is_dir():
+        print(f"uav-report: {args.run_dir}: no such directory (give a run directory of uav-launch, e.g. runs/quick)",
+              file=sys.stderr)
+        return 2
     if not f.exists():
-        print(f"uav-report: {f}: no summary.json in this directory", file=sys.stderr)
+        print(f"uav-report: {args.run_dir}: no summary.json in this directory (not a uav-launch run directory, "
+              "or a run that did not finish)", file=sys.stderr)
         return 2
     summary = json.loads(f.read_text())
     if not args.no_plots:
@@ -62,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         scn_file = args.run_dir / "scenario.toml"
         render_all(args.run_dir, load_scenario(scn_file) if scn_file.exists() else None)
     print_summary(summary, args.run_dir)
-    return 0
+    return 1 if summary.get("violations") else 0  # as uav-launch exited on the same run
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""``uav-sitl``: serve N simulated ArduCopter vehicles over MAVLink.
+"""uav-sitl: serve N simulated ArduCopter vehicles over MAVLink.
 
 Exit codes: 0 after a clean stop (Ctrl-C or SIGTERM), 2 for bad arguments or a port
 that cannot be opened.
@@ -11,11 +11,14 @@ import json
 import logging
 import signal
 import sys
+import tomllib
 from pathlib import Path
+from typing import Any
 
 from mavkit.control_auth import ControlGate, is_loopback
 from mavkit.errors import UsageError
 from mavkit.geo import Origin
+from mavkit.sysids import sysid_map
 from sitl import control
 from sitl.params import ParamError, parse_param_assignment
 from sitl.server import ServerConfig, Swarm
@@ -30,17 +33,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ids", help="MAVLink system IDs, comma-separated (default 1..N)")
     p.add_argument("--homes", help='start positions, local ENU metres "x,y;x,y;..." (default a row 10 m apart)')
     p.add_argument("--scenario", type=Path,
-                   help='JSON file {"origin": [lat, lon, alt], "vehicles": [{"id": 514, "home": [x, y]}, ...]}')
+                   help="a scenario TOML file (configs/*.toml: its origin and [[uavs]] homes; UAV IDs beyond 255 "
+                        'fly system IDs 1..N in order), or JSON {"origin": [lat, lon, alt], "vehicles": '
+                        '[{"id": 14, "home": [x, y]}, ...]}')
     p.add_argument("--origin", help="LAT,LON,ALT of the local frame origin (default 1.2966,103.7764,0)")
     p.add_argument("--rate", type=float, default=50.0, help="physics steps per simulated second (default 50)")
     p.add_argument("--speedup", type=float, default=1.0, help="simulation time per wall second (default 1)")
-    p.add_argument("--bind", default="127.0.0.1", help="host the TCP servers listen on")
-    p.add_argument("--base-port", type=int, default=5760, help="TCP port of vehicle 0; vehicle i adds 10*i")
-    p.add_argument("--out-host", default="127.0.0.1", help="where the UDP streams go")
-    p.add_argument("--out-base-port", type=int, default=14550, help="UDP port of vehicle 0; vehicle i adds 10*i")
+    p.add_argument("--bind", default="127.0.0.1", help="host the TCP servers listen on (default 127.0.0.1)")
+    p.add_argument("--base-port", type=int, default=5760, help="TCP port of vehicle 0; vehicle i adds 10*i (default 5760)")
+    p.add_argument("--out-host", default="127.0.0.1", help="where the UDP streams go (default 127.0.0.1)")
+    p.add_argument("--out-base-port", type=int, default=14550, help="UDP port of vehicle 0; vehicle i adds 10*i (default 14550)")
     p.add_argument("--no-udp", action="store_true", help="serve TCP only")
+    p.add_argument("--gcs", metavar="HOST:PORT",
+                   help="every vehicle's UDP stream to this one address, where a ground station listens "
+                        "(QGroundControl and MAVProxy: 127.0.0.1:14550), instead of --out-base-port + 10*i; "
+                        "each vehicle sends from its own port and answers whoever writes to it")
     p.add_argument("--control", default="127.0.0.1:5750",
-                   help='control interface HOST:PORT, or "off"; a non-loopback HOST needs --control-key')
+                   help='control interface HOST:PORT, or "off" (default 127.0.0.1:5750); a non-loopback HOST needs --control-key')
     p.add_argument("--control-key", type=Path, metavar="FILE",
                    help="swarm key file: fault and param requests must be signed with it (mavkit.control_auth)")
     p.add_argument("--tlog-dir", type=Path, help="write DIR/vehicle-<sysid>.tlog")
@@ -97,8 +106,16 @@ def _parse_homes(text: str) -> list[tuple[float, float]]:
 
 
 def _load_scenario(path: Path) -> tuple[Origin | None, list[int], list[tuple[float, float]]]:
+    """Origin, system IDs and homes from a scenario file: TOML (the launcher's) or JSON."""
     try:
-        data = json.loads(path.read_text())
+        text = path.read_text(encoding="utf-8")
+        if path.suffix.lower() != ".json":
+            try:
+                return _scenario_toml(tomllib.loads(text))
+            except tomllib.TOMLDecodeError as exc:
+                if path.suffix.lower() == ".toml":
+                    raise UsageError(f"--scenario {path}: not valid TOML: {exc}") from None
+        data = json.loads(text)
         origin = Origin(*map(float, data["origin"])) if "origin" in data else None
         vehicles = data.get("vehicles", [])
         ids = [int(v["id"]) for v in vehicles]
@@ -106,6 +123,31 @@ def _load_scenario(path: Path) -> tuple[Origin | None, list[int], list[tuple[flo
     except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
         raise UsageError(f"--scenario {path}: {exc}") from exc
     return origin, ids, homes
+
+
+def _scenario_toml(data: dict[str, Any]) -> tuple[Origin | None, list[int], list[tuple[float, float]]]:
+    """What the sitl needs of a scenario TOML: its [origin] and each [[uavs]] entry's home,
+    the UAV IDs made system IDs by the launcher's rule (mavkit.sysids)."""
+    o = data.get("origin")
+    default = Origin()
+    origin = None if o is None else Origin(float(o.get("lat", default.lat)), float(o.get("lon", default.lon)),
+                                           float(o.get("alt", default.alt)))
+    uavs = data.get("uavs")
+    if not isinstance(uavs, list) or not uavs:
+        raise ValueError("field 'uavs': a scenario TOML needs [[uavs]] entries with id and home")
+    frame = origin or default
+    homes = [_toml_home(u, i, frame) for i, u in enumerate(uavs)]
+    sysids = sysid_map([int(u["id"]) for u in uavs])
+    return origin, [sysids[int(u["id"])] for u in uavs], homes
+
+
+def _toml_home(u: dict[str, Any], i: int, origin: Origin) -> tuple[float, float]:
+    if "home" in u:
+        return float(u["home"][0]), float(u["home"][1])
+    if "home_latlon" in u:
+        x, y, _ = origin.to_local(float(u["home_latlon"][0]), float(u["home_latlon"][1]), origin.alt)
+        return x, y
+    raise KeyError(f"uavs.{i}.home")
 
 
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
@@ -135,7 +177,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
                 for sysid, home, offset in zip(ids, homes, offsets, strict=True)]
     return ServerConfig(
         vehicles=vehicles, origin=origin, bind=args.bind, base_port=args.base_port,
-        out_host=None if args.no_udp else args.out_host, out_base_port=args.out_base_port,
+        out_host=None if args.no_udp else args.out_host, out_base_port=args.out_base_port, gcs=_gcs(args),
         rate_hz=args.rate, speedup=args.speedup, control=_parse_control(args.control),
         tlog_dir=args.tlog_dir, seed=args.seed, signing_key=_signing_key(args.signing_key))
 
@@ -202,6 +244,17 @@ def _check_numbers(args: argparse.Namespace, count: int) -> None:
     for name, base in (("--base-port", args.base_port), ("--out-base-port", args.out_base_port)):
         if not (base >= 1 and base + 10 * (count - 1) <= 65535):
             raise UsageError(f"{name} {base}: ports {base}..{base + 10 * (count - 1)} must lie in 1..65535")
+
+
+def _gcs(args: argparse.Namespace) -> tuple[str, int] | None:
+    if args.gcs is None:
+        return None
+    if args.no_udp:
+        raise UsageError("--gcs and --no-udp: the ground station's stream is UDP; give one of them")
+    host, sep, port = args.gcs.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise UsageError(f"--gcs: expected HOST:PORT (e.g. 127.0.0.1:14550), got {args.gcs!r}")
+    return host, int(port)
 
 
 def _parse_control(text: str) -> tuple[str, int] | None:

@@ -37,11 +37,15 @@ class ServerConfig:
     tlog_dir: Path | None = None
     seed: int | None = None
     signing_key: bytes | None = None  # MAVLink 2 signing: sign telemetry, accept only signed commands
+    gcs: tuple[str, int] | None = None  # every vehicle's UDP stream to this one address (a ground station)
 
     def tcp_port(self, index: int) -> int:
         return self.base_port + 10 * index
 
     def udp_out(self, index: int) -> tuple[str, int] | None:
+        """Where vehicle ``index`` streams: the ground station's one port, else the port scheme's own."""
+        if self.gcs is not None:
+            return self.gcs
         return None if self.out_host is None else (self.out_host, self.out_base_port + 10 * index)
 
 

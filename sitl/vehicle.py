@@ -80,6 +80,9 @@ SENSORS = (
     | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY | mavlink.MAV_SYS_STATUS_PREARM_CHECK
 )
 NOT_READY_SENSORS = mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+# No fence here, and none breached: ArduPilot sets the geofence health bit whenever its fence has
+# not failed, present or not; a ground station reads a clear bit as "fence breach".
+FENCE_HEALTHY = mavlink.MAV_SYS_STATUS_GEOFENCE
 CAPABILITIES = (
     mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
@@ -682,7 +685,7 @@ class Vehicle:
                                          base, self.custom_mode(), status)
 
     def msg_sys_status(self) -> mavlink.MAVLink_message:
-        health = SENSORS if self.ready else SENSORS & ~NOT_READY_SENSORS
+        health = (SENSORS if self.ready else SENSORS & ~NOT_READY_SENSORS) | FENCE_HEALTHY
         return self.mav.sys_status_encode(SENSORS, SENSORS, health, 150, 12600, 1000 if self.armed else 0,
                                           100, 0, 0, 0, 0, 0, 0)
 

@@ -38,6 +38,10 @@ def in_ci() -> bool:
     return os.environ.get("CI", "").strip().lower() in ("true", "1")
 
 
+# uav-launch streams MAVLink to a ground station's fixed port (127.0.0.1:14550) by default; the
+# launchers the tests start inherit this and stream nowhere unless a test gives --gcs a free port.
+os.environ.setdefault("UAV_LAUNCH_GCS", "off")
+
 # Loaded at import, before test modules read settings.default; --hypothesis-profile, applied
 # later by hypothesis's own plugin, still wins.
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE") or ("ci" if in_ci() else "dev"))

@@ -54,3 +54,56 @@ def test_arducopter_habits_are_options():
     assert v.gps_offset_s == -1.5
     with pytest.raises(UsageError, match="--gps-offset"):
         config("--count", "3", "--gps-offset", "1,2")
+
+
+def test_scenario_toml_gives_origin_homes_and_the_launchers_system_ids(tmp_path):
+    """`uav-sitl --scenario configs/x.toml` used to want JSON; every other scenario is TOML."""
+    path = tmp_path / "six.toml"
+    path.write_text('[origin]\nlat = 47.4\nlon = 8.5\n\n'
+                    '[[uavs]]\nid = 514\nhome = [0, -10]\n\n[[uavs]]\nid = 515\nhome = [20, -10]\n')
+    cfg = config("--scenario", str(path))
+    assert cfg.origin.lat == 47.4 and cfg.origin.lon == 8.5
+    assert [(v.sysid, v.home) for v in cfg.vehicles] == [(1, (0.0, -10.0)), (2, (20.0, -10.0))]  # as launcher.medium.sysid_map
+    path.write_text("[[uavs]]\nid = 7\n")
+    with pytest.raises(UsageError, match=r"--scenario .*uavs\.0\.home"):
+        config("--scenario", str(path))
+    path.write_text("uavs = [")
+    with pytest.raises(UsageError, match="not valid TOML"):
+        config("--scenario", str(path))
+
+
+def test_the_repositorys_scenarios_load_in_the_sitl():
+    from pathlib import Path
+
+    cfg = config("--scenario", str(Path(__file__).resolve().parents[2] / "configs" / "experiment-6uav.toml"))
+    assert [v.sysid for v in cfg.vehicles] == [1, 2, 3, 4, 5, 6]
+
+
+def test_gcs_sends_every_vehicles_stream_to_one_port():
+    cfg = config("--count", "3", "--gcs", "127.0.0.1:14551")
+    assert [cfg.udp_out(i) for i in range(3)] == [("127.0.0.1", 14551)] * 3
+    for bad in ("14550", "127.0.0.1:0", "127.0.0.1:x"):
+        with pytest.raises(UsageError, match="--gcs"):
+            config("--gcs", bad)
+    with pytest.raises(UsageError, match="--no-udp"):
+        config("--gcs", "127.0.0.1:14550", "--no-udp")
+
+
+def test_help_shows_defaults_and_no_raw_markup(capsys):
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "``" not in text and "`" not in text
+    for default in ("(default 127.0.0.1)", "(default 5760)", "(default 14550)", "(default 127.0.0.1:5750)", "(default 50)"):
+        assert default in text
+
+
+def test_sys_status_says_the_fence_is_healthy():
+    """MAVProxy said "fence breach" at connect: SYS_STATUS had no geofence health bit."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from sitl.vehicle import Vehicle, VehicleConfig
+
+    m = Vehicle(VehicleConfig(1, (0.0, 0.0)), lambda t: int(t * 1e6)).msg_sys_status()
+    assert m.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_GEOFENCE
+    assert not m.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_GEOFENCE  # no fence is claimed either

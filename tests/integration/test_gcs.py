@@ -1,0 +1,115 @@
+"""A ground station watches a running uav-launch swarm through the advertised GCS port.
+
+pymavlink plays the GCS: it listens where ``--gcs`` points (a free port here; 127.0.0.1:14550
+by default, where QGroundControl and MAVProxy listen), as a GCS does. Every vehicle's
+HEARTBEAT and position must arrive on that one port, each from its own address, and a
+command sent back is obeyed only when it carries the vehicle link's signature (the run's
+vehicle.key), as the agents' own commands must.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from mavkit.geo import Origin
+from mavkit.keyfile import load_single_key
+from mavkit.signing import enable_mavlink_signing
+from tests.conftest import free_udp_port
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow(40)]
+BIN = Path(sys.executable).parent
+ROOT = Path(__file__).resolve().parents[2]
+PARAM_INDEX = 3
+SYSIDS = (1, 2, 3, 4)  # configs/quick.toml's UAVs 1..4 fly system IDs 1..4
+
+
+class Gcs:
+    """A UDP port a ground station listens on, decoding each sender's frames apart."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.2)
+        self.parsers: dict[tuple[str, int], mavlink.MAVLink] = {}
+        self.address: dict[int, tuple[str, int]] = {}  # system ID -> where its stream comes from
+        self.heartbeats: set[int] = set()
+        self.positions: dict[int, tuple[float, float]] = {}  # system ID -> lat, lon (after the fix)
+
+    def read(self, seconds: float) -> list[mavlink.MAVLink_message]:
+        got = []
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            parser = self.parsers.setdefault(addr, mavlink.MAVLink(None))
+            parser.robust_parsing = True
+            for m in parser.parse_buffer(data) or []:
+                if m.get_type() == "BAD_DATA":
+                    continue
+                sysid = m.get_srcSystem()
+                self.address[sysid] = addr
+                if m.get_type() == "HEARTBEAT":
+                    self.heartbeats.add(sysid)
+                elif m.get_type() == "GLOBAL_POSITION_INT" and m.lat != 0:
+                    self.positions[sysid] = (m.lat / 1e7, m.lon / 1e7)
+                got.append(m)
+        return got
+
+    def param_reply(self, sender: mavlink.MAVLink, sysid: int, seconds: float = 3.0) -> bool:
+        """Ask vehicle ``sysid`` for its parameter by index; whether that PARAM_VALUE came back.
+        (By index: the agent reads its parameters by name, and every client sees those replies.)"""
+        frame = sender.param_request_read_encode(sysid, 1, b"", PARAM_INDEX).pack(sender)
+        self.sock.sendto(frame, self.address[sysid])
+        return any(m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == sysid and m.param_index == PARAM_INDEX
+                   for m in self.read(seconds))
+
+
+def test_a_gcs_on_the_advertised_port_sees_every_vehicle_and_commands_only_when_signed(tmp_path: Path) -> None:
+    port = free_udp_port()
+    gcs = Gcs(port)
+    run = tmp_path / "run"
+    proc = subprocess.Popen([str(BIN / "uav-launch"), str(ROOT / "configs" / "quick.toml"), "--out", str(run),
+                             "--no-plots", "--gcs", f"127.0.0.1:{port}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (gcs.heartbeats >= set(SYSIDS) and set(gcs.positions) >= set(SYSIDS) and (run / "control.json").exists()):
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, f"heartbeats {gcs.heartbeats}, positions {sorted(gcs.positions)}"
+            gcs.read(0.5)
+        assert len({gcs.address[s] for s in SYSIDS}) == len(SYSIDS)  # one stream per vehicle, all on one port
+        origin = Origin(1.2966, 103.7764, 0.0)  # quick.toml's (the default) origin
+        for s in SYSIDS:
+            x, y, _ = origin.to_local(*gcs.positions[s], 0.0)
+            assert abs(x) < 200 and abs(y) < 200, (s, x, y)  # near the scenario's homes and targets
+        info = json.loads((run / "control.json").read_text())
+        assert info["gcs"]["udp"] == ["127.0.0.1", port]
+
+        unsigned = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        assert not gcs.param_reply(unsigned, 1)  # refused: the vehicle link is signed
+        signed = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        enable_mavlink_signing(signed, load_single_key(run / "vehicle.key"), link_id=7)
+        assert gcs.param_reply(signed, 1)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            _, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
+        gcs.sock.close()
+    assert f"MAVLink for a ground station: UDP 127.0.0.1:{port}, system IDs 1,2,3,4" in err
