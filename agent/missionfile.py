@@ -19,6 +19,10 @@ def read_mission_file(path: str | Path) -> MissionFile:
         raise MissionFileError(f"{p}: not valid TOML: {err}") from None
     except (OSError, UnicodeDecodeError) as err:
         raise MissionFileError(f"{p}: cannot read: {err}") from None
+    if "plan" in raw:  # targets planned in QGroundControl (agent/planfile.py)
+        from agent.planfile import merge_plan
+
+        raw = merge_plan(raw, p.parent, str(p))
     return parse_mission(raw, str(p))
 
 

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -41,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = True) -> dict:
-    from launcher.rundir import write_run
+    from launcher.rundir import copy_scenario, write_run
     from launcher.summary import summarize
     from launcher.virtual import VirtualSwarm
 
@@ -52,7 +51,7 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
     wall = time.perf_counter() - t0
     summary = summarize(scn, "virtual", swarm.seed, rec.events, rec.telemetry, wall, separation=swarm.separation)
     write_run(out, summary, rec.events, rec.telemetry)
-    shutil.copyfile(scenario_path, out / "scenario.toml")  # uav-report re-renders from it, as in real mode
+    copy_scenario(scenario_path, out)  # uav-report re-renders from it, as in real mode
     if plots:
         from launcher.plots import render_all
 

@@ -38,7 +38,7 @@ from launcher.live import LiveView
 from launcher.medium import DEFAULT_CONTROL as MEDIUM_CONTROL
 from launcher.medium import sysid_map
 from launcher.procs import Child, ChildCrashed, Supervisor, free_port, free_port_block, prefer_port
-from launcher.rundir import TelemetryRow, write_run
+from launcher.rundir import TelemetryRow, copy_scenario, write_run
 from launcher.scenario import CrashEvent, EndEvent, FreezeEvent, InsertEvent, Scenario, load_scenario
 from launcher.separation import REAL_RATE_HZ, SeparationMeter
 from launcher.summary import summarize
@@ -650,8 +650,7 @@ def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = Tru
     ``gcs``: the UDP address every vehicle's MAVLink stream goes to, for a ground station."""
     scn = load_scenario(scenario_path)
     seed = scn.mission_file.seed if seed is None else seed
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(scenario_path, out / "scenario.toml")
+    copy_scenario(scenario_path, out)
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     wall0 = time.perf_counter()
     view = LiveView(scn.name, scn.mission_file.duration_s)

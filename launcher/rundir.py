@@ -49,3 +49,22 @@ def read_run(run: Path) -> tuple[dict[str, Any], list[dict], list[TelemetryRow]]
             telemetry.append(TelemetryRow(float(t), int(uav), float(x), float(y), float(z), float(vx), float(vy), float(vz),
                                           mode, int(target)))
     return summary, events, telemetry
+
+
+def copy_scenario(scenario_path: Path, out: Path) -> None:
+    """The scenario as run, into the run directory: scenario.toml (the agents' --mission and
+    what uav-report re-renders from) and the QGroundControl plan it names, at the same place
+    relative to it, so the copy reads exactly as the original."""
+    import shutil
+    import tomllib
+
+    from agent.planfile import PlanSpec, plan_path
+
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(scenario_path, out / "scenario.toml")
+    plan = tomllib.loads(scenario_path.read_text(encoding="utf-8")).get("plan")
+    if isinstance(plan, dict) and not Path(str(plan.get("file", ""))).is_absolute():
+        spec = PlanSpec.model_validate(plan)  # load_scenario has validated it already
+        target = plan_path(spec, out, str(scenario_path))
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(plan_path(spec, scenario_path.parent, str(scenario_path)), target)

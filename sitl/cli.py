@@ -111,7 +111,7 @@ def _load_scenario(path: Path) -> tuple[Origin | None, list[int], list[tuple[flo
         text = path.read_text(encoding="utf-8")
         if path.suffix.lower() != ".json":
             try:
-                return _scenario_toml(tomllib.loads(text))
+                return _scenario_toml(tomllib.loads(text), path.parent)
             except tomllib.TOMLDecodeError as exc:
                 if path.suffix.lower() == ".toml":
                     raise UsageError(f"--scenario {path}: not valid TOML: {exc}") from None
@@ -125,10 +125,11 @@ def _load_scenario(path: Path) -> tuple[Origin | None, list[int], list[tuple[flo
     return origin, ids, homes
 
 
-def _scenario_toml(data: dict[str, Any]) -> tuple[Origin | None, list[int], list[tuple[float, float]]]:
-    """What the sitl needs of a scenario TOML: its [origin] and each [[uavs]] entry's home,
-    the UAV IDs made system IDs by the launcher's rule (mavkit.sysids)."""
-    o = data.get("origin")
+def _scenario_toml(data: dict[str, Any], base: Path) -> tuple[Origin | None, list[int], list[tuple[float, float]]]:
+    """What the sitl needs of a scenario TOML: its [origin] (else the planned home of the
+    QGroundControl plan it names, as the agents take it) and each [[uavs]] entry's home, the
+    UAV IDs made system IDs by the launcher's rule (mavkit.sysids)."""
+    o = data.get("origin") or _plan_home(data.get("plan"), base)
     default = Origin()
     origin = None if o is None else Origin(float(o.get("lat", default.lat)), float(o.get("lon", default.lon)),
                                            float(o.get("alt", default.alt)))
@@ -141,12 +142,20 @@ def _scenario_toml(data: dict[str, Any]) -> tuple[Origin | None, list[int], list
     return origin, [sysids[int(u["id"])] for u in uavs], homes
 
 
+def _plan_home(plan: Any, base: Path) -> dict[str, float] | None:
+    """The planned home position of a [plan] table's .plan file, as {lat, lon, alt}."""
+    if not isinstance(plan, dict) or "file" not in plan:
+        return None
+    home = json.loads((base / str(plan["file"])).read_text(encoding="utf-8"))["mission"]["plannedHomePosition"]
+    return {"lat": float(home[0]), "lon": float(home[1]), "alt": float(home[2]) if len(home) > 2 else 0.0}
+
+
 def _toml_home(u: dict[str, Any], i: int, origin: Origin) -> tuple[float, float]:
     if "home" in u:
         return float(u["home"][0]), float(u["home"][1])
     if "home_latlon" in u:
         x, y, _ = origin.to_local(float(u["home_latlon"][0]), float(u["home_latlon"][1]), origin.alt)
-        return x, y
+        return round(x, 3), round(y, 3)  # to the millimetre, as the agents' mission file reads it
     raise KeyError(f"uavs.{i}.home")
 
 

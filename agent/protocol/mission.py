@@ -123,10 +123,65 @@ def _format_validation(path: str, err: ValidationError) -> str:
 
 
 def parse_mission(data: dict[str, Any], source: str = "<mission>") -> MissionFile:
+    """Validate a mission file's data; positions given in lat/lon are made ENU metres first."""
     try:
-        return MissionFile.model_validate(data)
+        return MissionFile.model_validate(resolve_latlon(data, source))
     except ValidationError as err:
         raise MissionFileError(_format_validation(source, err)) from None
+
+
+MAX_LATLON_DISTANCE_M = 100_000.0  # farther from the origin than this, the origin is almost surely not set
+# (field holding lat/lon, the ENU field it becomes): positions may be planned either way
+_LATLON_FIELDS = {"targets": ("latlon", "points"), "uavs": ("home_latlon", "home"), "obstacles": ("center_latlon", "center")}
+
+
+def resolve_latlon(data: dict[str, Any], source: str = "<mission>") -> dict[str, Any]:
+    """The mission data with every position given in degrees (``latlon``, ``home_latlon``,
+    ``center_latlon``) turned into ENU metres about the file's origin, as a ground station's
+    plan gives them. The input is not changed. A field in both forms, a malformed pair or a
+    point implausibly far from the origin is a MissionFileError naming the field."""
+    if not any(isinstance(e, dict) and geo in e for key, (geo, _) in _LATLON_FIELDS.items()
+               for e in data.get(key) or [] if isinstance(data.get(key), list)):
+        return data
+    try:
+        o = OriginSpec.model_validate(data.get("origin", {}))
+    except ValidationError:
+        return data  # the origin's own error is reported by the validation that follows
+    origin = Origin(o.lat, o.lon, o.alt)
+    out = dict(data)
+    for key, (geo, enu) in _LATLON_FIELDS.items():
+        if isinstance(data.get(key), list):
+            out[key] = [_resolved(e, f"{key}.{i}", geo, enu, origin, source) for i, e in enumerate(data[key])]
+    return out
+
+
+def _resolved(entry: Any, where: str, geo: str, enu: str, origin: Origin, source: str) -> Any:
+    if not isinstance(entry, dict) or geo not in entry:
+        return entry
+    if enu in entry:
+        raise MissionFileError(f"{source}: field '{where}': give {enu} (metres ENU) or {geo} (degrees), not both")
+    single = geo != "latlon"  # a home or centre is one pair; a target's latlon is a list of them
+    pairs = [entry[geo]] if single else entry[geo]
+    if not isinstance(pairs, list) or not pairs:
+        raise MissionFileError(f"{source}: field '{where}.{geo}': expected a list of [lat, lon] pairs")
+    points = [_local(p, f"{where}.{geo}" + ("" if single else f".{k}"), origin, source) for k, p in enumerate(pairs)]
+    rest = {k: v for k, v in entry.items() if k != geo}
+    return {**rest, enu: points[0] if single else points}
+
+
+def _local(pair: Any, where: str, origin: Origin, source: str) -> list[float]:
+    if (not isinstance(pair, list | tuple) or len(pair) != 2
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in pair)):
+        raise MissionFileError(f"{source}: field '{where}': expected [lat, lon] in degrees, got {pair!r}")
+    lat, lon = float(pair[0]), float(pair[1])
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise MissionFileError(f"{source}: field '{where}': [{lat}, {lon}] is not a latitude in -90..90 and a longitude in -180..180")
+    x, y, _ = origin.to_local(lat, lon, origin.alt)
+    far = math.hypot(x, y)
+    if far > MAX_LATLON_DISTANCE_M:
+        raise MissionFileError(f"{source}: field '{where}': [{lat}, {lon}] is {far / 1000:.0f} km from the origin "
+                               f"({origin.lat}, {origin.lon}); set [origin] where the mission flies")
+    return [round(x, 3), round(y, 3)]
 
 
 @dataclass(frozen=True)

@@ -107,3 +107,12 @@ def test_sys_status_says_the_fence_is_healthy():
     m = Vehicle(VehicleConfig(1, (0.0, 0.0)), lambda t: int(t * 1e6)).msg_sys_status()
     assert m.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_GEOFENCE
     assert not m.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_GEOFENCE  # no fence is claimed either
+
+
+def test_a_scenario_with_a_qgc_plan_flies_from_the_plans_home():
+    """No [origin] in configs/plan-4uav.toml: the agents take the plan's planned home, and so must the sitl."""
+    from pathlib import Path
+
+    cfg = config("--scenario", str(Path(__file__).resolve().parents[2] / "configs" / "plan-4uav.toml"))
+    assert (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt) == (47.397742, 8.545594, 488.0)
+    assert [v.home for v in cfg.vehicles] == [pytest.approx((x, -30.0), abs=0.01) for x in (-60, -20, 20, 60)]
