@@ -8,6 +8,7 @@ reply line per request, every reply has ``ok``::
     {"op": "ping"}      {"op": "status"}
     {"op": "freeze", "uav": 515}    {"op": "thaw", "uav": 515}
     {"op": "crash", "uav": 515, "restart_after_s": 10}
+    {"op": "note", "event": {"kind": "fault", "action": "cut", "uav": 515}}   # shown as an event line
 
 Requests are served by a thread but carried out by the launcher's own loop (``serve``), so
 no process is signalled from two threads and each fault is recorded on the scenario clock.

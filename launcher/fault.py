@@ -30,6 +30,7 @@ this command alike. Exit codes: 0 done, 1 a control interface cannot be reached 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import re
@@ -321,6 +322,17 @@ def _journal(run: Path | None, e: Any) -> None:
         pass
 
 
+NOTE_TIMEOUT_S = 1.0
+
+
+def _note(launcher: Address, e: Any, keys: SimpleKeys | None) -> None:
+    """Tell the launcher what was done, so its event lines show it beside the scenario's.
+    Best effort: the fault is in force whether or not a launcher is there to show it."""
+    with contextlib.suppress(OSError, ValueError):
+        request_sync(launcher[0], launcher[1], signed_now(keys, {"op": "note", "event": event_record(e)}),
+                     timeout=NOTE_TIMEOUT_S)
+
+
 STOP_TRIES = 5
 STOP_REPLY_S = 0.5
 
@@ -397,8 +409,11 @@ def _run(args: argparse.Namespace, at: dict[str, Address], run_dir: Path | None)
     _check_uavs(args, uavs)
     e = _event(args)
     target, req = event_request(e, sysid_map(uavs))
-    reply = _call(at[target], target, req, _keys(args, run_dir))
+    keys = _keys(args, run_dir)
+    reply = _call(at[target], target, req, keys)
     _journal(run_dir, e)
+    if target != "launcher":  # the launcher logs its own (companion) faults already
+        _note(at["launcher"], e, keys)
     if getattr(args, "json", False):
         return json.dumps(reply)
     if target == "medium":

@@ -455,8 +455,10 @@ class RealRun:
             return {"ok": True, "uavs": self.uavs, "frozen": sorted(self.frozen), "crashed": sorted(self.crashed),
                     "pids": {str(u): c.pid for u, c in self.agents.items()},
                     "t": round(self.now(), 3) if self.t0 is not None else None, "control": self.control.gate.status() if self.control is not None else None}
+        if op == "note":
+            return self._note(req.get("event"))
         if op not in ("freeze", "thaw", "crash"):
-            raise ValueError(f"unknown op {op!r} (expected freeze, thaw, crash, status or ping)")
+            raise ValueError(f"unknown op {op!r} (expected freeze, thaw, crash, note, status or ping)")
         uav = req.get("uav")
         if uav not in self.uavs:
             raise ValueError(f"unknown UAV {uav!r}")
@@ -467,6 +469,16 @@ class RealRun:
         t = self.now()
         self._log(f"t={t:.1f}s {op} uav={uav} (uav-fault)")
         return {"ok": True, "t": round(t, 3), "frozen": sorted(self.frozen), "crashed": sorted(self.crashed)}
+
+    def _note(self, event: Any) -> dict:
+        """A fault uav-fault made on the medium or the sitl: an event line like the scenario's
+        (the record itself comes from faults.jsonl with --run, as before)."""
+        if not isinstance(event, dict) or not isinstance(event.get("action"), str):
+            raise ValueError("note: expected an event with an action")
+        t = self.now() if self.t0 is not None else 0.0
+        fields = " ".join(f"{k}={v}" for k, v in event.items() if k not in ("t", "kind", "action") and v is not None)
+        self._log(f"t={t:.1f}s {event['action']} {fields} (uav-fault)".replace("  ", " "))
+        return {"ok": True, "t": round(t, 3)}
 
     def housekeeping(self) -> None:
         """What the loop does every pass besides events: control requests, restarts, pending RTLs."""

@@ -14,7 +14,9 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -77,39 +79,79 @@ class Gcs:
                    for m in self.read(seconds))
 
 
-def test_a_gcs_on_the_advertised_port_sees_every_vehicle_and_commands_only_when_signed(tmp_path: Path) -> None:
-    port = free_udp_port()
-    gcs = Gcs(port)
-    run = tmp_path / "run"
-    proc = subprocess.Popen([str(BIN / "uav-launch"), str(ROOT / "configs" / "quick.toml"), "--out", str(run),
-                             "--no-plots", "--gcs", f"127.0.0.1:{port}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 60
-        while not (gcs.heartbeats >= set(SYSIDS) and set(gcs.positions) >= set(SYSIDS) and (run / "control.json").exists()):
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, f"heartbeats {gcs.heartbeats}, positions {sorted(gcs.positions)}"
-            gcs.read(0.5)
-        assert len({gcs.address[s] for s in SYSIDS}) == len(SYSIDS)  # one stream per vehicle, all on one port
-        origin = Origin(1.2966, 103.7764, 0.0)  # quick.toml's (the default) origin
-        for s in SYSIDS:
-            x, y, _ = origin.to_local(*gcs.positions[s], 0.0)
-            assert abs(x) < 200 and abs(y) < 200, (s, x, y)  # near the scenario's homes and targets
-        info = json.loads((run / "control.json").read_text())
-        assert info["gcs"]["udp"] == ["127.0.0.1", port]
+class Launch:
+    """A uav-launch run of quick.toml streaming to a GCS port, its stderr read as it comes."""
 
-        unsigned = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-        assert not gcs.param_reply(unsigned, 1)  # refused: the vehicle link is signed
-        signed = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-        enable_mavlink_signing(signed, load_single_key(run / "vehicle.key"), link_id=7)
-        assert gcs.param_reply(signed, 1)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
+    def __init__(self, tmp_path: Path) -> None:
+        self.port = free_udp_port()
+        self.gcs = Gcs(self.port)
+        self.run = tmp_path / "run"
+        self.proc = subprocess.Popen([str(BIN / "uav-launch"), str(ROOT / "configs" / "quick.toml"), "--out", str(self.run),
+                                      "--no-plots", "--gcs", f"127.0.0.1:{self.port}"],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.lines.append(line)
+
+    def until(self, pred, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not pred():
+            assert self.proc.poll() is None, "".join(self.lines)
+            assert time.monotonic() < deadline, f"{what}: not within {timeout} s"
+            self.gcs.read(0.3)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
         try:
-            _, err = proc.communicate(timeout=30)
+            self.proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            _, err = proc.communicate()
-        gcs.sock.close()
-    assert f"MAVLink for a ground station: UDP 127.0.0.1:{port}, system IDs 1,2,3,4" in err
+            self.proc.kill()
+            self.proc.wait()
+        self._reader.join(5)
+        self.gcs.sock.close()
+
+
+@pytest.fixture(scope="module")
+def launch(tmp_path_factory) -> Iterator[Launch]:
+    run = Launch(tmp_path_factory.mktemp("gcs"))
+    try:
+        run.until(lambda: (run.run / "control.json").exists(), 60, "control.json")
+        yield run
+    finally:
+        run.stop()
+
+
+def test_a_gcs_on_the_advertised_port_sees_every_vehicle_and_commands_only_when_signed(launch: Launch) -> None:
+    gcs = launch.gcs
+    launch.until(lambda: gcs.heartbeats >= set(SYSIDS) and set(gcs.positions) >= set(SYSIDS), 60,
+                 "every vehicle's HEARTBEAT and position")
+    assert len({gcs.address[s] for s in SYSIDS}) == len(SYSIDS)  # one stream per vehicle, all on one port
+    origin = Origin(1.2966, 103.7764, 0.0)  # quick.toml's (the default) origin
+    for s in SYSIDS:
+        x, y, _ = origin.to_local(*gcs.positions[s], 0.0)
+        assert abs(x) < 200 and abs(y) < 200, (s, x, y)  # near the scenario's homes and targets
+    info = json.loads((launch.run / "control.json").read_text())
+    assert info["gcs"]["udp"] == ["127.0.0.1", launch.port]
+    assert any(f"MAVLink for a ground station: UDP 127.0.0.1:{launch.port}, system IDs 1,2,3,4" in line
+               for line in launch.lines)
+
+    unsigned = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    assert not gcs.param_reply(unsigned, 1)  # refused: the vehicle link is signed
+    signed = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    enable_mavlink_signing(signed, load_single_key(launch.run / "vehicle.key"), link_id=7)
+    assert gcs.param_reply(signed, 1)
+
+
+def test_uav_fault_actions_appear_in_the_launchers_event_lines(launch: Launch) -> None:
+    """Only the scenario's own events scrolled; a fault from uav-fault went unseen in the live view."""
+    r = subprocess.run([str(BIN / "uav-fault"), "--run", str(launch.run), "latency", "30ms", "--uav", "3"],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    launch.until(lambda: any("latency" in line and "uav=3" in line and "(uav-fault)" in line for line in launch.lines),
+                 10, "the launcher's event line of the uav-fault latency")
