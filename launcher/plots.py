@@ -35,8 +35,11 @@ if TYPE_CHECKING:
 
 DPI = 150
 AIRBORNE_M = 10.0  # same threshold as launcher.summary: both UAVs at least this high
-SEPARATION_YMAX_M = 300.0
+SEPARATION_HEADROOM = 1.25  # the separation plot's y-axis: this much above the closest pair's largest distance
 MAX_GRID = 6000  # separation: at most this many time samples
+# PNG compression: level 1 writes the same pixels several times faster than zlib's default 6,
+# for files about a quarter larger (docs/performance.md, Plots)
+PNG_OPTIONS = {"compress_level": 1}
 
 MODE_COLORS = {
     "GROUND": "#d9d9d9",
@@ -51,6 +54,10 @@ _EXTRA_MODE_COLORS = ["#fee391", "#c994c7", "#bcbddc", "#fdd0a2", "#c7e9c0"]
 
 HIGH_COLOR = "#d62728"
 LOW_COLOR = "#1f77b4"
+REPLACEMENT_COLOR = "#000000"
+# UAV colours: tab10 / tab20 without their reds, which are the high-priority target's colour
+_UAV_PALETTE_10 = [c for i, c in enumerate(plt.get_cmap("tab10").colors) if i != 3]  # type: ignore[attr-defined]
+_UAV_PALETTE_20 = [c for i, c in enumerate(plt.get_cmap("tab20").colors) if i not in (6, 7)]  # type: ignore[attr-defined]
 
 
 @dataclass
@@ -106,9 +113,16 @@ def _load(run_dir: Path) -> _Run:
 
 
 def _uav_colors(uavs: list[int]) -> dict[int, Any]:
-    cmap = plt.get_cmap("tab10" if len(uavs) <= 10 else "tab20")
-    n = cmap.N
-    return {u: cmap(i % n) for i, u in enumerate(uavs)}
+    """One colour per UAV, none of them the high-priority target's red."""
+    palette = _UAV_PALETTE_10 if len(uavs) <= len(_UAV_PALETTE_10) else _UAV_PALETTE_20
+    return {u: palette[i % len(palette)] for i, u in enumerate(uavs)}
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """One draw and a fast PNG: the layout is fixed per figure (no tight layout, which draws twice)."""
+    fig.savefig(path, dpi=DPI, pil_kwargs=PNG_OPTIONS)
+    plt.close(fig)
+    return path
 
 
 def _target_name(spec) -> str:
@@ -191,8 +205,38 @@ def _draw_scene_2d(ax, scenario: Scenario | None, handles: list) -> None:
         handles.append(Line2D([], [], marker="^", ls="--", color=LOW_COLOR, markerfacecolor="white", label=lbl))
 
 
-def _paths_2d(run: _Run, scenario: Scenario | None, out: Path) -> Path:
+def _replacements(run: _Run) -> list[tuple[int, int, float, int | None]]:
+    """(replacer, lost UAV, time decided, target) of every replacement in the summary."""
+    out = []
+    for loss in run.summary.get("losses") or []:
+        r = loss.get("replacement")
+        if r and r.get("uav") is not None and r.get("decided_at_s") is not None:
+            out.append((int(r["uav"]), int(loss["uav"]), float(r["decided_at_s"]), r.get("target")))
+    return out
+
+
+def _mark_replacements(ax: Any, run: _Run, handles: list) -> None:
+    """Where each replacer was when it decided to take the lost UAV's target."""
+    found = False
+    for uav, lost, t, target in _replacements(run):
+        tr = run.tracks.get(uav)
+        if tr is None or not len(tr.t):
+            continue
+        i = _at(tr, t)
+        ax.scatter([tr.x[i]], [tr.y[i]], marker="D", s=55, facecolor="white", edgecolor=REPLACEMENT_COLOR, linewidth=1.4, zorder=5.5)
+        what = f"T{target}" if target is not None else f"UAV {lost}'s target"
+        ax.annotate(f"UAV {uav} takes {what} {t:.0f} s", (tr.x[i], tr.y[i]), xytext=(6, -12), textcoords="offset points",
+                    fontsize=7, zorder=6)
+        found = True
+    if found:
+        handles.append(Line2D([], [], marker="D", ls="", markersize=7, markerfacecolor="white", color=REPLACEMENT_COLOR,
+                              label="replacement decided"))
+
+
+def paths_2d_figure(run: _Run, scenario: Scenario | None) -> Any:
+    """The x/y paths figure (not yet saved)."""
     fig, ax = plt.subplots(figsize=(9, 8))
+    fig.subplots_adjust(left=0.08, right=0.72, top=0.95, bottom=0.07)
     colors = _uav_colors(run.uavs)
     handles: list = []
     _draw_scene_2d(ax, scenario, handles)
@@ -219,6 +263,7 @@ def _paths_2d(run: _Run, scenario: Scenario | None, out: Path) -> Path:
             any_cut = True
     if any_cut:
         handles.append(Line2D([], [], marker="X", ls="", markersize=9, color="k", label="link cut"))
+    _mark_replacements(ax, run, handles)
     uav_handles, _ = ax.get_legend_handles_labels()
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x east (m)")
@@ -226,16 +271,17 @@ def _paths_2d(run: _Run, scenario: Scenario | None, out: Path) -> Path:
     ax.set_title(run.title("flight paths (x/y)"))
     ax.grid(True, alpha=0.3)
     ax.legend(handles=uav_handles + handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
-    fig.tight_layout()
-    path = out / "paths_2d.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return fig
+
+
+def _paths_2d(run: _Run, scenario: Scenario | None, out: Path) -> Path:
+    return _save(paths_2d_figure(run, scenario), out / "paths_2d.png")
 
 
 def _paths_3d(run: _Run, scenario: Scenario | None, out: Path) -> Path:
     fig = plt.figure(figsize=(10, 8))
     ax = fig.add_subplot(projection="3d")
+    fig.subplots_adjust(left=0.0, right=0.72, top=0.93, bottom=0.03)
     colors = _uav_colors(run.uavs)
     handles: list = []
     layer = 0.0
@@ -292,11 +338,8 @@ def _paths_3d(run: _Run, scenario: Scenario | None, out: Path) -> Path:
     ax.set_box_aspect((1.0, 1.0, 0.55))
     sub = f"mission layer {layer:g} m, safe altitude {safe:g} m" if layer and safe == safe else ""
     ax.set_title(run.title("flight paths (3D)") + (f"\n{sub}" if sub else ""))
-    ax.legend(handles=uav_handles + handles, loc="upper left", bbox_to_anchor=(1.1, 1.0), fontsize=8, frameon=False)
-    path = out / "paths_3d.png"
-    fig.savefig(path, dpi=DPI, bbox_inches="tight", pad_inches=0.2)
-    plt.close(fig)
-    return path
+    ax.legend(handles=uav_handles + handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, frameon=False)
+    return _save(fig, out / "paths_3d.png")
 
 
 # ---------------------------------------------------------------- separation
@@ -319,13 +362,25 @@ def _grid(run: _Run) -> tuple[np.ndarray, list[int], np.ndarray]:
     return allt, uavs, pos
 
 
-def _separation(run: _Run, out: Path) -> Path:
+def separation_ymax(env: np.ndarray, safe_m: float) -> float:
+    """Top of the separation plot: room above the closest pair's largest distance and above
+    the safe distance, so the line that matters fills the plot whatever the scenario's size
+    (a fixed 0-300 m hid wide scenarios and flattened small ones)."""
+    finite = env[np.isfinite(env)]
+    top = float(finite.max()) if len(finite) else 0.0
+    return SEPARATION_HEADROOM * max(top, safe_m, 1.0)
+
+
+def separation_figure(run: _Run) -> Any:
+    """The same-layer separation figure (not yet saved)."""
     safety = run.param("safety_radius_m", 15.0)
     layer_sep = run.param("layer_separation_m", 10.0)
     t, uavs, pos = _grid(run)
     fig, ax = plt.subplots(figsize=(13, 5))
+    fig.subplots_adjust(left=0.06, right=0.74, top=0.9, bottom=0.11)
     n = len(uavs)
     note = "no same-layer airborne pairs"
+    ymax = separation_ymax(np.zeros(0), 2 * safety)
     if n >= 2:
         i, j = np.triu_indices(n, k=1)
         d = np.hypot(pos[:, i, 0] - pos[:, j, 0], pos[:, i, 1] - pos[:, j, 1])  # (T, P)
@@ -336,7 +391,8 @@ def _separation(run: _Run, out: Path) -> Path:
         pair_min = dinf.min(axis=0)  # (P,)
         env = dinf.min(axis=1)  # (T,) closest pair at each time
         env = np.where(np.isfinite(env), env, np.nan)
-        shown = np.flatnonzero(pair_min < SEPARATION_YMAX_M)
+        ymax = separation_ymax(env, 2 * safety)
+        shown = np.flatnonzero(pair_min < ymax)
         if len(shown):
             segs = [np.column_stack([t, d[:, p]]) for p in shown]
             ax.add_collection(LineCollection(segs, colors="#4c72b0", linewidths=0.5, alpha=0.35, label="UAV pair"))
@@ -347,24 +403,22 @@ def _separation(run: _Run, out: Path) -> Path:
             ax.scatter([t[k]], [env[k]], color=HIGH_COLOR, zorder=5, s=30)
             ax.annotate(f"min {env[k]:.1f} m (UAV {a}-{b}, t={t[k]:.0f} s)", (t[k], env[k]), xytext=(8, 10),
                         textcoords="offset points", fontsize=8, color=HIGH_COLOR)
-            note = f"{len(shown)} of {len(i)} pairs come within {SEPARATION_YMAX_M:g} m"
-        elif np.isfinite(pair_min).any():
-            note = f"no same-layer airborne pair closer than {SEPARATION_YMAX_M:g} m"
+            note = f"{len(shown)} of {len(i)} pairs come within {ymax:.0f} m"
     ax.axhline(2 * safety, color=HIGH_COLOR, ls="--", lw=1.2, label=f"safe distance ({2 * safety:g} m = 2 x safety radius)")
     t0, t1 = run.t_range()
     ax.set_xlim(t0, t1)
-    ax.set_ylim(0, SEPARATION_YMAX_M)
+    ax.set_ylim(0, ymax)
     ax.set_xlabel("scenario time (s)")
     ax.set_ylabel("horizontal separation (m)")
     ax.set_title(run.title(f"same-layer separation (|dz| <= {layer_sep:g} m, both z >= {AIRBORNE_M:g} m)"))
     ax.grid(True, alpha=0.3)
     leg = ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
     leg.set_title(note, prop={"size": 7.0})  # type: ignore[arg-type]  # matplotlib takes a dict of font properties
-    fig.tight_layout()
-    path = out / "separation.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return fig
+
+
+def _separation(run: _Run, out: Path) -> Path:
+    return _save(separation_figure(run), out / "separation.png")
 
 
 # ---------------------------------------------------------------- timeline
@@ -379,7 +433,7 @@ _EVENT_STYLE = {
     "conflict_wait": ("|", "#54278f", 40, "conflict wait", LOWER),
     "claim_yielded": ("1", "#54278f", 50, "claim yielded", LOWER),
     "target_taken": ("o", "#006d2c", 45, "target taken (name)", CENTRE),
-    "self_cut_off": ("*", "#67000d", 110, "self cut-off", UPPER),
+    "self_cut_off": ("*", "#67000d", 110, "self cut-off", LOWER),  # not UPPER: the xN of the UAV's loss is there
     "reconnected": ("P", "#08519c", 50, "reconnected", UPPER),
     "recovery_started": ("<", "#08519c", 30, "recovery started", UPPER),
     "recovery_done": ("d", "#08519c", 40, "recovery done", UPPER),
@@ -423,13 +477,68 @@ def _lost_groups(events: list[dict], gap_s: float) -> list[tuple[int, float, int
     return out
 
 
-def _timeline(run: _Run, scenario: Scenario | None, out: Path) -> Path:
+TIMELINE_WIDTH_IN = 13.0
+TIMELINE_AXES = (0.07, 0.76)  # left, right: the legend takes the rest
+FAULT_LABEL_PT = 7.0
+FAULT_LABEL_LINE_PT = 10.0  # one level of swarm-wide fault labels above the plot
+
+
+class _Marks:
+    """Markers gathered per legend label and drawn with one scatter each (one per event was
+    most of the timeline's cost)."""
+
+    def __init__(self) -> None:
+        self.styles: dict[str, tuple[str, str, float, float]] = {}
+        self.points: dict[str, list[tuple[float, float]]] = defaultdict(list)
+
+    def add(self, label: str, x: float, y: float, marker: str, color: str, size: float, z: float) -> None:
+        self.styles.setdefault(label, (marker, color, size, z))
+        self.points[label].append((x, y))
+
+    def draw(self, ax: Any) -> dict[str, Line2D]:
+        handles = {}
+        for label, (marker, color, size, z) in self.styles.items():
+            xy = np.asarray(self.points[label])
+            ax.scatter(xy[:, 0], xy[:, 1], marker=marker, s=size, color=color, zorder=z, linewidths=1.2)
+            handles[label] = Line2D([], [], marker=marker, ls="", color=color, markersize=np.sqrt(size), label=label)
+        return handles
+
+
+def fault_label_levels(faults: list[tuple[float, str]], t0: float, t1: float, axes_width_in: float) -> list[int]:
+    """A level above the plot for each swarm-wide fault label (sorted by time), so that labels
+    close in time stack instead of overlapping: a label takes the lowest level whose last
+    label ends before it starts (widths estimated from the characters, 0.6 em each)."""
+    per_in = (t1 - t0) / max(axes_width_in, 1e-6)  # data units per inch
+    ends: list[float] = []
+    levels = []
+    for t, text in faults:
+        width = (len(text) + 2) * 0.6 * FAULT_LABEL_PT / 72.0 * per_in
+        level = next((k for k, end in enumerate(ends) if end <= t), len(ends))
+        if level == len(ends):
+            ends.append(t + width)
+        else:
+            ends[level] = t + width
+        levels.append(level)
+    return levels
+
+
+def timeline_figure(run: _Run, scenario: Scenario | None) -> Any:
+    """The modes-and-events timeline figure (not yet saved)."""
     uavs = run.uavs
     row = {u: k for k, u in enumerate(uavs)}
     n = max(len(uavs), 1)
-    fig, ax = plt.subplots(figsize=(13, max(3.5, 0.55 * n + 2.0)))
     t0, t1 = run.t_range()
+    pad = 0.01 * (t1 - t0)
     names = _target_names(scenario)
+    global_faults = sorted((float(e["t"]), str(e.get("action"))) for e in run.events
+                           if e.get("kind") == "fault" and _is_swarm_wide(e))
+    axes_w = TIMELINE_WIDTH_IN * (TIMELINE_AXES[1] - TIMELINE_AXES[0])
+    levels = fault_label_levels(global_faults, t0 - pad, t1 + pad, axes_w)
+    strip_pt = (max(levels) + 1) * FAULT_LABEL_LINE_PT if levels else 0.0
+    height = max(3.5, 0.55 * n + 2.0) + strip_pt / 72.0
+    fig, ax = plt.subplots(figsize=(TIMELINE_WIDTH_IN, height))
+    top = 1.0 - (0.45 + strip_pt / 72.0) / height  # room for the title and the fault labels
+    fig.subplots_adjust(left=TIMELINE_AXES[0], right=TIMELINE_AXES[1], top=top, bottom=0.75 / height)
 
     # mode spans
     modes_seen: list[str] = []
@@ -448,48 +557,31 @@ def _timeline(run: _Run, scenario: Scenario | None, out: Path) -> Path:
     order = [m for m in MODE_COLORS if m in modes_seen] + [m for m in modes_seen if m not in MODE_COLORS]
     handles: list = [Patch(facecolor=colors[m], label=m) for m in order]
 
-    # faults
-    used: dict[str, Line2D] = {}
+    marks = _Marks()
 
-    def mark(u: int, t: float, marker: str, color: str, size: float, label: str, dy: float = 0.0, z: int = 4) -> None:
-        if u not in row:
-            return
-        ax.scatter([t], [row[u] + dy], marker=marker, s=size, color=color, zorder=z, linewidths=1.2)
-        if label not in used:
-            used[label] = Line2D([], [], marker=marker, ls="", color=color, markersize=np.sqrt(size), label=label)
+    def mark(u: int, t: float, marker: str, color: str, size: float, label: str, dy: float = 0.0, z: float = 4) -> None:
+        if u in row:
+            marks.add(label, t, row[u] + dy, marker, color, size, z)
 
-    global_faults = []
     for e in run.events:
-        if e.get("kind") != "fault":
-            continue
-        act, t, fu = e.get("action"), float(e["t"]), e.get("uav")
-        if act == "cut" and fu is not None:
-            mark(int(fu), t, "v", "k", 70, "link cut (fault)", 0.0, 6)
-        elif act == "restore" and fu is not None:
-            mark(int(fu), t, "^", "#2ca02c", 70, "link restored (fault)", 0.0, 6)
-        elif act == "vehicle-link" and fu is not None:
-            mark(int(fu), t, "s", "#8c564b", 40, f"vehicle link {e.get('state', '')}".strip() if e.get("state") else "vehicle link fault", 0.0, 6)
-        elif act == "insert" and fu is not None:
-            mark(int(fu), t, "$+$", "k", 80, "inserted (fault)", 0.0, 6)
-        elif act in ("freeze", "thaw", "crash", "restart") and fu is not None:
-            marker, color = {"freeze": ("$F$", "#1f77b4"), "thaw": ("$T$", "#1f77b4"), "crash": ("X", "#d62728"), "restart": ("P", "#2ca02c")}[act]
-            mark(int(fu), t, marker, color, 70, f"agent {act} (companion fault)", 0.0, 6)
-        elif fu is not None and act in ("latency", "loss"):
-            mark(int(fu), t, "$\\sim$", "#8c564b", 80, f"{act} change (fault)", 0.0, 6)
-        else:
-            global_faults.append((t, str(act)))
-    for t, act in global_faults:
+        if e.get("kind") == "fault" and not _is_swarm_wide(e):
+            _mark_fault(e, mark)
+    for (t, act), level in zip(global_faults, levels, strict=True):
         ax.axvline(t, color="#8c564b", ls=":", lw=1.0, zorder=2)
-        ax.text(t, n - 0.45, f" {act}", rotation=90, va="top", ha="left", fontsize=7, color="#8c564b")
+        ax.annotate(act, (t, 1.0), xycoords=("data", "axes fraction"), xytext=(1, 2 + level * FAULT_LABEL_LINE_PT),
+                    textcoords="offset points", va="bottom", ha="left", fontsize=FAULT_LABEL_PT, color="#8c564b",
+                    annotation_clip=False)
+    used: dict[str, Line2D] = {}
     if global_faults:
         used["swarm-wide fault"] = Line2D([], [], color="#8c564b", ls=":", label="swarm-wide fault")
 
     # detections: on the subject's row, with the number of observers
+    lost_label = "declared lost (xN = observers)"
     for subj, t, count in _lost_groups(run.events, max(run.param("lost_after_s", 4.0), 1.0)):
         if subj not in row:
             continue
-        mark(subj, t, "o", "#6a3d9a", 60, "declared lost (on the subject's row; xN = observers)", UPPER, 5)
-        ax.scatter([t], [row[subj] + UPPER], marker="o", s=20, color="white", zorder=5)
+        mark(subj, t, "o", "#6a3d9a", 60, lost_label, UPPER, 5)
+        mark(subj, t, "o", "white", 20, "_lost_inner", UPPER, 5.1)
         ax.annotate(f"x{count}", (t, row[subj] + UPPER), xytext=(6, 0), textcoords="offset points", va="center",
                     fontsize=7, color="#6a3d9a", zorder=7)
 
@@ -506,22 +598,50 @@ def _timeline(run: _Run, scenario: Scenario | None, out: Path) -> Path:
             tid = int(e["target"])
             ax.annotate(names.get(tid, f"T{tid}"), (t, row[u]), xytext=(6, 0), textcoords="offset points", va="center",
                         fontsize=8, color="#006d2c", fontweight="bold", zorder=7)
+    drawn = marks.draw(ax)
+    drawn.pop("_lost_inner", None)
+    fault_labels = [k for k in drawn if k.endswith("(fault)") or k.startswith(("vehicle link", "agent ", "inserted"))]
+    used = {**{k: drawn[k] for k in fault_labels}, **used, **{k: v for k, v in drawn.items() if k not in fault_labels}}
 
     ax.set_yticks(range(len(uavs)))
     ax.set_yticklabels([f"UAV {u}" for u in uavs])
     ax.set_ylim(n - 0.5, -0.5)
-    pad = 0.01 * (t1 - t0)
     ax.set_xlim(t0 - pad, t1 + pad)
     ax.set_xlabel("scenario time (s)")
-    ax.set_title(run.title("modes and events per UAV"))
+    ax.set_title(run.title("modes and events per UAV"), pad=4 + strip_pt)
     ax.grid(True, axis="x", alpha=0.3)
     handles += list(used.values())
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
-    fig.tight_layout()
-    path = out / "timeline.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return fig
+
+
+def _is_swarm_wide(e: dict) -> bool:
+    """A fault on the whole swarm (a partition, a heal, latency or loss of every link): a line, not a row's marker."""
+    act, fu = e.get("action"), e.get("uav")
+    per_uav = ("cut", "restore", "vehicle-link", "insert", "freeze", "thaw", "crash", "restart", "latency", "loss")
+    return not (fu is not None and act in per_uav)
+
+
+def _mark_fault(e: dict, mark: Any) -> None:
+    """One UAV's fault as a marker on its row."""
+    act, t, u = e.get("action"), float(e["t"]), int(e["uav"])
+    if act == "cut":
+        mark(u, t, "v", "k", 70, "link cut (fault)", 0.0, 6)
+    elif act == "restore":
+        mark(u, t, "^", "#2ca02c", 70, "link restored (fault)", 0.0, 6)
+    elif act == "vehicle-link":
+        mark(u, t, "s", "#8c564b", 40, f"vehicle link {e.get('state', '')}".strip() if e.get("state") else "vehicle link fault", 0.0, 6)
+    elif act == "insert":
+        mark(u, t, "$+$", "k", 80, "inserted (fault)", 0.0, 6)
+    elif act in ("freeze", "thaw", "crash", "restart"):
+        marker, color = {"freeze": ("$F$", "#1f77b4"), "thaw": ("$T$", "#1f77b4"), "crash": ("X", "#d62728"), "restart": ("P", "#2ca02c")}[act]
+        mark(u, t, marker, color, 70, f"agent {act} (companion fault)", 0.0, 6)
+    else:
+        mark(u, t, "$\\sim$", "#8c564b", 80, f"{act} change (fault)", 0.0, 6)
+
+
+def _timeline(run: _Run, scenario: Scenario | None, out: Path) -> Path:
+    return _save(timeline_figure(run, scenario), out / "timeline.png")
 
 
 # ---------------------------------------------------------------- entry point
