@@ -37,9 +37,6 @@ DPI = 150
 AIRBORNE_M = 10.0  # same threshold as launcher.summary: both UAVs at least this high
 SEPARATION_HEADROOM = 1.25  # the separation plot's y-axis: this much above the closest pair's largest distance
 MAX_GRID = 6000  # separation: at most this many time samples
-# PNG compression: level 1 writes the same pixels several times faster than zlib's default 6,
-# for files about a quarter larger (docs/performance.md, Plots)
-PNG_OPTIONS = {"compress_level": 1}
 
 MODE_COLORS = {
     "GROUND": "#d9d9d9",
@@ -119,8 +116,8 @@ def _uav_colors(uavs: list[int]) -> dict[int, Any]:
 
 
 def _save(fig: Any, path: Path) -> Path:
-    """One draw and a fast PNG: the layout is fixed per figure (no tight layout, which draws twice)."""
-    fig.savefig(path, dpi=DPI, pil_kwargs=PNG_OPTIONS)
+    """One draw: the layout is fixed per figure (a tight layout or a tight bounding box draws twice)."""
+    fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
 
