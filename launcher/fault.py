@@ -322,7 +322,7 @@ def _journal(run: Path | None, e: Any) -> None:
         pass
 
 
-NOTE_TIMEOUT_S = 1.0
+NOTE_TIMEOUT_S = 3.0  # the launcher serves requests from its loop, which polls every 0.1 s
 
 
 def _note(launcher: Address, e: Any, keys: SimpleKeys | None) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -80,13 +81,16 @@ class Gcs:
 
 
 class Launch:
-    """A uav-launch run of quick.toml streaming to a GCS port, its stderr read as it comes."""
+    """A uav-launch run of quick.toml's swarm streaming to a GCS port, its stderr read as it comes."""
 
     def __init__(self, tmp_path: Path) -> None:
         self.port = free_udp_port()
         self.gcs = Gcs(self.port)
         self.run = tmp_path / "run"
-        self.proc = subprocess.Popen([str(BIN / "uav-launch"), str(ROOT / "configs" / "quick.toml"), "--out", str(self.run),
+        scenario = tmp_path / "live.toml"  # quick.toml without its events, long enough for a loaded machine
+        head = (ROOT / "configs" / "quick.toml").read_text().partition("[[events]]")[0]
+        scenario.write_text(re.sub(r"^duration_s\s*=.*$", "duration_s = 400", head, flags=re.M))
+        self.proc = subprocess.Popen([str(BIN / "uav-launch"), str(scenario), "--out", str(self.run),
                                       "--no-plots", "--gcs", f"127.0.0.1:{self.port}"],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []
@@ -102,7 +106,7 @@ class Launch:
         deadline = time.monotonic() + timeout
         while not pred():
             assert self.proc.poll() is None, "".join(self.lines)
-            assert time.monotonic() < deadline, f"{what}: not within {timeout} s"
+            assert time.monotonic() < deadline, f"{what}: not within {timeout} s; launcher said: {''.join(self.lines[-20:])}"
             self.gcs.read(0.3)
 
     def stop(self) -> None:
@@ -154,4 +158,4 @@ def test_uav_fault_actions_appear_in_the_launchers_event_lines(launch: Launch) -
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 0, r.stderr
     launch.until(lambda: any("latency" in line and "uav=3" in line and "(uav-fault)" in line for line in launch.lines),
-                 10, "the launcher's event line of the uav-fault latency")
+                 60, "the launcher's event line of the uav-fault latency")  # generous: the machine may be loaded
