@@ -70,3 +70,11 @@ def test_fault_without_a_swarm_suggests_run() -> None:
                        text=True, timeout=30)
     assert r.returncode == 1
     assert f"cannot reach the medium at 127.0.0.1:{port}" in r.stderr and "--run RUN_DIR" in r.stderr
+
+
+def test_fault_on_a_run_that_has_ended_says_so(tmp_path: Path) -> None:
+    port = free_udp_port()
+    (tmp_path / "control.json").write_text(json.dumps({"medium": {"control": ["127.0.0.1", port]}}))
+    r = subprocess.run([str(BIN / "uav-fault"), "--run", str(tmp_path), "status"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1
+    assert f"cannot reach the medium at 127.0.0.1:{port}" in r.stderr and "has that run ended?" in r.stderr
