@@ -32,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="random seed of the radio (default: the scenario's)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     default_gcs = os.environ.get(GCS_ENV) or GCS_DEFAULT
-    p.add_argument("--gcs", type=gcs_address, default=gcs_address(default_gcs), metavar="HOST:PORT|off",
+    p.add_argument("--gcs", type=gcs_address, default=None, metavar="HOST:PORT|off",
                    help=f"real mode: every vehicle's MAVLink stream (all system IDs) to this UDP address, where a "
                         f"ground station listens; commands back must be signed with the run's vehicle.key "
                         f"(default {default_gcs}, from ${GCS_ENV} when set, else {GCS_DEFAULT})")
@@ -60,7 +60,14 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.gcs is None:  # not given: $UAV_LAUNCH_GCS, else where ground stations listen
+        value = os.environ.get(GCS_ENV) or GCS_DEFAULT
+        try:
+            args.gcs = gcs_address(value)
+        except argparse.ArgumentTypeError as exc:
+            parser.error(f"${GCS_ENV}={value!r}: {exc}")
     mode = "virtual" if args.virtual else "real"
     out = args.out or Path("runs") / f"{args.scenario.stem}-{mode}"
     try:

@@ -78,3 +78,12 @@ def test_fault_on_a_run_that_has_ended_says_so(tmp_path: Path) -> None:
     r = subprocess.run([str(BIN / "uav-fault"), "--run", str(tmp_path), "status"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 1
     assert f"cannot reach the medium at 127.0.0.1:{port}" in r.stderr and "has that run ended?" in r.stderr
+
+
+def test_a_bad_gcs_default_from_the_environment_is_a_usage_error(monkeypatch, capsys) -> None:
+    from launcher import cli
+
+    monkeypatch.setenv("UAV_LAUNCH_GCS", "bogus")
+    with pytest.raises(SystemExit) as exc:
+        cli.main([str(Path(__file__).resolve().parents[2] / "configs" / "quick.toml")])
+    assert exc.value.code == 2 and "$UAV_LAUNCH_GCS='bogus'" in capsys.readouterr().err
