@@ -9,6 +9,7 @@ wall clock itself, as a real GPS would give.
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import logging
 import random
 import time
@@ -41,6 +42,13 @@ class ServerConfig:
 
     def tcp_port(self, index: int) -> int:
         return self.base_port + 10 * index
+
+    def udp_bind(self) -> str:
+        """Where the vehicles' UDP sockets bind: ``bind``, unless a ground station elsewhere
+        must be reached from a loopback-bound socket, which the kernel refuses."""
+        if self.gcs is not None and _is_loopback(self.bind) and not _is_loopback(self.gcs[0]):
+            return "0.0.0.0"
+        return self.bind
 
     def udp_out(self, index: int) -> tuple[str, int] | None:
         """Where vehicle ``index`` streams: the ground station's one port, else the port scheme's own."""
@@ -94,7 +102,7 @@ class Swarm:
         link.tcp_port = server.sockets[0].getsockname()[1]
         out = cfg.udp_out(index)
         if out is not None:
-            transport, _ = await loop.create_datagram_endpoint(lambda: UdpEndpoint(link), local_addr=(cfg.bind, 0))
+            transport, _ = await loop.create_datagram_endpoint(lambda: UdpEndpoint(link), local_addr=(cfg.udp_bind(), 0))
             self._udp.append(transport)
             link.udp = transport
             link.udp_peers.append(out)
@@ -164,6 +172,13 @@ class Swarm:
             "sim_time_s": round(self.sim_time, 3),
             "vehicles": [link.status() for link in self.links],
         }
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
 
 
 def _hostport(addr: tuple[str, int]) -> str:

@@ -116,3 +116,11 @@ def test_a_scenario_with_a_qgc_plan_flies_from_the_plans_home():
     cfg = config("--scenario", str(Path(__file__).resolve().parents[2] / "configs" / "plan-4uav.toml"))
     assert (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt) == (47.397742, 8.545594, 488.0)
     assert [v.home for v in cfg.vehicles] == [pytest.approx((x, -30.0), abs=0.01) for x in (-60, -20, 20, 60)]
+
+
+def test_a_gcs_on_another_host_is_reached_from_a_socket_that_can_reach_it():
+    """A UDP socket bound to 127.0.0.1 cannot send to another host; a loopback GCS keeps the loopback bind."""
+    assert config("--gcs", "127.0.0.1:14550").udp_bind() == "127.0.0.1"
+    assert config("--gcs", "192.0.2.7:14550").udp_bind() == "0.0.0.0"
+    assert config("--gcs", "192.0.2.7:14550", "--bind", "10.0.0.2").udp_bind() == "10.0.0.2"
+    assert config("--count", "2").udp_bind() == "127.0.0.1"
