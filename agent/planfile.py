@@ -1,4 +1,5 @@
-"""QGroundControl ``.plan`` files as mission targets: the mission a user planned in a ground station.
+"""QGroundControl ``.plan`` files (and Mission Planner's ``.waypoints``) as mission targets: the
+mission a user planned in a ground station.
 
 A scenario or mission TOML names the plan in a ``[plan]`` table; its mission items become
 ``[[targets]]`` in degrees (``latlon``), which ``agent.protocol.mission`` turns into ENU metres:
@@ -18,6 +19,10 @@ camera commands, fence polygons, rally points) is an error that names the item, 
 leaving it out would fly a different mission than the one planned. Altitudes are not used:
 every UAV flies its own layer. Without an ``[origin]`` in the TOML, the plan's planned home
 position is the origin.
+
+Mission Planner's ``.waypoints`` files (the ``QGC WPL 110`` text format) are read the same
+way: line 0 is the home (the origin unless the TOML has one), and each following line is an
+item numbered by its index, as Mission Planner's list shows it.
 """
 from __future__ import annotations
 
@@ -64,11 +69,13 @@ def merge_plan(raw: dict[str, Any], base: Path, where: str) -> dict[str, Any]:
         raise MissionFileError(_format_validation(where, err).replace("field '", "field 'plan.")) from None
     path = plan_path(spec, base, where)
     try:
-        plan = json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        plan = waypoints_plan(text, str(path)) if text.startswith("QGC WPL") else json.loads(text)
     except FileNotFoundError:
         raise MissionFileError(f"{where}: field 'plan.file': {path}: file not found") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise MissionFileError(f"{where}: field 'plan.file': {path}: not a readable .plan (JSON) file: {err}") from None
+        raise MissionFileError(f"{where}: field 'plan.file': {path}: not a readable .plan (JSON) or .waypoints "
+                               f"(QGC WPL 110) file: {err}") from None
     found = plan_mission(plan, spec, str(path))
     out = {k: v for k, v in raw.items() if k != "plan"}
     out["targets"] = list(raw.get("targets", [])) + found["targets"]
@@ -76,6 +83,29 @@ def merge_plan(raw: dict[str, Any], base: Path, where: str) -> dict[str, Any]:
     if "origin" not in raw and found["origin"] is not None:
         out["origin"] = found["origin"]
     return out
+
+
+def waypoints_plan(text: str, where: str) -> dict[str, Any]:
+    """A ``QGC WPL 110`` file (Mission Planner's .waypoints) as the .plan structure: line 0 the
+    planned home, every other line a simple item numbered by its index."""
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    if lines[0].split()[:3] != ["QGC", "WPL", "110"]:
+        raise MissionFileError(f"{where}: line 1: expected the header 'QGC WPL 110', got {lines[0]!r}")
+    items, home = [], None
+    for k, line in enumerate(lines[1:], start=2):
+        cols = line.split("\t") if "\t" in line else line.split()
+        try:
+            index, frame, command = int(cols[0]), int(cols[2]), int(cols[3])
+            params = [float(v) for v in cols[4:11]]
+        except (ValueError, IndexError):
+            raise MissionFileError(f"{where}: line {k}: expected 12 tab-separated fields "
+                                   "(index, current, frame, command, 4 params, lat, lon, alt, autocontinue)") from None
+        if index == 0:
+            home = params[4:7]
+            continue
+        items.append({"type": "SimpleItem", "command": command, "frame": frame, "doJumpId": index, "params": params})
+    return {"fileType": "Plan", "mission": {"items": items, "plannedHomePosition": home},
+            "geoFence": {}, "rallyPoints": {}}
 
 
 def plan_mission(plan: Any, spec: PlanSpec, where: str) -> dict[str, Any]:

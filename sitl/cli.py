@@ -143,10 +143,17 @@ def _scenario_toml(data: dict[str, Any], base: Path) -> tuple[Origin | None, lis
 
 
 def _plan_home(plan: Any, base: Path) -> dict[str, float] | None:
-    """The planned home position of a [plan] table's .plan file, as {lat, lon, alt}."""
+    """The planned home position of a [plan] table's file, as {lat, lon, alt}: a QGroundControl
+    .plan's plannedHomePosition, or line 0 of Mission Planner's .waypoints (QGC WPL 110)."""
     if not isinstance(plan, dict) or "file" not in plan:
         return None
-    home = json.loads((base / str(plan["file"])).read_text(encoding="utf-8"))["mission"]["plannedHomePosition"]
+    path = Path(str(plan["file"]))
+    text = (path if path.is_absolute() else base / path).read_text(encoding="utf-8")
+    if text.startswith("QGC WPL"):
+        row = next(r.split() for r in text.splitlines()[1:] if r.split() and r.split()[0] == "0")
+        home = [float(v) for v in row[8:11]]
+    else:
+        home = json.loads(text)["mission"]["plannedHomePosition"]
     return {"lat": float(home[0]), "lon": float(home[1]), "alt": float(home[2]) if len(home) > 2 else 0.0}
 
 

@@ -124,3 +124,11 @@ def test_a_gcs_on_another_host_is_reached_from_a_socket_that_can_reach_it():
     assert config("--gcs", "192.0.2.7:14550").udp_bind() == "0.0.0.0"
     assert config("--gcs", "192.0.2.7:14550", "--bind", "10.0.0.2").udp_bind() == "10.0.0.2"
     assert config("--count", "2").udp_bind() == "127.0.0.1"
+
+
+def test_a_scenario_with_mission_planner_waypoints_flies_from_its_home_line(tmp_path):
+    (tmp_path / "a.waypoints").write_text("QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t47.39\t8.54\t488\t1\n"
+                                          "1\t0\t3\t16\t0\t0\t0\t0\t47.391\t8.54\t30\t1\n")
+    (tmp_path / "m.toml").write_text('[plan]\nfile = "a.waypoints"\n\n[[uavs]]\nid = 1\nhome = [0, 0]\n')
+    cfg = config("--scenario", str(tmp_path / "m.toml"))
+    assert (cfg.origin.lat, cfg.origin.lon, cfg.origin.alt) == (47.39, 8.54, 488.0)

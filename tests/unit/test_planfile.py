@@ -164,3 +164,23 @@ def test_the_example_plan_scenario_flies_and_its_run_directory_reads_alone(tmp_p
     assert loss["target"] == 2 and loss["replacement"] is not None and loss["replacement"]["target"] == 2
     again = load_scenario(tmp_path / "run" / "scenario.toml")  # the copy finds its plan beside it
     assert [t.id for t in again.mission_file.targets] == [2, 3, 4, 5]
+
+
+def test_a_mission_planner_waypoints_file_is_read_as_a_plan(tmp_path: Path) -> None:
+    """Mission Planner saves QGC WPL 110 text: line 0 is home, the rest items by index."""
+    rows = [(0, 1, 0, 16, 0, *HOME, 488), (1, 0, 3, 22, 0, *HOME, 30), (2, 0, 3, 16, 0, *north_east(100, 0), 30),
+            (3, 0, 3, 18, 30, *north_east(0, 80), 30), (4, 0, 3, 20, 0, 0.0, 0.0, 0)]
+    lines = ["QGC WPL 110"] + ["\t".join(str(v) for v in (i, cur, frame, cmd, 0, 0, p3, 0, lat, lon, alt, 1))
+                               for i, cur, frame, cmd, p3, lat, lon, alt in rows]
+    (tmp_path / "area.waypoints").write_text("\n".join(lines) + "\n")
+    path = tmp_path / "mission.toml"
+    path.write_text('[plan]\nfile = "area.waypoints"\npriorities = { 2 = 1 }\n' + UAVS.replace("target = 4", "target = 3"))
+    mf = read_mission_file(path)
+    t = {x.id: x for x in mf.targets}
+    assert sorted(t) == [2, 3] and t[2].priority == 1 and t[3].priority == 3
+    assert t[2].points[0] == pytest.approx((0.0, 100.0), abs=0.01)
+    assert t[3].mode.value == "orbit" and t[3].radius_m == 30.0
+    assert (mf.origin.lat, mf.origin.lon, mf.origin.alt) == (HOME[0], HOME[1], 488.0)
+    (tmp_path / "area.waypoints").write_text("QGC WPL 110\n1\t0\t3\n")
+    with pytest.raises(MissionFileError, match="line 2: expected 12 tab-separated fields"):
+        read_mission_file(path)
