@@ -2,14 +2,27 @@
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
-import shutil
 import sys
 import time
 from pathlib import Path
 
 from agent.protocol.mission import MissionFileError
 from launcher.scenario import load_scenario
+
+GCS_DEFAULT = "127.0.0.1:14550"  # where QGroundControl, Mission Planner and MAVProxy listen by default
+GCS_ENV = "UAV_LAUNCH_GCS"  # the default of --gcs, e.g. "off" in a test suite or on a shared machine
+
+
+def gcs_address(text: str) -> tuple[str, int] | None:
+    """--gcs: HOST:PORT, or "off"."""
+    if text.strip().lower() == "off":
+        return None
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f'expected HOST:PORT or "off", got {text!r}')
+    return host, int(port)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,11 +42,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sitl-options", metavar="OPTIONS", default="",
                    help='more uav-sitl options, one string after "=", e.g. --sitl-options="--arducopter-like '
                         '--ready-after-s 5 --gps-offset -1.2,-1.2,-2.2" (docs/sitl.md)')
+    default_gcs = os.environ.get(GCS_ENV) or GCS_DEFAULT
+    p.add_argument("--gcs", type=gcs_address, default=None, metavar="HOST:PORT|off",
+                   help=f"real mode: every vehicle's MAVLink stream (all system IDs) to this UDP address, where a "
+                        f"ground station listens; commands back must be signed with the run's vehicle.key "
+                        f"(default {default_gcs}, from ${GCS_ENV} when set, else {GCS_DEFAULT})")
     return p
 
 
 def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = True) -> dict:
-    from launcher.rundir import write_run
+    from launcher.rundir import copy_scenario, write_run
     from launcher.summary import summarize
     from launcher.virtual import VirtualSwarm
 
@@ -44,7 +62,7 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
     wall = time.perf_counter() - t0
     summary = summarize(scn, "virtual", swarm.seed, rec.events, rec.telemetry, wall, separation=swarm.separation)
     write_run(out, summary, rec.events, rec.telemetry)
-    shutil.copyfile(scenario_path, out / "scenario.toml")  # uav-report re-renders from it, as in real mode
+    copy_scenario(scenario_path, out)  # uav-report re-renders from it, as in real mode
     if plots:
         from launcher.plots import render_all
 
@@ -53,7 +71,14 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.gcs is None:  # not given: $UAV_LAUNCH_GCS, else where ground stations listen
+        value = os.environ.get(GCS_ENV) or GCS_DEFAULT
+        try:
+            args.gcs = gcs_address(value)
+        except argparse.ArgumentTypeError as exc:
+            parser.error(f"${GCS_ENV}={value!r}: {exc}")
     mode = "virtual" if args.virtual else "real"
     if args.autopilot == "arducopter" and args.virtual:
         print("uav-launch: --autopilot arducopter flies real firmware: it cannot run with --virtual", file=sys.stderr)
@@ -80,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"uav-launch: {err}", file=sys.stderr)
                 return 2
             summary = run_real(args.scenario, out, args.seed, not args.no_plots, arducopter=setup,
-                               sitl_options=sitl_options)
+                               sitl_options=sitl_options, gcs=args.gcs)
     except MissionFileError as err:
         print(f"uav-launch: {err}", file=sys.stderr)
         return 2

@@ -45,7 +45,7 @@ from launcher.live import LiveView
 from launcher.medium import DEFAULT_CONTROL as MEDIUM_CONTROL
 from launcher.medium import sysid_map
 from launcher.procs import Child, ChildCrashed, Supervisor, free_port, free_port_block, prefer_port
-from launcher.rundir import TelemetryRow, write_run
+from launcher.rundir import TelemetryRow, copy_scenario, write_run
 from launcher.scenario import CrashEvent, EndEvent, FreezeEvent, InsertEvent, Scenario, VehicleLinkEvent, load_scenario
 from launcher.separation import REAL_RATE_HZ, SeparationMeter
 from launcher.summary import summarize
@@ -170,8 +170,11 @@ class RealRun:
     """One real-mode run: its children, ports, clock and records."""
 
     def __init__(self, scn: Scenario, out: Path, seed: int, view: LiveView | None = None,
-                 arducopter: ArduPilotSetup | None = None, sitl_options: list[str] | None = None) -> None:
+                 arducopter: ArduPilotSetup | None = None, sitl_options: list[str] | None = None,
+                 gcs: tuple[str, int] | None = None) -> None:
         self.scn = scn
+        # where every vehicle's UDP stream goes for a ground station; None: no stream (not built for ArduCopter runs)
+        self.gcs = gcs if arducopter is None else None
         self.mf = scn.mission_file
         self.sitl_options = list(sitl_options or [])
         self.sitl_ready_s = check_sitl_options(self.sitl_options, len(self.mf.uavs))  # the slowest vehicle's readiness, s
@@ -233,6 +236,7 @@ class RealRun:
         self._retry(self._start_medium, self.ports.move_medium)
         self._start_control()
         self._write_control()
+        self._announce_gcs()
         for u in self.uavs:
             if u not in self.scn.inserted:
                 self.start_agent(u)
@@ -296,12 +300,22 @@ class RealRun:
             "agents": {str(u): {"heartbeat": [HOST, p.heartbeat[u]], "status": [HOST, p.status[u]]} for u in self.uavs},
             "launcher": {"control": [HOST, p.launcher_control]},
             "launcher_pid": os.getpid(),
+            "gcs": None if self.gcs is None else {"udp": list(self.gcs), "vehicle_key": str(self.vehicle_key)},
         }
         if self.fleet is not None:  # no uav-sitl: the vehicles are ArduCopter SITL processes
             del info["sitl"]
             info["arducopter"] = {"binary": str(self.fleet.setup.binary), "serial0_base_port": self.fleet.base,
                                   "agent_ports": [self.fleet.agent_port(i) for i in range(len(self.uavs))]}
         (self.out / "control.json").write_text(json.dumps(info, indent=2) + "\n")
+
+    def _announce_gcs(self) -> None:
+        """Tell the user where a ground station sees the swarm, and how to connect one."""
+        if self.gcs is None:
+            return
+        host, port = self.gcs
+        ids = ",".join(str(self.sysids[u]) for u in self.uavs)
+        self._log(f"MAVLink for a ground station: UDP {host}:{port}, system IDs {ids} (QGroundControl listens there; "
+                  f"mavproxy.py --master=udpin:{host}:{port}); commands need signing with {self.vehicle_key}")
 
     def _start_control(self) -> None:
         """The launcher's control socket (uav-fault freeze/thaw/crash); another port if ours was taken meanwhile."""
@@ -318,7 +332,8 @@ class RealRun:
         argv = [_bin("uav-sitl"), "--ids", ",".join(str(self.sysids[u]) for u in self.uavs), f"--homes={homes}",
                 f"--origin={o.lat},{o.lon},{o.alt}", "--base-port", str(self.ports.sitl_base),
                 "--control", f"{HOST}:{self.ports.sitl_control}", "--tlog-dir", str(self.out / "tlogs"),
-                "--boot-delay", str(BOOT_DELAY_S), "--no-udp", "--seed", str(self.seed),
+                "--boot-delay", str(BOOT_DELAY_S), "--seed", str(self.seed),
+                *(["--gcs", f"{self.gcs[0]}:{self.gcs[1]}"] if self.gcs else ["--no-udp"]),
                 "--signing-key", str(self.vehicle_key), "--control-key", str(self.swarm_key)]
         argv += [f"--param={name}={value}" for name, value in SITL_PARAMS.items()]
         argv += self.sitl_options
@@ -510,8 +525,10 @@ class RealRun:
             return {"ok": True, "uavs": self.uavs, "frozen": sorted(self.frozen), "crashed": sorted(self.crashed),
                     "pids": {str(u): c.pid for u, c in self.agents.items()},
                     "t": round(self.now(), 3) if self.t0 is not None else None, "control": self.control.gate.status() if self.control is not None else None}
+        if op == "note":
+            return self._note(req.get("event"))
         if op not in ("freeze", "thaw", "crash"):
-            raise ValueError(f"unknown op {op!r} (expected freeze, thaw, crash, status or ping)")
+            raise ValueError(f"unknown op {op!r} (expected freeze, thaw, crash, note, status or ping)")
         uav = req.get("uav")
         if uav not in self.uavs:
             raise ValueError(f"unknown UAV {uav!r}")
@@ -522,6 +539,16 @@ class RealRun:
         t = self.now()
         self._log(f"t={t:.1f}s {op} uav={uav} (uav-fault)")
         return {"ok": True, "t": round(t, 3), "frozen": sorted(self.frozen), "crashed": sorted(self.crashed)}
+
+    def _note(self, event: Any) -> dict:
+        """A fault uav-fault made on the medium or the sitl: an event line like the scenario's
+        (the record itself comes from faults.jsonl with --run, as before)."""
+        if not isinstance(event, dict) or not isinstance(event.get("action"), str):
+            raise ValueError("note: expected an event with an action")
+        t = self.now() if self.t0 is not None else 0.0
+        fields = " ".join(f"{k}={v}" for k, v in event.items() if k not in ("t", "kind", "action") and v is not None)
+        self._log(f"t={t:.1f}s {event['action']} {fields} (uav-fault)".replace("  ", " "))
+        return {"ok": True, "t": round(t, 3)}
 
     def housekeeping(self) -> None:
         """What the loop does every pass besides events: control requests, restarts, pending RTLs."""
@@ -772,21 +799,22 @@ def _on_sigterm(signum, frame) -> None:
 
 
 def run_real(scenario_path: Path, out: Path, seed: int | None, plots: bool = True,
-             arducopter: ArduPilotSetup | None = None, sitl_options: list[str] | None = None) -> dict:
+             arducopter: ArduPilotSetup | None = None, sitl_options: list[str] | None = None,
+             gcs: tuple[str, int] | None = None) -> dict:
     """Run the scenario with real processes; write the run directory and return its summary.
 
     ``arducopter``: fly ArduCopter SITL processes (one per UAV) instead of uav-sitl.
     ``sitl_options``: more uav-sitl options (its ArduCopter habits, GPS clock offsets).
+    ``gcs``: the UDP address every vehicle's MAVLink stream goes to, for a ground station.
     """
     scn = load_scenario(scenario_path)
     seed = scn.mission_file.seed if seed is None else seed
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(scenario_path, out / "scenario.toml")
+    copy_scenario(scenario_path, out)
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     wall0 = time.perf_counter()
     view = LiveView(scn.name, scn.mission_file.duration_s)
     try:
-        run = RealRun(scn, out, seed, view, arducopter, sitl_options)
+        run = RealRun(scn, out, seed, view, arducopter, sitl_options, gcs=gcs)
     except (LaunchError, ArduPilotError) as err:
         signal.signal(signal.SIGTERM, old)
         print(f"uav-launch: {err}", file=sys.stderr)
