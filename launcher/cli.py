@@ -35,9 +35,9 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
     write_run(out, summary, rec.events, rec.telemetry)
     shutil.copyfile(scenario_path, out / "scenario.toml")  # uav-report re-renders from it, as in real mode
     if plots:
-        from launcher.plots import render_all
+        from launcher.rundir import render_plots
 
-        render_all(out, scn)
+        render_plots(out, scn)
     return summary
 
 

@@ -675,7 +675,7 @@ def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, plots: bool) -
             "sitl_clock_minus_wall_s": {"min": min(offs), "max": max(offs), "samples": offs} if offs else None}
     (run.out / "run.json").write_text(json.dumps(info, indent=2) + "\n")
     if plots:
-        from launcher.plots import render_all
+        from launcher.rundir import render_plots
 
-        render_all(run.out, scn)
+        render_plots(run.out, scn)
     return summary

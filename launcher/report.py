@@ -56,11 +56,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     summary = json.loads(f.read_text())
     if not args.no_plots:
-        from launcher.plots import render_all
+        from launcher.rundir import render_plots
         from launcher.scenario import load_scenario
 
         scn_file = args.run_dir / "scenario.toml"
-        render_all(args.run_dir, load_scenario(scn_file) if scn_file.exists() else None)
+        render_plots(args.run_dir, load_scenario(scn_file) if scn_file.exists() else None)
     print_summary(summary, args.run_dir)
     return 0
 

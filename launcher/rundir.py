@@ -3,8 +3,14 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+if TYPE_CHECKING:
+    from launcher.scenario import Scenario
+
+PLOTS_MISSING = "plots skipped: matplotlib is not installed (pip install 'uav-swarm[plots]')"
 
 
 class TelemetryRow(NamedTuple):
@@ -49,3 +55,18 @@ def read_run(run: Path) -> tuple[dict[str, Any], list[dict], list[TelemetryRow]]
             telemetry.append(TelemetryRow(float(t), int(uav), float(x), float(y), float(z), float(vx), float(vy), float(vz),
                                           mode, int(target)))
     return summary, events, telemetry
+
+
+def render_plots(run_dir: Path, scenario: Scenario | None) -> bool:
+    """The run's PNGs, where the ``plots`` extra is installed. Without matplotlib (the image, a
+    companion computer) the run directory is complete but for them, and one line says why:
+    a missing plotting library must not fail a run that has flown."""
+    try:
+        from launcher.plots import render_all
+    except ModuleNotFoundError as exc:
+        if exc.name is None or exc.name.split(".")[0] != "matplotlib":
+            raise
+        print(PLOTS_MISSING, file=sys.stderr)
+        return False
+    render_all(run_dir, scenario)
+    return True
