@@ -12,11 +12,21 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+import time
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-from agent.transport.addresses import DEFAULT_PEERS, EndpointError, parse_hostport, parse_peers
+from agent.transport.addresses import (
+    DEFAULT_PEERS,
+    EndpointError,
+    PeerSpec,
+    Resolver,
+    lookup_ipv4,
+    parse_hostport,
+    parse_peers,
+    resolve_peers,
+)
 from mavkit.errors import UsageError
 
 if TYPE_CHECKING:  # the daemon is imported late: --help and usage errors stay fast
@@ -150,6 +160,22 @@ def parse_options(argv: list[str] | None) -> tuple[argparse.Namespace, DaemonOpt
     return args, opts
 
 
+RESOLVE_WAIT_S = 30.0  # how long a peer's name may take to appear (a container started together with ours)
+
+
+def resolve_named_peers(peers: PeerSpec, wait_s: float = RESOLVE_WAIT_S, resolve: Resolver = lookup_ipv4) -> PeerSpec:
+    """Look up the peers' host names once, before the transport opens, asking again for up to
+    ``wait_s``: a Compose service's name resolves only once its container has started."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return resolve_peers(peers, resolve) if peers.names else peers
+        except EndpointError:
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(0.5)
+
+
 def _log_stream(path: str | None) -> TextIO:
     if path is None:
         return sys.stderr
@@ -180,6 +206,11 @@ def main(argv: list[str] | None = None) -> int:
         stream = _log_stream(args.log_file)
     except UsageError as exc:
         print(f"uav-agent: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        opts.peers = resolve_named_peers(opts.peers)
+    except EndpointError as exc:
+        print(f"uav-agent: error: --peers: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
     from agent import log as agent_logging

@@ -50,7 +50,7 @@ def run(tmp_path: Path, capsys: pytest.CaptureFixture[str], *args: str, mission:
         (["--mavlink", "tcp:127.0.0.1"], "--mavlink: 'tcp:127.0.0.1': expected tcp:HOST:PORT"),
         (["--mavlink", "/dev/ttyUSB0,1234"], "unsupported baud rate 1234"),
         (["--peers", "127.255.255.255"], "--peers: peer '127.255.255.255': expected HOST:PORT"),
-        (["--peers", "not-an-ip:47000"], "is not an IPv4 address"),
+        (["--peers", "not_an_ip:47000"], "is not an IPv4 address or a host name"),
         (["--peers", "127.0.0.1:47100,127.0.0.1:47101"], "--bind: unicast peers need HOST:PORT"),
         (["--bind", "127.0.0.1:x"], "port 'x' is not a number"),
         (["--status", "127.0.0.1"], "status address '127.0.0.1': expected HOST:PORT"),

@@ -75,7 +75,7 @@ def test_valid_against_the_compose_schema(schema: dict[str, Any], compose: dict[
 
 
 @pytest.mark.parametrize("where, key", [((), "service"), (("services", "sitl"), "comand"),
-                                        (("services", "sitl", "networks", "swarm"), "ipv4_adress")])
+                                        (("services", "sitl", "healthcheck"), "intervall")])
 def test_the_schema_subset_refuses_a_misspelt_key(schema: dict[str, Any], compose: dict[str, Any],
                                                    where: tuple[str, ...], key: str) -> None:
     broken = json.loads(json.dumps(compose))
@@ -148,7 +148,8 @@ def test_medium_command_parses(compose: dict[str, Any]) -> None:
     args = parse(argv[3:])
     assert args.gate is not None and args.gate.signed  # control requests need the swarm key's tag
     agents = agent_services(compose)
-    assert {u: f"{h}:{p}" for u, (h, p) in args.agent} == {u: option(a, "--bind") for u, a in agents.items()}
+    port = {u: option(a, "--bind").split(":")[1] for u, a in agents.items()}
+    assert {u: f"{h}:{p}" for u, (h, p) in args.agent} == {u: f"uav-{u}:{port[u]}" for u in agents}  # service names
 
 
 def agent_services(compose: dict[str, Any]) -> dict[int, list[str]]:
@@ -164,6 +165,8 @@ def agent_services(compose: dict[str, Any]) -> dict[int, list[str]]:
 
 
 def test_agent_commands_parse_and_agree_with_the_scenario(compose: dict[str, Any]) -> None:
+    """Every part finds the others by service name (looked up when it starts), so no service
+    has a fixed address and no network a fixed subnet."""
     from agent.cli import parse_options
     from launcher.medium import sysid_map
     from launcher.scenario import load_scenario
@@ -175,11 +178,9 @@ def test_agent_commands_parse_and_agree_with_the_scenario(compose: dict[str, Any
     for uav, argv in agents.items():
         _args, opts = parse_options(local(argv[1:]))
         assert opts.uav_id == uav and opts.peers.mode == "unicast"
+        assert opts.peers.names == ("medium",) and option(argv, "--peers") == f"medium:{option(medium, '--listen').split(':')[1]}"
+        assert option(argv, "--bind").startswith("0.0.0.0:")
         scn = scn or load_scenario(local([option(argv, "--mission")])[0])
-        ip = option(argv, "--bind").split(":")[0]
-        svc = compose["services"][f"uav-{uav}"]
-        assert svc["networks"]["swarm"]["ipv4_address"] == ip
-        assert option(argv, "--peers") == f"{compose['services']['medium']['networks']['swarm']['ipv4_address']}:{option(medium, '--listen').split(':')[1]}"
     assert scn is not None
     uavs = [u.id for u in scn.mission_file.uavs]
     assert sorted(agents) == sorted(uavs)
@@ -188,9 +189,58 @@ def test_agent_commands_parse_and_agree_with_the_scenario(compose: dict[str, Any
     homes = ";".join(f"{u.home[0]:g},{u.home[1]:g}" for u in scn.mission_file.uavs)
     assert option(sitl, "--homes") == homes
     base = int(option(sitl, "--base-port"))
-    sitl_ip = compose["services"]["sitl"]["networks"]["swarm"]["ipv4_address"]
     for i, u in enumerate(uavs):
-        assert option(agents[u], "--mavlink") == f"tcp:{sitl_ip}:{base + 10 * i}"
+        assert option(agents[u], "--mavlink") == f"tcp:sitl:{base + 10 * i}"
+    for name, svc in compose["services"].items():
+        nets = svc.get("networks", [])
+        assert isinstance(nets, list), f"{name}: networks as a list, no ipv4_address"
+    assert all("ipam" not in net for net in compose["networks"].values())
+
+
+def test_no_service_asks_a_registry(compose: dict[str, Any]) -> None:
+    """One service builds the image; the others never pull it ("pull access denied" otherwise)."""
+    services = compose["services"]
+    builders = [n for n, s in services.items() if "build" in s]
+    assert builders == ["keygen"] and services["keygen"]["pull_policy"] == "build"
+    image = services["keygen"]["image"]
+    for name, svc in services.items():
+        assert svc["image"] == image, name
+        if name != "keygen":
+            assert svc["pull_policy"] == "never", name
+    assert services["keygen"]["build"]["args"]["BASE"].endswith(":-python:3.11-slim}")  # the Dockerfile's default
+
+
+def test_healthchecks_and_start_order(compose: dict[str, Any]) -> None:
+    """Each long-running service is checked by uav-health on its own status or control port,
+    and the agents start once the sitl and the medium answer."""
+    from agent.cli import parse_options
+    from launcher.health import parse_target
+
+    services = compose["services"]
+    sitl = services["sitl"]
+    medium = services["medium"]
+    checks = {name: svc["healthcheck"]["test"] for name, svc in services.items() if name != "keygen"}
+    assert all(t[:2] == ["CMD", "uav-health"] for t in checks.values()), checks
+    assert parse_target(checks["sitl"][2]) == ("tcp", "127.0.0.1", int(option(sitl["command"], "--control").split(":")[1]))
+    assert parse_target(checks["medium"][2]) == ("tcp", "127.0.0.1", int(option(medium["command"], "--control").split(":")[1]))
+    for uav, argv in agent_services(compose).items():
+        _args, opts = parse_options(local(argv[1:]))
+        assert opts.status is not None
+        assert parse_target(checks[f"uav-{uav}"][2]) == ("udp", *opts.status)
+        assert services[f"uav-{uav}"]["depends_on"]["sitl"] == {"condition": "service_healthy"}
+        assert services[f"uav-{uav}"]["depends_on"]["medium"] == {"condition": "service_healthy"}
+    assert services["keygen"]["healthcheck"] == {"disable": True}
+
+
+def test_every_vehicle_is_published_for_a_ground_station(compose: dict[str, Any]) -> None:
+    """Each vehicle's MAVLink TCP port on the host's loopback (MAVProxy --master=tcp:127.0.0.1:5760),
+    from the sitl only; the control interfaces stay unpublished."""
+    sitl = compose["services"]["sitl"]
+    base = int(option(sitl["command"], "--base-port"))
+    n = len(agent_services(compose))
+    assert sitl["ports"] == [f"127.0.0.1:{base + 10 * i}:{base + 10 * i}/tcp" for i in range(n)]
+    assert "gcs" in sitl["networks"] and compose["networks"]["gcs"].get("internal") is not True
+    assert option(sitl["command"], "--bind") == "0.0.0.0" and option(sitl["command"], "--signing-key")
 
 
 def test_a_swarm_key_per_deployment(compose: dict[str, Any], keys: Path) -> None:
@@ -216,8 +266,11 @@ def test_a_swarm_key_per_deployment(compose: dict[str, Any], keys: Path) -> None
 
 
 def test_control_ports_stay_on_the_internal_network(compose: dict[str, Any]) -> None:
-    assert all("ports" not in svc for svc in compose["services"].values())
+    assert all("ports" not in svc for name, svc in compose["services"].items() if name != "sitl")
+    published = {int(p.split(":")[2].split("/")[0]) for p in compose["services"]["sitl"]["ports"]}
+    assert int(option(compose["services"]["sitl"]["command"], "--control").split(":")[1]) not in published
     assert compose["networks"]["swarm"]["internal"] is True
+    assert all(svc.get("networks") == ["swarm"] for name, svc in compose["services"].items() if name.startswith("uav-"))
     for argv in agent_services(compose).values():
         assert option(argv, "--status").startswith("127.0.0.1:")  # an agent's status socket: its own container only
 
