@@ -163,17 +163,27 @@ def parse_options(argv: list[str] | None) -> tuple[argparse.Namespace, DaemonOpt
 RESOLVE_WAIT_S = 30.0  # how long a peer's name may take to appear (a container started together with ours)
 
 
-def resolve_named_peers(peers: PeerSpec, wait_s: float = RESOLVE_WAIT_S, resolve: Resolver = lookup_ipv4) -> PeerSpec:
+def resolve_named_peers(peers: PeerSpec, wait_s: float = RESOLVE_WAIT_S, resolve: Resolver = lookup_ipv4,
+                        waiting: Callable[[EndpointError], None] | None = None) -> PeerSpec:
     """Look up the peers' host names once, before the transport opens, asking again for up to
-    ``wait_s``: a Compose service's name resolves only once its container has started."""
+    ``wait_s``: a Compose service's name resolves only once its container has started.
+    ``waiting`` hears the first failure, so a wrong name is not a silent pause."""
     deadline = time.monotonic() + wait_s
+    told = False
     while True:
         try:
             return resolve_peers(peers, resolve) if peers.names else peers
-        except EndpointError:
+        except EndpointError as exc:
             if time.monotonic() >= deadline:
                 raise
+            if waiting is not None and not told:
+                waiting(exc)
+                told = True
             time.sleep(0.5)
+
+
+def _waiting_for_names(exc: EndpointError) -> None:
+    print(f"uav-agent: --peers: {exc}; asking again for up to {RESOLVE_WAIT_S:g} s", file=sys.stderr)
 
 
 def _log_stream(path: str | None) -> TextIO:
@@ -208,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"uav-agent: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        opts.peers = resolve_named_peers(opts.peers)
+        opts.peers = resolve_named_peers(opts.peers, waiting=_waiting_for_names)
     except EndpointError as exc:
         print(f"uav-agent: error: --peers: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -74,7 +74,10 @@ def test_the_agent_waits_for_a_peer_name_to_appear() -> None:
             raise socket.gaierror(-2, "Name or service not known")
         return ip
 
-    assert resolve_named_peers(parse_peers("medium:47100"), wait_s=5, resolve=late).addresses == (("10.89.0.2", 47100),)
+    heard: list[str] = []
+    spec = resolve_named_peers(parse_peers("medium:47100"), wait_s=5, resolve=late, waiting=lambda e: heard.append(str(e)))
+    assert spec.addresses == (("10.89.0.2", 47100),)
+    assert len(heard) == 1 and "'medium' does not resolve" in heard[0]  # told once, not per try
 
     def never(host: str) -> str:
         raise socket.gaierror(-2, "Name or service not known")
@@ -88,3 +91,10 @@ def test_numeric_peers_are_not_looked_up() -> None:
 
     spec = parse_peers("127.0.0.1:47100")
     assert resolve_named_peers(spec, resolve=lambda h: pytest.fail(f"looked up {h}")) is spec
+
+
+def test_the_system_resolver_answers_for_a_name() -> None:
+    """The real lookup (getaddrinfo, /etc/hosts here), on a name every system has."""
+    from agent.transport.addresses import PeerSpec
+
+    assert resolve_peers(PeerSpec("unicast", (("localhost", 47000),))).addresses == (("127.0.0.1", 47000),)
