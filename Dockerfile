@@ -23,11 +23,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 # The dependency layer: only pyproject.toml and the wheelhouse go in, so a change of the code
 # reuses it. The requirements are the project's own (plus EXTRAS' and the build backend),
-# read from pyproject.toml rather than written down twice.
+# read from pyproject.toml rather than written down twice. The wheelhouse is mounted for the
+# install, not copied: its wheels would stay in a layer of the image.
 WORKDIR /src
 COPY pyproject.toml README.md ./
-COPY wheelhouse/ /wheelhouse/
-RUN python3 -m venv /opt/venv \
+RUN --mount=type=bind,source=wheelhouse,target=/wheelhouse \
+    python3 -m venv /opt/venv \
     && python3 -c "import sys, tomllib; p = tomllib.load(open('pyproject.toml', 'rb')); \
 extras = [e for e in sys.argv[1].split(',') if e]; \
 reqs = p['build-system']['requires'] + p['project']['dependencies'] + [r for e in extras for r in p['project']['optional-dependencies'][e]]; \
@@ -43,7 +44,7 @@ COPY configs ./configs
 RUN pip install --no-deps --no-build-isolation . \
     && mkdir -p /app/runs \
     && cp -r configs /app/configs \
-    && rm -rf /src /wheelhouse \
+    && rm -rf /src \
     && useradd --create-home --uid 10001 --user-group uav \
     && chown 10001:10001 /app/runs
 

@@ -111,7 +111,8 @@ def test_dependencies_install_before_the_source_is_copied() -> None:
     deps = next(i for i, line in enumerate(lines) if "-r /tmp/requirements.txt" in line)
     copies = [i for i, line in enumerate(lines) if line.startswith("COPY ")]
     before = {lines[i].split()[1] for i in copies if i < deps}
-    assert before <= {"pyproject.toml", "wheelhouse/"}, before
+    assert before <= {"pyproject.toml"}, before
+    assert "RUN --mount=type=bind,source=wheelhouse,target=/wheelhouse \\" in lines  # mounted: its wheels are no layer
     assert {"agent", "launcher", "sitl", "mavkit"} <= {lines[i].split()[1] for i in copies if i > deps}
 
 
