@@ -53,7 +53,9 @@ def main(argv: list[str] | None = None) -> int:
 
             summary = run_real(args.scenario, out, args.seed, not args.no_plots)
     except MissionFileError as err:
-        print(f"uav-launch: {err}", file=sys.stderr)
+        from launcher.demo import shipped_hint
+
+        print(f"uav-launch: {err}{shipped_hint(args.scenario)}", file=sys.stderr)
         return 2
     from launcher.report import print_summary
 

@@ -26,6 +26,15 @@ def configs_dir() -> Path | None:
     return None
 
 
+def shipped_hint(path: Path) -> str:
+    """For a scenario file that is not there: the shipped one of that name, if any. After a
+    plain install ``configs/paper-case1.toml`` exists only inside the package."""
+    where = configs_dir()
+    if path.exists() or where is None or not (where / path.name).is_file():
+        return ""
+    return f" (a scenario of that name ships with the package: {where / path.name})"
+
+
 def resolve_scenario(given: Path | None) -> Path:
     """The scenario to fly. A missing one is refused here, before the launcher starts, so the
     message names this command and the fix rather than ``uav-launch`` and a site-packages path."""

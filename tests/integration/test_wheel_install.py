@@ -148,3 +148,17 @@ def test_a_missing_scenario_names_uav_demo_and_the_fix(venv: Path, tmp_path: Pat
     r = subprocess.run([str(venv / "bin" / "uav-demo"), "--scenario", str(tmp_path / "nope.toml")],
                        capture_output=True, text=True, cwd=tmp_path, env=clean_env(), timeout=60)
     assert r.returncode == 2 and "--scenario" in r.stderr and "file not found" in r.stderr
+
+
+def test_uav_launch_points_at_the_shipped_scenario(venv: Path, tmp_path: Path) -> None:
+    """`uav-launch configs/paper-case1.toml` outside a checkout: the file is inside the package,
+    and the error says where; that path then runs."""
+    r = subprocess.run([str(venv / "bin" / "uav-launch"), "configs/paper-case1.toml", "--virtual", "--no-plots"],
+                       capture_output=True, text=True, cwd=tmp_path, env=clean_env(), timeout=60)
+    assert r.returncode == 2 and "file not found" in r.stderr
+    shipped = r.stderr.split("ships with the package: ")[1].rstrip(")\n")
+    assert Path(shipped).is_relative_to(venv) and Path(shipped).name == "paper-case1.toml"
+    r = subprocess.run([str(venv / "bin" / "uav-launch"), shipped, "--virtual", "--no-plots", "--out", str(tmp_path / "c1")],
+                       capture_output=True, text=True, cwd=tmp_path, env=clean_env(), timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((tmp_path / "c1" / "summary.json").read_text())["scenario"] == "paper-case1"
