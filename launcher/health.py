@@ -79,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="an agent's status socket (udp, the default) or a sitl's or medium's control interface (tcp)")
     p.add_argument("--timeout", type=float, default=3.0, metavar="S", help="seconds to wait for the reply (default 3)")
     args = p.parse_args(argv)
+    if not args.timeout > 0:
+        p.error(f"--timeout {args.timeout:g}: must be a positive number of seconds")
     try:
         why = probe(args.target, args.timeout)
     except ValueError as exc:

@@ -83,3 +83,9 @@ def test_nothing_listening_is_unhealthy() -> None:
 def test_a_bad_target_is_a_usage_error(target: str) -> None:
     r = health(target)
     assert r.returncode == 2 and ("HOST:PORT" in r.stderr or "port" in r.stderr)
+
+
+@pytest.mark.parametrize("timeout", ["0", "-1", "nan"])
+def test_a_bad_timeout_is_a_usage_error(timeout: str) -> None:
+    r = health("udp:127.0.0.1:47001", "--timeout", timeout)
+    assert r.returncode == 2 and "--timeout" in r.stderr
