@@ -3,11 +3,12 @@
 #
 #   docker build -t uav-swarm .                                  # from the package index
 #   docker build --build-arg EXTRAS=plots -t uav-swarm:plots .   # with matplotlib, for uav-report
-#   pip wheel -w wheelhouse 'setuptools>=77' wheel -r <(...)     # air-gapped: .ci/compose-podman
-#   docker build --build-arg BASE=localhost/debian-python:bookworm --build-arg PIP_NO_INDEX=1 .
+#   docker build --build-arg BASE=<a local python image> --build-arg PIP_NO_INDEX=1 -t uav-swarm .
+#                                      # air-gapped: the wheels in ./wheelhouse (docs/launcher.md)
 #
 # BASE is any image with python3 (3.11 or newer) and its venv module. PIP_NO_INDEX=1 installs
-# from ./wheelhouse only (pip's own variable, read by every pip call below).
+# from ./wheelhouse only (pip's own variable, read by every pip call below). RUN --mount needs
+# BuildKit (Docker's default builder since 23.0) or Podman/Buildah.
 ARG BASE=python:3.11-slim
 FROM ${BASE}
 
