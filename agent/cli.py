@@ -12,11 +12,21 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+import time
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
-from agent.transport.addresses import DEFAULT_PEERS, EndpointError, parse_hostport, parse_peers
+from agent.transport.addresses import (
+    DEFAULT_PEERS,
+    EndpointError,
+    PeerSpec,
+    Resolver,
+    lookup_ipv4,
+    parse_hostport,
+    parse_peers,
+    resolve_peers,
+)
 from mavkit.errors import UsageError
 
 if TYPE_CHECKING:  # the daemon is imported late: --help and usage errors stay fast
@@ -152,6 +162,32 @@ def parse_options(argv: list[str] | None) -> tuple[argparse.Namespace, DaemonOpt
     return args, opts
 
 
+RESOLVE_WAIT_S = 30.0  # how long a peer's name may take to appear (a container started together with ours)
+
+
+def resolve_named_peers(peers: PeerSpec, wait_s: float = RESOLVE_WAIT_S, resolve: Resolver = lookup_ipv4,
+                        waiting: Callable[[EndpointError], None] | None = None) -> PeerSpec:
+    """Look up the peers' host names once, before the transport opens, asking again for up to
+    ``wait_s``: a Compose service's name resolves only once its container has started.
+    ``waiting`` hears the first failure, so a wrong name is not a silent pause."""
+    deadline = time.monotonic() + wait_s
+    told = False
+    while True:
+        try:
+            return resolve_peers(peers, resolve) if peers.names else peers
+        except EndpointError as exc:
+            if time.monotonic() >= deadline:
+                raise
+            if waiting is not None and not told:
+                waiting(exc)
+                told = True
+            time.sleep(0.5)
+
+
+def _waiting_for_names(exc: EndpointError) -> None:
+    print(f"uav-agent: --peers: {exc}; asking again for up to {RESOLVE_WAIT_S:g} s", file=sys.stderr)
+
+
 def _log_stream(path: str | None) -> TextIO:
     if path is None:
         return sys.stderr
@@ -182,6 +218,11 @@ def main(argv: list[str] | None = None) -> int:
         stream = _log_stream(args.log_file)
     except UsageError as exc:
         print(f"uav-agent: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        opts.peers = resolve_named_peers(opts.peers, waiting=_waiting_for_names)
+    except EndpointError as exc:
+        print(f"uav-agent: error: --peers: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
     from agent import log as agent_logging

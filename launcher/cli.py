@@ -64,9 +64,9 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
     write_run(out, summary, rec.events, rec.telemetry)
     copy_scenario(scenario_path, out)  # uav-report re-renders from it, as in real mode
     if plots:
-        from launcher.plots import render_all
+        from launcher.rundir import render_plots
 
-        render_all(out, scn)
+        render_plots(out, scn)
     return summary
 
 
@@ -107,7 +107,9 @@ def main(argv: list[str] | None = None) -> int:
             summary = run_real(args.scenario, out, args.seed, not args.no_plots, arducopter=setup,
                                sitl_options=sitl_options, gcs=args.gcs)
     except MissionFileError as err:
-        print(f"uav-launch: {err}", file=sys.stderr)
+        from launcher.demo import shipped_hint
+
+        print(f"uav-launch: {err}{shipped_hint(args.scenario)}", file=sys.stderr)
         return 2
     from launcher.report import print_summary
 

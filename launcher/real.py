@@ -859,7 +859,7 @@ def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, plots: bool) -
         info["arducopter_taps"] = run.fleet.tap_report()
     (run.out / "run.json").write_text(json.dumps(info, indent=2) + "\n")
     if plots:
-        from launcher.plots import render_all
+        from launcher.rundir import render_plots
 
-        render_all(run.out, scn)
+        render_plots(run.out, scn)
     return summary
