@@ -15,7 +15,8 @@ Every protocol decision is the core's (``agent.core.Agent``). The daemon only
 * answers the status socket and SIGUSR1, and shuts down on SIGINT/SIGTERM: stop sending,
   put the vehicle in the configured safe state, exit 0 within a second,
 * carries out an operator's stop (hold or land where the vehicle is) and release (claims
-  resume after a duplicate ID); every request that changes state must carry a tag made
+  resume after a duplicate ID, and a vehicle taken out of the agent's hands is flown by it
+  again); every request that changes state must carry a tag made
   with the swarm key inside the replay window (``mavkit.control_auth``) when the agent
   has a key; without one the status socket is loopback only (``agent.cli``).
 """
@@ -207,6 +208,7 @@ class Daemon:
             position_rate_hz=1.0 / opts.protocol.control_period_s,
             on_sample=self._on_sample,
             on_link=self._on_vehicle_link,
+            on_control=self._on_vehicle_control,
             on_time=self.clock.observe,
             log=self.log.bind(src="vehicle"),
             signing_key=opts.vehicle_key,
@@ -254,6 +256,11 @@ class Daemon:
     def _on_vehicle_link(self, up: bool) -> None:
         if self.clock.ready:
             self.core.set_vehicle_link(self.clock.now(), up)
+
+    def _on_vehicle_control(self, mode: str | None, by: str) -> None:
+        """The driver saw the vehicle taken out of our hands, or handed back: the core decides what follows."""
+        if self.clock.ready:
+            self.core.set_hands_off(self.clock.now(), mode, by)
 
     # -- status ------------------------------------------------------------------------
 
@@ -320,6 +327,8 @@ class Daemon:
         else:
             released = self.clock.ready and self.core.release_claims(self.clock.now())
             self.log.warning("claims_released", src="daemon", released=released)
+            handed_back = self.vehicle.release()  # a hands-off vehicle is flown by the agent again
+            self.log.warning("vehicle_released", src="daemon", released=handed_back)
         return {"ok": True}
 
     def _refuse_control(self, req: dict[str, Any]) -> str | None:

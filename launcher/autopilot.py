@@ -11,6 +11,10 @@ vehicle does. The rules, with the constants the agent configures (agent.protocol
   (FS_GCS_ENABLE = 5), at LAND_SPEED_HIGH above LAND_ALT_LOW and LAND_SPEED below, and
   disarms on the ground.
 
+A pilot's mode switch (the scenario's ``rc-mode``) takes the vehicle from its agent: the
+hold modes (LOITER, POSHOLD, ALT_HOLD, STABILIZE, BRAKE: without stick input they all hold)
+brake and hover, LAND descends where it is; no setpoint is flown until GUIDED is back.
+
 The failsafe counts from the instant the agent stops, not from its last 1 Hz heartbeat to
 the vehicle: up to a second early, which only makes the landing start sooner.
 """
@@ -30,6 +34,11 @@ class VirtualAutopilot:
     silent_since: float | None = None
     failsafe: bool = False
     disarmed: bool = False
+    pilot_mode: str | None = None  # a mode the pilot switched to; None: GUIDED, the agent flies
+
+    def pilot_switch(self, mode: str) -> None:
+        """The pilot's RC mode switch: GUIDED hands the vehicle back to the agent."""
+        self.pilot_mode = None if mode == "GUIDED" else mode
 
     def setpoint(self, t: float) -> None:
         """The agent sent a setpoint at ``t`` (scenario s)."""
@@ -51,11 +60,18 @@ class VirtualAutopilot:
 
     def accepts_setpoints(self) -> bool:
         """A disarmed vehicle (landed by the failsafe) flies no setpoint until the agent restarts."""
-        return not self.disarmed
+        return not self.disarmed and self.pilot_mode is None
 
     def command(self, t: float, last: model.Command, state: model.State) -> model.Command:
         """What the vehicle flies during the physics step starting at ``t``."""
         if self.disarmed:
+            return model.hold()
+        if self.pilot_mode == "LAND":
+            if state.on_ground:
+                self.disarmed = True
+                return model.hold()
+            return model.velocity(0.0, 0.0, -land_descent_mps(state.z))
+        if self.pilot_mode is not None:
             return model.hold()
         if self.silent_since is None:
             return last

@@ -50,6 +50,7 @@ from launcher.scenario import (
     LatencyEvent,
     LossEvent,
     PartitionEvent,
+    RcModeEvent,
     VehicleLinkEvent,
 )
 from mavkit.control_auth import SimpleKeys, signed_now
@@ -79,6 +80,8 @@ def event_request(e: Any, sysids: dict[int, int]) -> tuple[str, dict]:
         req: dict[str, Any] = {"op": "fault", "uav": sysids[e.uav]}
         req.update({"cut": True} if e.state == "cut" else {"restore": True})
         return "sitl", req
+    if isinstance(e, RcModeEvent):
+        return "sitl", {"op": "rc_mode", "uav": sysids[e.uav], "mode": e.mode}
     if isinstance(e, FreezeEvent):
         return "launcher", {"op": e.action, "uav": e.uav}
     if isinstance(e, CrashEvent):
@@ -103,6 +106,8 @@ def event_record(e: Any) -> dict[str, Any]:
         rec["groups"] = e.groups
     elif isinstance(e, VehicleLinkEvent):
         rec.update(uav=e.uav, state=e.state)
+    elif isinstance(e, RcModeEvent):
+        rec.update(uav=e.uav, mode=e.mode)
     return rec
 
 

@@ -82,6 +82,15 @@ class CrashEvent(_At):
     restart_after_s: float | None = Field(None, ge=0, le=3600)
 
 
+class RcModeEvent(_At):
+    """A pilot's RC mode switch on the UAV's vehicle (``mode`` an ArduCopter mode name): any mode
+    but GUIDED takes the vehicle out of its agent's hands; GUIDED hands it back."""
+
+    action: Literal["rc-mode"]
+    uav: int
+    mode: Literal["GUIDED", "LOITER", "POSHOLD", "ALT_HOLD", "STABILIZE", "BRAKE", "LAND"]
+
+
 class EndEvent(_At):
     action: Literal["end"]
 
@@ -93,7 +102,7 @@ class InsertEvent(_At):
 
 ScenarioEvent = Annotated[
     CutEvent | LatencyEvent | LossEvent | PartitionEvent | HealEvent | VehicleLinkEvent | FreezeEvent | CrashEvent
-    | EndEvent | InsertEvent,
+    | RcModeEvent | EndEvent | InsertEvent,
     Field(discriminator="action"),
 ]
 _events = TypeAdapter(list[ScenarioEvent])

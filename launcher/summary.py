@@ -30,8 +30,8 @@ def _first(events: list[dict], pred: Callable[[dict], bool]) -> dict | None:
 # Who holds what is read from the protocol's own events, never from the 1 Hz telemetry (a UAV
 # cut 0.1 s after a take would be sampled with its old target): the mission file's targets at
 # t = 0, an ``agent_started`` record (an insert or a restart: the new core's own target),
-# ``target_taken``, and the drops: ``claim_yielded``, ``self_cut_off`` and a crash.
-DROPS = ("claim_yielded", "self_cut_off")
+# ``target_taken``, and the drops: ``claim_yielded``, ``self_cut_off``, ``hands_off`` and a crash.
+DROPS = ("claim_yielded", "self_cut_off", "hands_off")
 
 
 def assignment_changes(scn: Scenario, events: list[dict]) -> dict[int, list[tuple[float, int | None]]]:
@@ -70,7 +70,7 @@ def _end_state(scn: Scenario, events: list[dict]) -> dict[int, set[str]]:
 
     ``cut_off``: its last self_cut_off has no reconnected after it; ``radio_cut``: cut and never
     restored; ``frozen`` / ``crashed``: its agent does not run; ``absent``: never started;
-    ``homebound``: it was sent home.
+    ``homebound``: it was sent home; ``hands_off``: a pilot or the autopilot flies it.
     """
     out: dict[int, set[str]] = {u.id: set() for u in scn.mission_file.uavs}
     for u in scn.inserted:
@@ -94,6 +94,7 @@ _END_FLAGS: dict[tuple[Any, Any], tuple[bool, str]] = {
     ("fault", "freeze"): (True, "frozen"), ("fault", "thaw"): (False, "frozen"),
     ("fault", "crash"): (True, "crashed"), ("fault", "restart"): (False, "crashed"),
     ("rtl", None): (True, "homebound"),
+    ("hands_off", None): (True, "hands_off"), ("hands_on", None): (False, "hands_off"),
 }
 
 

@@ -31,6 +31,7 @@ from launcher.scenario import (
     LatencyEvent,
     LossEvent,
     PartitionEvent,
+    RcModeEvent,
     Scenario,
     VehicleLinkEvent,
 )
@@ -135,6 +136,9 @@ class VirtualSwarm:
                 if not u.vehicle_link:
                     u.agent.set_vehicle_link(self._gps(e.uav), False)
             rec.update(uav=e.uav, state=e.state)
+        elif isinstance(e, RcModeEvent):
+            self._rc_mode(e)
+            rec.update(uav=e.uav, mode=e.mode)
         elif isinstance(e, FreezeEvent | CrashEvent):
             self._companion_fault(e)
             rec["uav"] = e.uav
@@ -158,6 +162,17 @@ class VirtualSwarm:
         """Record a core started mid-run (insert, restart) with the target it holds at its start:
         the summary reads assignments from the events alone."""
         self.record.events.append({"t": round(self.t, 6), "kind": "agent_started", "uav": uav, "target": self.uavs[uav].agent.target})
+
+    def _rc_mode(self, e: RcModeEvent) -> None:
+        """The pilot switches the vehicle's mode; its running agent sees it in the next HEARTBEAT,
+        as the vehicle driver does: any mode but GUIDED is hands off, GUIDED hands it back."""
+        u = self.uavs.get(e.uav)
+        if u is None:
+            return
+        u.autopilot.pilot_switch(e.mode)
+        if u.process is AgentProcess.RUNNING:
+            u.agent.set_hands_off(self._gps(e.uav), None if e.mode == "GUIDED" else e.mode,
+                                  by="guided" if e.mode == "GUIDED" else "vehicle")
 
     def _companion_fault(self, e: FreezeEvent | CrashEvent) -> None:
         """Pause, resume or kill an agent; its vehicle flies on under its own autopilot."""

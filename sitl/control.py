@@ -7,7 +7,10 @@ Requests::
     {"op": "fault", "uav": 514, "latency_s": 0.2, "loss": 0.3, "cut": true}
     {"op": "fault", "uav": 514, "restore": true}
     {"op": "param", "uav": 514, "name": "FS_GCS_ENABLE", "value": 1}
+    {"op": "rc_mode", "uav": 514, "mode": "LOITER"}
 
+``rc_mode`` is a pilot's flight-mode switch on the RC transmitter: the vehicle enters the
+mode by itself, as ArduCopter does on a switch change, whoever commands it over MAVLink.
 ``uav`` is the MAVLink system ID; a fault or param request without it applies to every
 vehicle. With a swarm key (``uav-sitl --control-key FILE``), fault and param must carry a
 tag made with it inside the replay window (``mavkit.control_auth``, the format of the
@@ -31,6 +34,7 @@ from mavkit.control_auth import ControlGate
 from mavkit.errors import ControlError
 from mavkit.net import connected_to_itself
 from sitl.params import ParamError
+from sitl.vehicle import MODES
 
 if TYPE_CHECKING:
     from sitl.link import VehicleLink
@@ -52,9 +56,11 @@ def handle_request(swarm: Swarm, request: Any) -> dict[str, Any]:
             return _fault(swarm, request)
         if op == "param":
             return _param(swarm, request)
+        if op == "rc_mode":
+            return _rc_mode(swarm, request)
         if op == "ping":
             return {"ok": True}
-        raise ControlError(f"unknown op {op!r} (expected status, fault, param or ping)")
+        raise ControlError(f"unknown op {op!r} (expected status, fault, param, rc_mode or ping)")
     except (ControlError, ParamError) as exc:
         return {"ok": False, "error": str(exc)}
 
@@ -108,6 +114,18 @@ def _param(swarm: Swarm, request: dict[str, Any]) -> dict[str, Any]:
         link.vehicle.emit(link.vehicle.msg_param(name.upper()))  # tell clients, as PARAM_SET would
         link.flush()
     return {"ok": True, "values": stored}
+
+
+def _rc_mode(swarm: Swarm, request: dict[str, Any]) -> dict[str, Any]:
+    """The pilot's mode switch: the named vehicle (or every one) enters ``mode`` at once."""
+    links = _targets(swarm, request)
+    mode = request.get("mode")
+    if not isinstance(mode, str) or mode.upper() not in MODES:
+        raise ControlError(f"rc_mode: mode {mode!r} (expected one of {', '.join(sorted(MODES))})")
+    for link in links:
+        link.vehicle.set_mode(mode.upper())
+        link.flush()
+    return {"ok": True, "modes": {str(link.vehicle.sysid): link.vehicle.mode for link in links}}
 
 
 async def serve(swarm: Swarm, host: str, port: int, gate: ControlGate | None = None) -> asyncio.Server:

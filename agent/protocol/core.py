@@ -23,6 +23,8 @@ from agent.protocol.contingency import LAND_SWITCH_MAX_SPEED_MPS
 from agent.protocol.detection import LostClaims, SelfWatch, own_echoes, suspect_stale
 from agent.protocol.events import Event, EventKind, FlightPhase, SetpointKind
 from agent.protocol.fusion import HeartbeatTable
+from agent.protocol.handsoff import HandsOff
+from agent.protocol.handsoff import keepouts as hands_off_keepouts
 from agent.protocol.heartbeat import COST, NONE_ID, VX, VY, VZ, Mode, Status, X, Y, Z
 from agent.protocol.keepout import (
     KeepOut,
@@ -48,6 +50,7 @@ _CUT_OFF = int(Status.CUT_OFF)
 _GONE = _LOST | _CUT_OFF
 _RTL = int(Mode.RTL)
 _SAFE_HOLD = int(Mode.SAFE_HOLD)
+_HANDS_OFF = int(Mode.HANDS_OFF)
 _NO_IDS = np.empty(0, dtype=int)
 _NO_ROWS = np.empty((0, 3))
 _NO_OBSTACLES = np.empty((0, 3))
@@ -122,6 +125,7 @@ class Agent:
         self.table = HeartbeatTable(uav_id, config.max_swarm_size, listed=self.listed)
         self.own_sends = OwnSends(2 * (config.lost_after_s + config.max_clock_skew_s) + config.heartbeat_period_s)
         self.twin: dict[str, Any] | None = None  # evidence of another agent with our ID, until released
+        self.hands_off: dict[str, Any] | None = None  # the vehicle is flown by someone else (set_hands_off)
         self._stale_us = int(STALE_ENTRY_PERIODS * config.lost_after_s * US)
         self.start = StartGate(mission.initial_targets.get(uav_id))  # provisional until settled (recovery.StartGate)
         self.target: int | None = None
@@ -255,6 +259,31 @@ class Agent:
         self._emit(now, EventKind.DUPLICATE_ID_RELEASED)
         return True
 
+    def set_hands_off(self, now: float, mode: str | None, by: str = "vehicle") -> None:
+        """The vehicle is in ``mode``, which we did not command (a pilot, a ground station, the
+        autopilot's failsafe), or handed back to us (``mode`` None, ``by`` says how).
+
+        Hands off, the UAV commands nothing, holds no target (the protocol replaces it: its
+        heartbeat says HANDS_OFF) and claims nothing. Handed back, it runs recovery from
+        where it is, as a reconnected UAV: its old target has been taken meanwhile.
+        """
+        if mode is not None:
+            if self.hands_off is None:
+                self.hands_off = {"since": now, "mode": mode}
+                self._emit(now, EventKind.HANDS_OFF, mode=mode, target=self.target)
+                self._drop_target()
+                self.recovery.finish()
+            else:
+                self.hands_off["mode"] = mode
+            return
+        if self.hands_off is None:
+            return
+        self.hands_off = None
+        self.hold_xy = self._xy()
+        self._emit(now, EventKind.HANDS_ON, by=by)
+        if self.phase is FlightPhase.MISSION and not self.cut_off:
+            self._emit(now, EventKind.RECOVERY_STARTED, **self.recovery.start(now, "hands_on"))
+
     def _fuse(self, now: float, senders: list[int], entries: np.ndarray, counts: Callable[[], list[int]] | None = None) -> None:
         """Fuse the entries of datagrams from ``senders``, end to end (``counts()`` entries
         each: asked only to cut out our own echo from a batch of several)."""
@@ -353,12 +382,14 @@ class Agent:
         if self._end_at is not None and now >= self._end_at:
             self._go_home(now)
         self._detect(now)
-        self._keepouts = self._silent_keepouts(now)
+        self._keepouts = self._all_keepouts(now)
         self._watch_self(now)
         sp = None
         if self.sample is not None and not self.cut_off and self.start.pending and self.twin is None:
             self._start_target(now)
-        if self.sample is not None and not (self.start.pending and not self.sample.airborne):  # undecided: stay on the ground
+        if self.hands_off is not None:
+            pass  # flown by someone else: no setpoint, no claim
+        elif self.sample is not None and not (self.start.pending and not self.sample.airborne):  # undecided: stay on the ground
             fly_to, waiting = self._protocol(now) if self.phase is FlightPhase.MISSION else (None, False)
             sp = self._take_off_gate(self._avoiding(self._setpoint(fly_to, waiting)))
         out = Output(setpoint=sp)
@@ -461,7 +492,7 @@ class Agent:
             self._drop_target()
             self.recovery.finish()
             self._cut_sources = self._lost_before_cut()
-            self._keepouts = self._silent_keepouts(now)
+            self._keepouts = self._all_keepouts(now)
             self.hold_xy = self._hold_point()
             self.layer_z = self.cfg.safe_altitude_m
         elif not cut and self.cut_off:
@@ -561,7 +592,7 @@ class Agent:
             rows["want"].tolist(), rows["status"].tolist(), rows["mode"].tolist(), strict=True,
         ):
             target = None if target == NONE_ID else target
-            active = not (st & _CUT_OFF) and mode != _RTL
+            active = not (st & _CUT_OFF) and mode != _RTL and mode != _HANDS_OFF
             peers.append(Peer(uav, x, y, target, None if want == NONE_ID else want, cost, tier_of(target), active))
         return peers
 
@@ -802,7 +833,25 @@ class Agent:
                 near.append(np.array((k.x, k.y, r)))
         return np.array(near) if near else _NO_OBSTACLES
 
-    # -- silent UAVs -----------------------------------------------------------------
+    # -- silent and hands-off UAVs -------------------------------------------------------
+    def _all_keepouts(self, now: float) -> list[KeepOut]:
+        """This tick's keep-outs: of the lost UAVs (keepout.py) and of the live ones hands off (handsoff.py)."""
+        silent = self._silent_keepouts(now)
+        rows = self._of_table("hands_off", self._hands_off_rows)
+        if not len(rows) or self.cut_off:
+            return silent
+        t, now_us = self.table, now * US
+        uavs = []
+        for i in rows.tolist():
+            x, y, z, vx, vy = (float(v) for v in t.f[i, [X, Y, Z, VX, VY]])
+            uavs.append(HandsOff(int(t.uav[i]), x, y, z, vx, vy, max(0.0, (now_us - int(t.gps[i])) / US)))
+        return silent + hands_off_keepouts(uavs, self._keep)
+
+    def _hands_off_rows(self) -> np.ndarray:
+        """Rows of live UAVs whose newest entry says HANDS_OFF."""
+        t, n = self.table, self.table.n
+        return np.nonzero((t.rows["mode"][:n] == _HANDS_OFF) & ((t.status[:n] & _LOST) == 0))[0]
+
     def _silent_keepouts(self, now: float) -> list[KeepOut]:
         """The keep-out discs of every lost UAV now (keepout.py); while we are cut off, only of
         those lost before we were (we hold everyone lost then, and see nobody)."""
@@ -873,6 +922,8 @@ class Agent:
 
     def mode(self) -> Mode:
         """The heartbeat's mode field: the flight phase, and within the mission what the protocol is at."""
+        if self.hands_off is not None:
+            return Mode.HANDS_OFF
         if self.phase.homebound:
             return Mode.RTL
         if self.phase is FlightPhase.SAFE_HOLD:
@@ -943,6 +994,7 @@ class Agent:
             "lost": sorted(self.lost()),
             "vehicle_link": self.link_up,
             "duplicate_id": None if self.twin is None else dict(self.twin),
+            "hands_off": None if self.hands_off is None else dict(self.hands_off),
             "counters": {**self.counters, **{k: v for k, v in self.table.counters().items() if v}},
         }
 

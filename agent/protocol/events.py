@@ -35,6 +35,8 @@ class EventKind(StrEnum):
     VEHICLE_LINK_DOWN = "vehicle_link_down"
     DUPLICATE_ID = "duplicate_id"  # another agent sends with our ID: we claim nothing new until released
     DUPLICATE_ID_RELEASED = "duplicate_id_released"  # an operator released the claims
+    HANDS_OFF = "hands_off"  # the vehicle is in a mode we did not command: we stop commanding, our target is vacated
+    HANDS_ON = "hands_on"  # handed back (GUIDED by the operator's hand, or a signed release): recovery runs
 
 
 @dataclass(frozen=True, slots=True)

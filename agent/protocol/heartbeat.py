@@ -69,6 +69,7 @@ class Mode(IntEnum):
     SAFE_HOLD = 4  # cut off: holding at the safe altitude
     RTL = 5
     UNASSIGNED = 6  # connected, seeking a free target (recovery)
+    HANDS_OFF = 7  # flown by someone else (a pilot, a ground station, the autopilot's failsafe): no target, no part
 
 
 class Status(IntFlag):

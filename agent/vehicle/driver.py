@@ -20,6 +20,7 @@ from agent.vehicle.connection import ConnectionSpec
 from agent.vehicle.links import Link, make_link
 from agent.vehicle.messages import mavlink
 from agent.vehicle.state import (
+    ControlChanged,
     DriverPhase,
     DriverSettings,
     GpsTime,
@@ -44,7 +45,9 @@ class VehicleDriver:
 
     Callbacks (all called from the event loop):
     ``on_sample(VehicleReport)`` for each position report, ``on_link(up: bool)`` when the
-    vehicle link goes up or down, ``on_time(gps_unix_s, monotonic_s)`` for each GPS time.
+    vehicle link goes up or down, ``on_time(gps_unix_s, monotonic_s)`` for each GPS time,
+    ``on_control(mode, by)`` when the vehicle is taken out of the agent's hands (``mode`` the
+    mode it is in) or handed back (``mode`` None).
     """
 
     def __init__(
@@ -58,6 +61,7 @@ class VehicleDriver:
         on_sample: Callable[[VehicleReport], None] | None = None,
         on_link: Callable[[bool], None] | None = None,
         on_time: Callable[[float, float], None] | None = None,
+        on_control: Callable[[str | None, str], None] | None = None,
         log: Log | None = None,
         source_system: int | None = None,
         source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
@@ -75,6 +79,7 @@ class VehicleDriver:
         self.on_sample = on_sample or (lambda s: None)
         self.on_link = on_link or (lambda up: None)
         self.on_time = on_time or (lambda gps, mono: None)
+        self.on_control = on_control or (lambda mode, by: None)
         self.log: Log = log if log is not None else NullLog()
         self.max_backoff_s = max_backoff_s
         # with neither ID given, the agent speaks as the system it found
@@ -133,6 +138,12 @@ class VehicleDriver:
         """The core's latest setpoint; see ``VehicleState.set_setpoint``."""
         self.state.set_setpoint(setpoint, time.monotonic())
         self._pump()
+
+    def release(self) -> bool:
+        """The operator hands a hands-off vehicle back; see ``VehicleState.release``."""
+        released = self.state.release(time.monotonic())
+        self._pump()
+        return released
 
     async def run(self) -> None:
         """Run until cancelled: connect, bring up, fly; reconnect on link loss."""
@@ -271,6 +282,8 @@ class VehicleDriver:
                 self.on_link(item.up)
             elif isinstance(item, GpsTime):
                 self.on_time(item.unix_s, item.at)
+            elif isinstance(item, ControlChanged):
+                self.on_control(item.mode, item.by)
             elif isinstance(item, Reconnect):
                 self._link_ended.set()
 

@@ -23,8 +23,15 @@ Bring-up, with every command waiting for its COMMAND_ACK (timeout, retries):
 5. arm and confirm it in the HEARTBEAT's base_mode;
 6. NAV_TAKEOFF to the mission altitude and wait for the climb;
 7. fly: send SET_POSITION_TARGET_GLOBAL_INT as the core gives setpoints (again after
-   ``setpoint_period_s`` if it falls silent), re-set GUIDED if the vehicle falls back to
-   another mode (seen in its HEARTBEAT), switch to LAND when asked.
+   ``setpoint_period_s`` if it falls silent), switch to LAND when asked.
+
+Hands off: in flight, a HEARTBEAT showing a mode the agent did not command (a pilot's RC
+switch, a ground station, the autopilot's own failsafe) ends all commanding: no setpoint,
+no mode change, until the vehicle is back in GUIDED by the operator's hand or the operator
+releases it (``release``). Each change is handed to the caller (``ControlChanged``), and
+the core announces the UAV as HANDS_OFF so the swarm replaces it. A mode the agent caused
+itself is set again when it is no longer wanted, and so is one the vehicle entered while
+our HEARTBEATs had stopped long enough for the GCS failsafe the agent configured.
 
 A refusal (DENIED, TEMPORARILY_REJECTED, FAILED, UNSUPPORTED) or a missing ACK is logged
 with the vehicle's latest STATUSTEXT and the step is retried with back-off; it is never
@@ -210,6 +217,7 @@ class VehicleCounters:
     commands_refused: int = 0
     command_timeouts: int = 0
     mode_fallbacks: int = 0
+    hands_off_events: int = 0  # times the vehicle was taken out of our hands
     setpoints_sent: int = 0
 
 
@@ -245,7 +253,16 @@ class Reconnect:
     reason: str
 
 
-Output = Send | VehicleReport | LinkChanged | GpsTime | Reconnect
+@dataclass(frozen=True)
+class ControlChanged:
+    """The vehicle was taken out of our hands (``mode``: the mode it is in) or handed back
+    (``mode`` None; ``by``: "guided" by the operator's hand, or "operator", a release)."""
+
+    mode: str | None
+    by: str = "vehicle"
+
+
+Output = Send | VehicleReport | LinkChanged | GpsTime | Reconnect | ControlChanged
 
 
 @dataclass(frozen=True)
@@ -334,6 +351,8 @@ class VehicleState:
         self._param_types: dict[str, int] = {}  # as the vehicle reported them
         self.failsafe: dict[str, Any] | None = None  # what the failsafe set-up found and set
         self._caused: CopterMode | None = None  # the mode we last put the vehicle in
+        self._requested: CopterMode | None = None  # a mode change of ours not yet confirmed
+        self.hands_off: dict[str, Any] | None = None  # the vehicle is flown by someone else: mode, since
         self._released = False  # the safe stop ran: no more commands
 
     # -- inputs ------------------------------------------------------------------------
@@ -387,7 +406,7 @@ class VehicleState:
         """
         self.now = now
         self.setpoint = setpoint
-        if self.phase is not DriverPhase.FLYING or self._released:
+        if self.phase is not DriverPhase.FLYING or self._released or self.hands_off is not None:
             return
         want = self._desired_mode()
         if want == CopterMode.GUIDED and self.custom_mode == CopterMode.GUIDED:
@@ -420,6 +439,15 @@ class VehicleState:
         self.now = now
         self._release()
         return self._start(Procedure("safe-stop", self._run_safe_stop(mode, timeout_s)))
+
+    def release(self, now: float) -> bool:
+        """The operator hands the vehicle back (a signed release): GUIDED is set again and the
+        core's setpoints flown. False when it was not hands off."""
+        self.now = now
+        if self.hands_off is None:
+            return False
+        self._hand_back("operator")
+        return True
 
     def _release(self) -> None:
         self._released = True
@@ -478,6 +506,7 @@ class VehicleState:
             "last_error": self.last_error,
             "last_statustext": self.last_statustext,
             "failsafe": self.failsafe,
+            "hands_off": None if self.hands_off is None else dict(self.hands_off),
             **asdict(self.counters),
         }
 
@@ -519,10 +548,46 @@ class VehicleState:
             self._sent_setpoint = None  # a mode change drops the vehicle's target: the next setpoint goes out
         if m.custom_mode != self.custom_mode or armed != self.armed:
             self._fly_wake = True  # the fly loop checks the mode (a fallback, a disarm)
+        changed = self.custom_mode is not None and m.custom_mode != self.custom_mode
+        silent_s = self.now - self._beat_at  # before our HEARTBEAT of this round: how long the vehicle missed us
         self.armed = armed
         self.custom_mode = m.custom_mode
         self.system_status = m.system_status
         self._set_link(True)
+        if changed:
+            self._watch_control(silent_s)
+
+    def _watch_control(self, silent_s: float) -> None:
+        """A mode change in flight: someone else's takes the vehicle out of our hands; GUIDED
+        while hands off hands it back. Ours (asked for, or the failsafe of our own silence,
+        FS_GCS_ENABLE as we set it) changes nothing here."""
+        if self.phase is not DriverPhase.FLYING or self._released:
+            return
+        mode = self.custom_mode
+        if self.hands_off is not None:
+            if mode == CopterMode.GUIDED:
+                self._hand_back("guided")
+            else:
+                self.hands_off["mode"] = self.mode_label()
+                self.outbox.append(ControlChanged(str(self.mode_label())))
+            return
+        if mode in (self._caused, self._requested) or silent_s >= FS_GCS_TIMEOUT_S - BEAT_PERIOD_S:
+            return
+        self.hands_off = {"mode": self.mode_label(), "since": round(self.now, 3)}
+        self.counters.hands_off_events += 1
+        self._sent_setpoint = None
+        self.log.warning("vehicle_hands_off", mode=self.mode_label(), commanded=None if self._caused is None
+                         else self._caused.name)
+        self.outbox.append(ControlChanged(str(self.mode_label())))
+
+    def _hand_back(self, by: str) -> None:
+        """Commanding resumes: the mode the vehicle is in now counts as ours (no fallback)."""
+        self.hands_off = None
+        if self.custom_mode is not None and self.custom_mode in CopterMode._value2member_map_:
+            self._caused = CopterMode(self.custom_mode)
+        self._fly_wake = True
+        self.log.warning("vehicle_hands_on", by=by, mode=self.mode_label())
+        self.outbox.append(ControlChanged(None, by))
 
     def _on_position(self, m: Any) -> None:
         if m.lat == 0 and m.lon == 0:
@@ -665,16 +730,20 @@ class VehicleState:
         raise CommandTimeout(name, f"not acknowledged after {tries} tries of {timeout:g} s")
 
     def _set_mode(self, mode: CopterMode) -> Steps[None]:
+        self._requested = mode  # ArduCopter may report the new mode before its ACK: that change is ours
         try:
-            yield from self._command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
-        except CommandRefused as exc:
-            if exc.result != mavlink.MAV_RESULT_UNSUPPORTED:
-                raise
-            # older autopilots: the SET_MODE message, confirmed by heartbeat only
-            self._send(mavlink.MAVLink_set_mode_message(self.target_system, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode))
-        self._caused = mode
-        if not (yield from self._wait(lambda: self.custom_mode == mode, CONFIRM_S)):
-            raise CommandFailed("DO_SET_MODE", f"accepted but heartbeat still shows {self.mode_label()}, not {mode.name}")
+            try:
+                yield from self._command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
+            except CommandRefused as exc:
+                if exc.result != mavlink.MAV_RESULT_UNSUPPORTED:
+                    raise
+                # older autopilots: the SET_MODE message, confirmed by heartbeat only
+                self._send(mavlink.MAVLink_set_mode_message(self.target_system, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode))
+            self._caused = mode
+            if not (yield from self._wait(lambda: self.custom_mode == mode, CONFIRM_S)):
+                raise CommandFailed("DO_SET_MODE", f"accepted but heartbeat still shows {self.mode_label()}, not {mode.name}")
+        finally:
+            self._requested = None
         self.log.info("vehicle_mode", mode=mode.name)
 
     def _run_safe_stop(self, mode: str, timeout_s: float) -> Steps[str]:
@@ -686,6 +755,8 @@ class VehicleState:
     def _enter_safe_mode(self, mode: str, timeout_s: float) -> Steps[str]:
         if not self.link_up or not self.armed:
             return "not flying"
+        if self.hands_off is not None:
+            return f"hands off ({self.hands_off['mode']})"  # the pilot or the failsafe flies it: leave it be
         want = CopterMode.RTL if mode == "rtl" else CopterMode.LOITER
         if self.custom_mode == want:
             return "already"
@@ -738,7 +809,8 @@ class VehicleState:
             assert self.sample is not None
             self.log.info("vehicle_already_flying", z=round(self.sample.z, 1))
             yield from self._check_failsafe_in_flight()
-            yield from self._step(DriverPhase.SETTING_GUIDED, lambda: self._set_mode(CopterMode.GUIDED))
+            if self.hands_off is None:  # hands off across a link loss: still not ours
+                yield from self._step(DriverPhase.SETTING_GUIDED, lambda: self._set_mode(CopterMode.GUIDED))
         else:
             if self.settings.configure_failsafe:
                 yield from self._step(DriverPhase.CONFIGURING_FAILSAFE, self._configure_failsafe)
@@ -925,15 +997,19 @@ class VehicleState:
         Setpoints go out from ``set_setpoint`` as the core makes them, and again from the
         housekeeping when none went out for ``setpoint_period_s``. This loop waits until
         something needs a mode: a setpoint of another kind, or a HEARTBEAT with another
-        mode or arming state (a fallback). A refused mode change is tried again every
-        MODE_RETRY_S.
+        mode of ours (``_watch_control``: anyone else's is hands off), or a disarm.
+        A refused mode change is tried again every MODE_RETRY_S.
         """
         last_mode_try = -math.inf
+        if self.hands_off is not None and self.custom_mode == CopterMode.GUIDED:
+            self._hand_back("guided")  # back in GUIDED while the link was down
         while True:
             self._fly_wake = False
             want = self._desired_mode()
             retry_at: float | None = None
-            if want is not None and self.custom_mode != want:
+            if self.hands_off is not None:
+                pass  # flown by someone else: wait to be handed back
+            elif want is not None and self.custom_mode != want:
                 retry_at = last_mode_try + MODE_RETRY_S
                 if retry_at <= self.now:
                     last_mode_try = self.now
@@ -1031,7 +1107,7 @@ class VehicleState:
 
     def _keep_setpoint_alive(self, now: float) -> None:
         """Send the last setpoint again if none went out for ``setpoint_period_s``."""
-        if (self.phase is DriverPhase.FLYING and self.custom_mode == CopterMode.GUIDED
+        if (self.phase is DriverPhase.FLYING and self.custom_mode == CopterMode.GUIDED and self.hands_off is None
                 and self._desired_mode() == CopterMode.GUIDED
                 and now - self._setpoint_sent_at >= 0.9 * self.settings.setpoint_period_s):
             self._send_setpoint()

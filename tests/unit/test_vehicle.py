@@ -22,6 +22,7 @@ from agent.vehicle.connection import ConnectionStringError, parse_connection
 from agent.vehicle.messages import MASK_POSITION, MASK_VELOCITY
 from agent.vehicle.state import (
     HOUSEKEEPING_LATE,
+    ControlChanged,
     DriverPhase,
     DriverSettings,
     GpsTime,
@@ -119,6 +120,7 @@ class Bench:
         self.samples: list[VehicleReport] = []
         self.links: list[bool] = []
         self.gps_times: list[float] = []
+        self.controls: list[ControlChanged] = []
         self.reconnects = 0
         self._reopen_at: float | None = None
         self.link_open = True
@@ -189,6 +191,8 @@ class Bench:
                 self.links.append(item.up)
             elif isinstance(item, GpsTime):
                 self.gps_times.append(item.unix_s)
+            elif isinstance(item, ControlChanged):
+                self.controls.append(item)
             elif isinstance(item, Reconnect):
                 self.reconnects += 1
                 self.link_open = False
@@ -389,16 +393,64 @@ def test_an_autopilot_without_set_message_interval_gets_request_data_stream() ->
     assert bench.vehicle.streams[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT].interval == pytest.approx(0.1)
 
 
-def test_a_mode_fallback_in_flight_is_corrected() -> None:
+def _switched_to_loiter(bench: Bench) -> int:
+    """The pilot's RC switch to LOITER in flight; the number of MAVLink frames sent so far."""
+    bench.set_setpoint(goto(1.0, 2.0, 30.0))
+    bench.run(1.0)
+    bench.vehicle.set_mode("LOITER")  # the pilot's switch: the vehicle enters it by itself
+    bench.fly_until(lambda: bench.state.hands_off is not None, 2.0, "hands off")
+    return len(bench.received)
+
+
+def test_a_mode_the_agent_did_not_command_is_hands_off_until_the_pilot_gives_guided_back() -> None:
+    bench = flying_bench()
+    frames = _switched_to_loiter(bench)
+    assert bench.controls == [ControlChanged("LOITER")]
+    assert bench.log.events("vehicle_hands_off")[0]["mode"] == "LOITER"
+    for k in range(40):  # the core goes on giving setpoints for 20 s: none goes out, no mode change
+        bench.set_setpoint(goto(10.0 + k, 2.0, 30.0))
+        bench.run(0.5)
+    sent = [m.get_type() for _, m in bench.received[frames:]]
+    assert bench.vehicle.mode == "LOITER" and set(sent) <= {"HEARTBEAT"}, sorted(set(sent))
+    assert bench.state.counters.mode_fallbacks == 0 and bench.state.status()["hands_off"]["mode"] == "LOITER"
+    bench.vehicle.set_mode("GUIDED")  # the operator puts it back by hand
+    bench.fly_until(lambda: bench.controls[-1] == ControlChanged(None, "guided"), 2.0, "handed back")
+    bench.fly_until(lambda: abs(bench.vehicle.guided.x - 49.0) < 0.05, 2.0, "the core's setpoint flown again")
+    assert bench.state.counters.hands_off_events == 1 and bench.state.counters.mode_fallbacks == 0
+
+
+def test_a_signed_release_sets_guided_again() -> None:
+    bench = flying_bench()
+    _switched_to_loiter(bench)
+    bench.run(5.0)
+    assert bench.vehicle.mode == "LOITER"
+    assert bench.state.release(bench.t) and not bench.state.release(bench.t)  # once: then nothing is hands off
+    bench.fly_until(lambda: bench.vehicle.mode == "GUIDED" and abs(bench.vehicle.guided.x - 1.0) < 0.05, 3.0, "GUIDED")
+    assert bench.controls[-1] == ControlChanged(None, "operator") and bench.state.counters.mode_fallbacks == 0
+
+
+def test_the_failsafe_of_our_own_silence_is_taken_back() -> None:
+    """FS_GCS_ENABLE = 5 as the agent set it: a frozen agent's vehicle lands; the agent, thawed,
+    takes it back (the swarm held it lost and replaced it meanwhile), as before."""
     bench = flying_bench()
     bench.set_setpoint(goto(1.0, 2.0, 30.0))
-    before = len(bench.targets())
-    bench.vehicle.set_mode("LOITER")  # the pilot or a failsafe switched modes
-    bench.fly_until(lambda: bench.state.counters.mode_fallbacks >= 1 and bench.vehicle.mode == "GUIDED", 5.0, "GUIDED again")
-    assert bench.log.events("vehicle_mode_fallback")[0]["mode"] == "LOITER"
-    # entering GUIDED dropped the target; once the HEARTBEAT shows GUIDED it goes out again
-    bench.fly_until(lambda: abs(bench.vehicle.guided.x - 1.0) < 0.05 and bench.state.custom_mode == CopterMode.GUIDED, 2.0)
-    assert len(bench.targets()) > before
+    bench.run(2.0)
+    bench.frozen = True
+    bench.run(7.0)  # past FS_GCS_TIMEOUT: the vehicle lands
+    assert bench.vehicle.mode == "LAND"
+    bench.frozen = False
+    bench.fly_until(lambda: bench.vehicle.mode == "GUIDED", 10.0, "GUIDED again")
+    assert bench.state.hands_off is None and bench.controls == []
+
+
+def test_the_safe_stop_leaves_a_hands_off_vehicle_alone() -> None:
+    bench = flying_bench()
+    _switched_to_loiter(bench)
+    bench.vehicle.set_mode("POSHOLD")
+    bench.fly_until(lambda: bench.controls[-1] == ControlChanged("POSHOLD"), 2.0, "the new mode handed on")
+    stop = bench.state.safe_stop("rtl", 0.5, bench.t)
+    bench.run(2.0)
+    assert stop.result == "hands off (POSHOLD)" and bench.vehicle.mode == "POSHOLD"
 
 
 def test_a_vehicle_disarmed_in_flight_is_brought_up_again() -> None:
@@ -406,7 +458,11 @@ def test_a_vehicle_disarmed_in_flight_is_brought_up_again() -> None:
     bench.set_setpoint(goto(5.0, -3.0, 30.0))
     bench.vehicle.disarm("test")  # motors off: it falls
     bench.fly_until(lambda: bench.vehicle.state.on_ground, 60.0, "on the ground")
-    bench.vehicle.set_mode("STABILIZE")
+    bench.vehicle.set_mode("STABILIZE")  # the pilot's: hands off until the operator releases it
+    bench.fly_until(lambda: bench.state.hands_off is not None, 3.0, "hands off")
+    bench.run(5.0)
+    assert not bench.vehicle.armed and len(bench.commands(mavlink.MAV_CMD_NAV_TAKEOFF)) == 1
+    assert bench.state.release(bench.t)
     bench.fly_until(lambda: bool(bench.log.events("vehicle_disarmed_in_flight")), 3.0)
     bench.fly_until(lambda: bench.flying() and bench.vehicle.armed and bench.vehicle.state.z > 25.0, what="flying again")
     assert len(bench.commands(mavlink.MAV_CMD_NAV_TAKEOFF)) == 2
