@@ -8,6 +8,8 @@ Requests::
     {"op": "fault", "uav": 514, "restore": true}
     {"op": "param", "uav": 514, "name": "FS_GCS_ENABLE", "value": 1}
     {"op": "rc_mode", "uav": 514, "mode": "LOITER"}
+    {"op": "battery", "uav": 514, "remaining_pct": 25}
+    {"op": "gps", "uav": 514, "fix_type": 2, "eph_m": 8.0, "ekf_ok": false}   # fields optional
 
 ``rc_mode`` is a pilot's flight-mode switch on the RC transmitter: the vehicle enters the
 mode by itself, as ArduCopter does on a switch change, whoever commands it over MAVLink.
@@ -58,9 +60,13 @@ def handle_request(swarm: Swarm, request: Any) -> dict[str, Any]:
             return _param(swarm, request)
         if op == "rc_mode":
             return _rc_mode(swarm, request)
+        if op == "battery":
+            return _battery(swarm, request)
+        if op == "gps":
+            return _gps(swarm, request)
         if op == "ping":
             return {"ok": True}
-        raise ControlError(f"unknown op {op!r} (expected status, fault, param, rc_mode or ping)")
+        raise ControlError(f"unknown op {op!r} (expected status, fault, param, rc_mode, battery, gps or ping)")
     except (ControlError, ParamError) as exc:
         return {"ok": False, "error": str(exc)}
 
@@ -126,6 +132,32 @@ def _rc_mode(swarm: Swarm, request: dict[str, Any]) -> dict[str, Any]:
         link.vehicle.set_mode(mode.upper())
         link.flush()
     return {"ok": True, "modes": {str(link.vehicle.sysid): link.vehicle.mode for link in links}}
+
+
+def _battery(swarm: Swarm, request: dict[str, Any]) -> dict[str, Any]:
+    """The charge left, in percent of BATT_CAPACITY: drains on from there, and may start the failsafe."""
+    links = _targets(swarm, request)
+    pct = _number(request, "remaining_pct", 0.0, 100.0)
+    if pct is None:
+        raise ControlError("battery needs remaining_pct")
+    for link in links:
+        link.vehicle.battery.set_remaining(pct, link.vehicle.params["BATT_CAPACITY"])
+    return {"ok": True, "remaining_pct": {str(link.vehicle.sysid): pct for link in links}}
+
+
+def _gps(swarm: Swarm, request: dict[str, Any]) -> dict[str, Any]:
+    """Degrade (or restore) the GPS: fix type (0-6), horizontal accuracy in metres, the EKF's position."""
+    links = _targets(swarm, request)
+    fix = _number(request, "fix_type", 0, 6)
+    eph = _number(request, "eph_m", 0.0, 650.0)
+    ekf_ok = request.get("ekf_ok")
+    if ekf_ok is not None and not isinstance(ekf_ok, bool):
+        raise ControlError("ekf_ok must be true or false")
+    if fix is None and eph is None and ekf_ok is None:
+        raise ControlError("gps needs fix_type, eph_m or ekf_ok")
+    for link in links:
+        link.vehicle.set_gps(None if fix is None else int(fix), eph, ekf_ok)
+    return {"ok": True, "gps": {str(link.vehicle.sysid): link.vehicle.status()["gps"] for link in links}}
 
 
 async def serve(swarm: Swarm, host: str, port: int, gate: ControlGate | None = None) -> asyncio.Server:

@@ -72,6 +72,11 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     "FS_OPTIONS": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT32),
     "GUID_TIMEOUT": ParamSpec(3.0),
     "STAT_RUNTIME": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT32),  # s; sent unsolicited, as ArduCopter does
+    "BATT_CAPACITY": ParamSpec(10000, mavlink.MAV_PARAM_TYPE_INT32),  # mAh
+    "BATT_LOW_MAH": ParamSpec(0),  # mAh left that starts the low-battery failsafe; 0: off (ArduCopter's default)
+    "BATT_LOW_TIMER": ParamSpec(10, mavlink.MAV_PARAM_TYPE_INT8),  # s below the threshold before it fires
+    "BATT_FS_LOW_ACT": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT8),  # 0 none, 1 Land, 2 RTL, ... (sitl.health)
+    "SIM_BATT_AMP": ParamSpec(20.0),  # A drawn in flight (ArduPilot SITL derives it from the motors)
 }
 
 PARAM_NAMES: tuple[str, ...] = tuple(sorted(PARAM_SPECS))

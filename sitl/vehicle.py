@@ -21,6 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from mavkit.geo import Origin
 from mavkit.modes import CopterMode
 from sitl import model
+from sitl.health import Battery, GpsQuality, batt_fs_action
 from sitl.model import Command, State
 from sitl.params import (
     FS_OPTION_CONTINUE_IF_LANDING,
@@ -183,6 +184,8 @@ class Vehicle:
         self.land_xy = config.home
         self.gcs_heard: float | None = None  # last HEARTBEAT from MAV_GCS_SYSID
         self.failsafe = False
+        self.battery = Battery()
+        self.gps = GpsQuality()
         self.land_pause_until = -math.inf
         self._timesync_at = TIMESYNC_PERIOD_S
         self._runtime_at = STAT_RUNTIME_PERIOD_S
@@ -493,6 +496,8 @@ class Vehicle:
         self._boot(now)
         self._housekeep_messages(now)
         self._check_failsafe()
+        self.battery.drain(dt, self.params["SIM_BATT_AMP"], self.armed, not self.landed)
+        self._check_battery()
         if self.armed or not self.state.on_ground:
             self._fly(dt)
         if self.armed:
@@ -631,6 +636,34 @@ class Vehicle:
             self.say(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe")
             self._enter_failsafe_mode(action[1])
 
+    def _check_battery(self) -> None:
+        """ArduCopter's low-battery failsafe: once, below BATT_LOW_MAH for BATT_LOW_TIMER s, in flight."""
+        p = self.params
+        if not self.battery.low(self.now, p["BATT_CAPACITY"], p["BATT_LOW_MAH"], p["BATT_LOW_TIMER"]):
+            return
+        if self.battery.failsafe_acted:
+            return
+        self.battery.failsafe_acted = True
+        action = batt_fs_action(p["BATT_FS_LOW_ACT"])
+        self.say(mavlink.MAV_SEVERITY_CRITICAL, f"Battery 1 is low {self.battery.volts(p['BATT_CAPACITY']):.2f}V used "
+                 f"{self.battery.used_mah:.0f} mAh")
+        if action is None or not self.armed or self.landed:
+            return
+        self.say(mavlink.MAV_SEVERITY_CRITICAL, f"Battery failsafe: {action[0]}")
+        if action[1] == "DISARM":
+            self.disarm("battery failsafe")
+        else:
+            self._enter_failsafe_mode(action[1])
+
+    def set_gps(self, fix_type: int | None, eph_m: float | None, ekf_ok: bool | None) -> None:
+        """A control request: the GPS fix type, horizontal accuracy and EKF position health from now on."""
+        if fix_type is not None:
+            self.gps.fix_type = fix_type
+        if eph_m is not None:
+            self.gps.eph_m = eph_m
+        if ekf_ok is not None:
+            self.gps.ekf_position_lost = not ekf_ok
+
     def _landing(self) -> bool:
         return self.mode == "LAND" or (self.mode == "RTL" and self.rtl.stage == "land")
 
@@ -676,15 +709,17 @@ class Vehicle:
             base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
         if self.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        status = mavlink.MAV_STATE_CRITICAL if self.failsafe else (
+        status = mavlink.MAV_STATE_CRITICAL if self.failsafe or self.battery.failsafe else (
             mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY)
         return self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                          base, self.custom_mode(), status)
 
     def msg_sys_status(self) -> mavlink.MAVLink_message:
         health = SENSORS if self.ready else SENSORS & ~NOT_READY_SENSORS
-        return self.mav.sys_status_encode(SENSORS, SENSORS, health, 150, 12600, 1000 if self.armed else 0,
-                                          100, 0, 0, 0, 0, 0, 0)
+        cap = self.params["BATT_CAPACITY"]
+        amps = self.params["SIM_BATT_AMP"] * (0.0 if not self.armed else 0.1 if self.landed else 1.0)
+        return self.mav.sys_status_encode(SENSORS, SENSORS, health, 150, round(self.battery.volts(cap) * 1000),
+                                          round(amps * 100), self.battery.remaining_pct(cap), 0, 0, 0, 0, 0, 0)
 
     def _gps_us(self) -> int:
         """GPS time (UTC µs), 0 before the fix.
@@ -711,9 +746,11 @@ class Vehicle:
     def msg_gps_raw_int(self) -> mavlink.MAVLink_message:
         lat, lon, alt = self.geodetic() if self.fixed else (0.0, 0.0, 0.0)
         s = self.state
-        fix, sats = (mavlink.GPS_FIX_TYPE_3D_FIX, 10) if self.fixed else (mavlink.GPS_FIX_TYPE_NO_GPS, 0)
+        fix, sats = (self.gps.fix_type, 10) if self.fixed else (mavlink.GPS_FIX_TYPE_NO_GPS, 0)
+        eph = self.gps.eph_m if self.fixed else 99.99
         return self.mav.gps_raw_int_encode(self._gps_us(), fix, int(lat * 1e7), int(lon * 1e7), int(alt * 1000),
-                                           121, 200, int(math.hypot(s.vx, s.vy) * 100), self._heading_cdeg(), sats)
+                                           min(65534, round(eph * 100)), 200, int(math.hypot(s.vx, s.vy) * 100),
+                                           self._heading_cdeg(), sats, 0, round(eph * 1000), 2000, 300, 0, 0)
 
     def msg_global_position_int(self) -> mavlink.MAVLink_message:
         """Position; before the fix lat = lon = 0 (``zero_position_before_fix``), as ArduCopter sends."""
@@ -747,7 +784,11 @@ class Vehicle:
     def msg_ekf_status(self) -> mavlink.MAVLink_message:
         flags = EKF_READY_FLAGS if self.ready else EKF_BOOT_FLAGS
         variance = 0.05 if self.ready else 1.0
-        return self.mav.ekf_status_report_encode(flags, variance, variance, variance, variance, 0.0)
+        pos_variance = variance
+        if self.ready and self.gps.ekf_position_lost:  # no usable GPS position: dead reckoning, a glitch
+            flags = (flags & ~(mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_PRED_POS_HORIZ_ABS)) | mavlink.EKF_GPS_GLITCHING
+            pos_variance = 1.2
+        return self.mav.ekf_status_report_encode(flags, variance, pos_variance, variance, variance, 0.0)
 
     def msg_extended_sys_state(self) -> mavlink.MAVLink_message:
         """Landed state, which companion computers read to know the vehicle is airborne."""
@@ -792,6 +833,9 @@ class Vehicle:
             "local": {"x": round(s.x, 3), "y": round(s.y, 3), "z": round(s.z, 3)},
             "velocity": {"vx": round(s.vx, 3), "vy": round(s.vy, 3), "vz": round(s.vz, 3)},
             "global": {"lat": round(lat, 8), "lon": round(lon, 8), "alt": round(alt, 3)},
+            "battery": {"remaining_pct": self.battery.remaining_pct(self.params["BATT_CAPACITY"]),
+                        "used_mah": round(self.battery.used_mah, 1), "failsafe": self.battery.failsafe},
+            "gps": {"fix_type": self.gps.fix_type, "eph_m": self.gps.eph_m, "ekf_ok": not self.gps.ekf_position_lost},
         }
 
 

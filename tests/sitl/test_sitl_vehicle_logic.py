@@ -279,3 +279,39 @@ def test_heartbeat_reports_mode_and_armed_flag():
     assert hb.custom_mode == 4 and hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
     assert sim.mode(17) == 0 and sim.v.msg_heartbeat().custom_mode == 17
+
+
+def test_the_battery_drains_in_flight_and_its_failsafe_lands_once_below_batt_low_mah():
+    sim = Sim(BATT_CAPACITY=1000, BATT_LOW_MAH=200, BATT_LOW_TIMER=2, BATT_FS_LOW_ACT=1, SIM_BATT_AMP=36)
+    assert sim.v.msg_sys_status().battery_remaining == 100
+    sim.airborne(10)  # 36 A: 10 mAh a second
+    used = sim.v.battery.used_mah
+    sim.run(10)
+    assert sim.v.battery.used_mah - used == pytest.approx(100.0, rel=0.02)
+    status = sim.v.msg_sys_status()
+    assert status.battery_remaining == sim.v.battery.remaining_pct(1000) < 100 and status.current_battery == 3600
+    sim.v.battery.set_remaining(21.0, 1000)  # 210 mAh left: below 200 in a second, then the 2 s timer
+    sim.run(2.5)
+    assert sim.v.mode == "GUIDED" and not sim.v.battery.failsafe
+    sim.v.outbox.clear()
+    sim.run(1.0)
+    assert sim.v.mode == "LAND" and sim.v.battery.failsafe
+    texts = [m.text for m in sim.v.outbox if m.get_type() == "STATUSTEXT"]
+    assert any(t.startswith("Battery 1 is low") for t in texts) and "Battery failsafe: Land" in texts
+    assert sim.v.msg_heartbeat().system_status == mavlink.MAV_STATE_CRITICAL
+    assert sim.mode(4) == 0  # the pilot may take it back: the failsafe does not fire again
+    sim.run(5)
+    assert sim.v.mode == "GUIDED"
+
+
+def test_the_gps_can_be_degraded_and_the_ekf_loses_its_absolute_position():
+    sim = Sim()
+    sim.run(0.2)
+    good = sim.v.msg_gps_raw_int()
+    assert (good.fix_type, good.eph, good.h_acc) == (3, 120, 1200)
+    sim.v.set_gps(2, 8.5, False)
+    bad, ekf = sim.v.msg_gps_raw_int(), sim.v.msg_ekf_status()
+    assert (bad.fix_type, bad.eph, bad.h_acc) == (2, 850, 8500)
+    assert not ekf.flags & mavlink.EKF_POS_HORIZ_ABS and ekf.flags & mavlink.EKF_GPS_GLITCHING
+    sim.v.set_gps(3, 1.2, True)
+    assert sim.v.msg_ekf_status().flags & mavlink.EKF_POS_HORIZ_ABS
