@@ -249,7 +249,8 @@ class Daemon:
     def _on_sample(self, s: VehicleReport) -> None:
         if not self.clock.ready:
             return
-        self.core.update_vehicle(self.clock.now(), VehicleSample(s.x, s.y, s.z, s.vx, s.vy, s.vz, s.airborne))
+        self.core.update_vehicle(self.clock.now(), VehicleSample(s.x, s.y, s.z, s.vx, s.vy, s.vz, s.airborne,
+                                                                 s.battery_pct, s.fix_type, s.h_acc_m, s.ekf_ok))
         if self._tick_timer is not None and asyncio.get_running_loop().time() >= self._tick_earliest:
             self._run_tick()
 

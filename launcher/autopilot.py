@@ -15,6 +15,12 @@ A pilot's mode switch (the scenario's ``rc-mode``) takes the vehicle from its ag
 hold modes (LOITER, POSHOLD, ALT_HOLD, STABILIZE, BRAKE: without stick input they all hold)
 brake and hover, LAND descends where it is; no setpoint is flown until GUIDED is back.
 
+The vehicle's health follows ``uav-sitl``'s defaults: the battery drains over
+ENDURANCE_S of flight (10 000 mAh at 20 A), and its low-battery failsafe lands the vehicle
+once less than BATT_LOW_PCT is left for BATT_LOW_TIMER s (the failsafe the agent configures,
+agent.protocol.contingency); the scenario's ``battery`` event sets the charge left, and
+``gps-degrade`` the fix type, accuracy and EKF health the vehicle reports.
+
 The failsafe counts from the instant the agent stops, not from its last 1 Hz heartbeat to
 the vehicle: up to a second early, which only makes the landing start sooner.
 """
@@ -22,8 +28,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agent.protocol.contingency import FS_GCS_TIMEOUT_S, GUID_TIMEOUT_S, land_descent_mps
+from agent.protocol.contingency import (
+    BATT_LOW_PCT,
+    BATT_LOW_TIMER_S,
+    FS_GCS_TIMEOUT_S,
+    GUID_TIMEOUT_S,
+    land_descent_mps,
+)
 from sitl import model
+
+ENDURANCE_S = 1800.0  # uav-sitl's defaults: BATT_CAPACITY 10 000 mAh at SIM_BATT_AMP 20 A
+GOOD_H_ACC_M = 1.2  # uav-sitl's good 3D fix
 
 
 @dataclass
@@ -35,6 +50,27 @@ class VirtualAutopilot:
     failsafe: bool = False
     disarmed: bool = False
     pilot_mode: str | None = None  # a mode the pilot switched to; None: GUIDED, the agent flies
+    battery_pct: float = 100.0
+    battery_low_since: float | None = None
+    battery_failsafe: bool = False
+    fix_type: int = 3
+    h_acc_m: float = GOOD_H_ACC_M
+    ekf_ok: bool = True
+
+    def drain(self, t: float, dt: float, airborne: bool) -> str | None:
+        """The battery over a physics step; the mode the low-battery failsafe enters, once, or None."""
+        if airborne and not self.disarmed:
+            self.battery_pct = max(0.0, self.battery_pct - 100.0 * dt / ENDURANCE_S)
+        if self.battery_failsafe or self.battery_pct >= BATT_LOW_PCT:
+            self.battery_low_since = None
+            return None
+        if self.battery_low_since is None:
+            self.battery_low_since = t
+        if t - self.battery_low_since < BATT_LOW_TIMER_S - 1e-9 or not airborne:
+            return None
+        self.battery_failsafe = True
+        self.pilot_mode = "LAND"
+        return "LAND"
 
     def pilot_switch(self, mode: str) -> None:
         """The pilot's RC mode switch: GUIDED hands the vehicle back to the agent."""

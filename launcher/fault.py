@@ -42,9 +42,11 @@ from typing import Any
 from launcher.control import DEFAULT_CONTROL as LAUNCHER_DEFAULT
 from launcher.medium import DEFAULT_CONTROL, sysid_map
 from launcher.scenario import (
+    BatteryEvent,
     CrashEvent,
     CutEvent,
     FreezeEvent,
+    GpsDegradeEvent,
     HealEvent,
     InsertEvent,
     LatencyEvent,
@@ -82,6 +84,10 @@ def event_request(e: Any, sysids: dict[int, int]) -> tuple[str, dict]:
         return "sitl", req
     if isinstance(e, RcModeEvent):
         return "sitl", {"op": "rc_mode", "uav": sysids[e.uav], "mode": e.mode}
+    if isinstance(e, BatteryEvent):
+        return "sitl", {"op": "battery", "uav": sysids[e.uav], "remaining_pct": e.remaining_pct}
+    if isinstance(e, GpsDegradeEvent):
+        return "sitl", {"op": "gps", "uav": sysids[e.uav], "fix_type": e.fix_type, "eph_m": e.eph_m, "ekf_ok": e.ekf_ok}
     if isinstance(e, FreezeEvent):
         return "launcher", {"op": e.action, "uav": e.uav}
     if isinstance(e, CrashEvent):
@@ -108,6 +114,10 @@ def event_record(e: Any) -> dict[str, Any]:
         rec.update(uav=e.uav, state=e.state)
     elif isinstance(e, RcModeEvent):
         rec.update(uav=e.uav, mode=e.mode)
+    elif isinstance(e, BatteryEvent):
+        rec.update(uav=e.uav, remaining_pct=e.remaining_pct)
+    elif isinstance(e, GpsDegradeEvent):
+        rec.update(uav=e.uav, fix_type=e.fix_type, eph_m=e.eph_m, ekf_ok=e.ekf_ok)
     return rec
 
 

@@ -91,6 +91,25 @@ class RcModeEvent(_At):
     mode: Literal["GUIDED", "LOITER", "POSHOLD", "ALT_HOLD", "STABILIZE", "BRAKE", "LAND"]
 
 
+class BatteryEvent(_At):
+    """The charge left on the UAV's battery (it drains on from there; below the failsafe's
+    threshold the autopilot lands the vehicle)."""
+
+    action: Literal["battery"]
+    uav: int
+    remaining_pct: float = Field(ge=0, le=100)
+
+
+class GpsDegradeEvent(_At):
+    """The UAV's GPS as its vehicle reports it from now on: fix type, horizontal accuracy, EKF health."""
+
+    action: Literal["gps-degrade"]
+    uav: int
+    fix_type: int = Field(3, ge=0, le=6)
+    eph_m: float = Field(1.2, gt=0, le=650)
+    ekf_ok: bool = True
+
+
 class EndEvent(_At):
     action: Literal["end"]
 
@@ -102,7 +121,7 @@ class InsertEvent(_At):
 
 ScenarioEvent = Annotated[
     CutEvent | LatencyEvent | LossEvent | PartitionEvent | HealEvent | VehicleLinkEvent | FreezeEvent | CrashEvent
-    | RcModeEvent | EndEvent | InsertEvent,
+    | RcModeEvent | BatteryEvent | GpsDegradeEvent | EndEvent | InsertEvent,
     Field(discriminator="action"),
 ]
 _events = TypeAdapter(list[ScenarioEvent])

@@ -22,10 +22,12 @@ from launcher.autopilot import VirtualAutopilot
 from launcher.radio import LinkConditions, RadioModel
 from launcher.rundir import TelemetryRow
 from launcher.scenario import (
+    BatteryEvent,
     CrashEvent,
     CutEvent,
     EndEvent,
     FreezeEvent,
+    GpsDegradeEvent,
     HealEvent,
     InsertEvent,
     LatencyEvent,
@@ -139,6 +141,9 @@ class VirtualSwarm:
         elif isinstance(e, RcModeEvent):
             self._rc_mode(e)
             rec.update(uav=e.uav, mode=e.mode)
+        elif isinstance(e, BatteryEvent | GpsDegradeEvent):
+            self._health(e)
+            rec.update(e.model_dump(exclude={"at_s", "action"}))
         elif isinstance(e, FreezeEvent | CrashEvent):
             self._companion_fault(e)
             rec["uav"] = e.uav
@@ -173,6 +178,17 @@ class VirtualSwarm:
         if u.process is AgentProcess.RUNNING:
             u.agent.set_hands_off(self._gps(e.uav), None if e.mode == "GUIDED" else e.mode,
                                   by="guided" if e.mode == "GUIDED" else "vehicle")
+
+    def _health(self, e: BatteryEvent | GpsDegradeEvent) -> None:
+        """The vehicle's battery or GPS changes; its agent reads it in the next position report."""
+        u = self.uavs.get(e.uav)
+        if u is None:
+            return
+        ap = u.autopilot
+        if isinstance(e, BatteryEvent):
+            ap.battery_pct = e.remaining_pct
+        else:
+            ap.fix_type, ap.h_acc_m, ap.ekf_ok = e.fix_type, e.eph_m, e.ekf_ok
 
     def _companion_fault(self, e: FreezeEvent | CrashEvent) -> None:
         """Pause, resume or kill an agent; its vehicle flies on under its own autopilot."""
@@ -268,7 +284,9 @@ class VirtualSwarm:
                 u.inbox = []
             if u.vehicle_link:
                 s = u.state
-                a.update_vehicle(now, VehicleSample(s.x, s.y, s.z, s.vx, s.vy, s.vz, s.z > 0.5))
+                ap = u.autopilot
+                a.update_vehicle(now, VehicleSample(s.x, s.y, s.z, s.vx, s.vy, s.vz, s.z > 0.5, ap.battery_pct,
+                                                    ap.fix_type, ap.h_acc_m, ap.ekf_ok))
             out = a.tick(now)
             for ev in out.events:
                 d = ev.to_dict()
@@ -305,6 +323,9 @@ class VirtualSwarm:
     def _physics(self, dt: float) -> None:
         """One step of every vehicle: the agent's last command, as its autopilot flies it."""
         for u in self.uavs.values():
+            switched = u.autopilot.drain(self.step_t, dt, u.state.z > 0.5)
+            if switched is not None and u.process is AgentProcess.RUNNING:
+                u.agent.set_hands_off(self._gps(u.uav), switched)  # the failsafe's mode, seen in the next HEARTBEAT
             cmd = u.autopilot.command(self.step_t, u.command, u.state)
             u.state = model.step(u.state, cmd, dt, self.limits)
 

@@ -40,6 +40,10 @@ class ProtocolConfig(BaseModel):
     avoidance_margin_m: float = Field(default=3.0, ge=0, le=100, description="avoidance: added to the safety radius for lag and heartbeat age (contact = 2 × (radius + margin))")
     layer_separation_m: float = Field(default=10.0, ge=0, le=1000, description="avoidance: UAVs further apart vertically are on other layers")
     avoidance_enabled: bool = Field(default=True, description="fly velocity-obstacle-safe velocities instead of straight setpoints")
+    max_position_error_m: float = Field(default=5.0, gt=0, le=1000, description="a UAV whose vehicle reports a horizontal accuracy worse than this (or no 3D fix, or a bad EKF) does not contend")
+    battery_reserve_pct: float = Field(default=20.0, ge=0, le=100, description="battery kept for the way home and the landing: never spent on a target")
+    endurance_s: float = Field(default=1200.0, gt=0, le=86400, description="flight time on a full battery, for the reach of a contender")
+    min_hold_s: float = Field(default=120.0, ge=0, le=86400, description="a contender must be able to hold the target this long above its reserve once there")
 
     @property
     def lost_after_s(self) -> float:

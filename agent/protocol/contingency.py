@@ -16,6 +16,13 @@ LAND_ALT_LOW_M = 10.0  # LAND_ALT_LOW 1000 cm: below this the final descent spee
 # LAND holds the point where it starts, so a copter still moving when it is switched lands
 # past that point: the core asks for LAND only over home and at most this fast horizontally.
 LAND_SWITCH_MAX_SPEED_MPS = 0.5
+# The low-battery failsafe (docs/agent.md, "Vehicle failsafe"): BATT_FS_LOW_ACT = 1, land where
+# the vehicle is (the path the swarm can predict, as for the GCS failsafe), once the charge
+# left is below BATT_LOW_PCT of the capacity for BATT_LOW_TIMER s. Below the protocol's
+# default battery_reserve_pct (20): a UAV stops contending before its autopilot lands it.
+BATT_FS_LOW_ACT_LAND = 1
+BATT_LOW_PCT = 15.0
+BATT_LOW_TIMER_S = 10.0
 
 
 def land_descent_mps(height_m: float) -> float:

@@ -22,6 +22,7 @@ from agent.protocol.config import ProtocolConfig
 from agent.protocol.contingency import LAND_SWITCH_MAX_SPEED_MPS
 from agent.protocol.detection import LostClaims, SelfWatch, own_echoes, suspect_stale
 from agent.protocol.events import Event, EventKind, FlightPhase, SetpointKind
+from agent.protocol.fitness import fix_ok, reach_m
 from agent.protocol.fusion import HeartbeatTable
 from agent.protocol.handsoff import HandsOff
 from agent.protocol.handsoff import keepouts as hands_off_keepouts
@@ -67,6 +68,10 @@ class VehicleSample:
     vy: float = 0.0
     vz: float = 0.0
     airborne: bool = True
+    battery_pct: float | None = None  # remaining, as the vehicle reports it; None: unknown
+    fix_type: int = 3  # GPS fix type (MAVLink GPS_FIX_TYPE): 3 = 3D
+    h_acc_m: float | None = None  # horizontal position accuracy; None: unknown
+    ekf_ok: bool = True  # the EKF has a good absolute position
 
 
 @dataclass(frozen=True, slots=True)
@@ -546,8 +551,19 @@ class Agent:
 
     def _peers(self) -> tuple[Peer, list[Peer]]:
         x, y = self._at_standoff(*self._xy())
-        me = Peer(self.id, x, y, self.target, self.replacement.want, self._cost(), self.mission.tier_of(self.target), True)
+        battery, fix, h_acc, status = self._health()
+        me = Peer(self.id, x, y, self.target, self.replacement.want, self._cost(), self.mission.tier_of(self.target), True,
+                  fix_ok(fix, h_acc, status, self.cfg), reach_m(battery, self.cfg))
         return me, self._live_peers()
+
+    def _health(self) -> tuple[int, int, int, int]:
+        """The own vehicle's health as the wire carries it: battery %, fix type, accuracy (dm), status bits."""
+        s = self.sample
+        if s is None:
+            return hb.BATTERY_UNKNOWN, 0, hb.H_ACC_UNKNOWN, 0
+        battery = hb.BATTERY_UNKNOWN if s.battery_pct is None else max(0, min(100, round(s.battery_pct)))
+        h_acc = hb.H_ACC_UNKNOWN if s.h_acc_m is None else max(0, min(hb.H_ACC_UNKNOWN - 1, round(s.h_acc_m * 10)))
+        return battery, max(0, min(255, s.fix_type)), h_acc, 0 if s.ekf_ok else int(Status.EKF_BAD)
 
     def _at_standoff(self, x: float, y: float) -> tuple[float, float]:
         """Where the contention sees us: at the target's edge (arrival radius out) when we wait at
@@ -587,13 +603,16 @@ class Agent:
         f = rows["f"]
         tier_of = self.mission.tier_of
         peers = []
-        for uav, x, y, cost, target, want, st, mode in zip(
+        cfg = self.cfg
+        for uav, x, y, cost, target, want, st, mode, battery, fix, h_acc in zip(
             rows["uav"].tolist(), f[:, X].tolist(), f[:, Y].tolist(), f[:, COST].tolist(), rows["target"].tolist(),
-            rows["want"].tolist(), rows["status"].tolist(), rows["mode"].tolist(), strict=True,
+            rows["want"].tolist(), rows["status"].tolist(), rows["mode"].tolist(), rows["battery"].tolist(),
+            rows["fix"].tolist(), rows["h_acc_dm"].tolist(), strict=True,
         ):
             target = None if target == NONE_ID else target
             active = not (st & _CUT_OFF) and mode != _RTL and mode != _HANDS_OFF
-            peers.append(Peer(uav, x, y, target, None if want == NONE_ID else want, cost, tier_of(target), active))
+            peers.append(Peer(uav, x, y, target, None if want == NONE_ID else want, cost, tier_of(target), active,
+                              fix_ok(fix, h_acc, st, cfg), reach_m(battery, cfg)))
         return peers
 
     def _cost(self) -> float:
@@ -839,13 +858,31 @@ class Agent:
         silent = self._silent_keepouts(now)
         rows = self._of_table("hands_off", self._hands_off_rows)
         if not len(rows) or self.cut_off:
-            return silent
+            return self._grown(silent)
         t, now_us = self.table, now * US
         uavs = []
         for i in rows.tolist():
             x, y, z, vx, vy = (float(v) for v in t.f[i, [X, Y, Z, VX, VY]])
             uavs.append(HandsOff(int(t.uav[i]), x, y, z, vx, vy, max(0.0, (now_us - int(t.gps[i])) / US)))
-        return silent + hands_off_keepouts(uavs, self._keep)
+        return self._grown(silent + hands_off_keepouts(uavs, self._keep))
+
+    def _grown(self, discs: list[KeepOut]) -> list[KeepOut]:
+        """Each UAV's discs grown by the horizontal accuracy its vehicle last reported (wire v2),
+        beyond the GPS error Δd the margins already allow for: where it believed it was may be
+        that far from where it is."""
+        if not discs:
+            return discs
+        acc = self._of_table("accuracy", self._accuracies)
+        if not acc:
+            return discs
+        return [replace(k, r=k.r + acc[k.uav]) if k.uav in acc else k for k in discs]
+
+    def _accuracies(self) -> dict[int, float]:
+        """Reported horizontal accuracy beyond Δd (m) by UAV, for the rows that report a worse one."""
+        t, n = self.table, self.table.n
+        allowed = self.cfg.distance_tolerance_m
+        return {u: a / 10.0 - allowed for u, a in zip(t.uav[:n].tolist(), t.rows["h_acc_dm"][:n].tolist(), strict=True)
+                if a / 10.0 > allowed and a < hb.H_ACC_UNKNOWN}
 
     def _hands_off_rows(self) -> np.ndarray:
         """Rows of live UAVs whose newest entry says HANDS_OFF."""
@@ -946,17 +983,21 @@ class Agent:
             status |= Status.CUT_OFF
         if not self.link_up:
             status |= Status.LINK_STALE
+        battery, fix, h_acc, health = self._health()
         e[0] = (  # one record assignment: a numpy call per field would cost more than the rest of the heartbeat
             self.id,
             min(0xFFFF, sum(1 for t in self.direct.values() if now - t <= self._lost_s)),
             min(0xFFFF, 1 + int((~self.table.lost_mask()).sum())),
             self.mode(),
-            status,
+            status | health,
             (s.x, s.y, s.z, s.vx, s.vy, s.vz, self._cost()),
             int((now if self.link_up else self.sample_t) * US),
             NONE_ID if self.replaced is None else self.replaced,
             NONE_ID if self.target is None else self.target,
             NONE_ID if self.replacement.want is None else self.replacement.want,
+            battery,
+            fix,
+            h_acc,
         )
         return e
 

@@ -6,7 +6,8 @@ heard every period, so its position is fresh, but nobody can predict where the p
 the failsafe takes it next. Its keep-out is therefore a disc about its last reported
 position that grows with the entry's age: how far it can get from there, at its reported
 speed and accelerating at the airframe's limit, before its next heartbeat arrives. Its
-z-range reaches the ground (a LAND) and a climb at the climb rate over the same time.
+z-range reaches from the ground (a LAND) to a climb at the climb rate over the same time:
+once landed it blocks no layer, and a replacer moves in.
 
 A replacer reaches such a keep-out's edge and holds its standoff there (keepout.py's
 ``standoff_goal``), as for a silent holder; the target is its own from then on. The disc
@@ -40,7 +41,7 @@ def keepout(u: HandsOff, p: KeepOutParams) -> KeepOut:
     t = max(u.age_s, 0.0) + p.heartbeat_period_s
     v = math.hypot(u.vx, u.vy)
     r = p.margin_m + v * t + ACCEL_MPS2 * t * t / 2
-    top = max(u.z, p.mission_altitude_m) + p.climb_rate_mps * t + PAD_Z_M
+    top = u.z + p.climb_rate_mps * t + PAD_Z_M  # landed, it leaves the layers free until it climbs again
     return KeepOut(u.uav, u.x, u.y, r, 0.0, top)
 
 

@@ -10,7 +10,12 @@ Layout (docs/protocol.md has the byte table)::
             sender u16 | count u16 | seq u32 | sent_us u64              (22 bytes)
     entry   uav u16 | valency u16 | total u16 | mode u8 | status u8 |
             x y z vx vy vz cost f32×7 | gps_us u64 |
-            replacement u16 | target u16 | want u16                     (50 bytes)
+            replacement u16 | target u16 | want u16 |
+            battery u8 | fix u8 | h_acc_dm u16                          (54 bytes)
+
+Version 2 added the vehicle's health to the entry: battery remaining (%, 255 unknown), the
+GPS fix type (MAVLink GPS_FIX_TYPE), the horizontal position accuracy (dm, 0xFFFF unknown)
+and the EKF_BAD status bit. Version 1 datagrams are refused (``unknown_version``).
     tag     16 bytes, present when flags & FLAG_TAG
 """
 from __future__ import annotations
@@ -27,7 +32,9 @@ from numpy.typing import NDArray
 from agent.protocol.errors import ProtocolError
 
 MAGIC = b"UH"
-VERSION = 1
+VERSION = 2
+BATTERY_UNKNOWN = 0xFF
+H_ACC_UNKNOWN = 0xFFFF
 FLAG_TAG = 0x01
 TAG_LEN = 16
 NONE_ID = 0xFFFF  # "no UAV" / "no target" in the 16-bit ID fields
@@ -53,6 +60,9 @@ ENTRY_DTYPE = np.dtype(
         ("replacement", "<u2"),
         ("target", "<u2"),
         ("want", "<u2"),
+        ("battery", "u1"),  # remaining %, BATTERY_UNKNOWN when the vehicle does not say
+        ("fix", "u1"),  # GPS fix type: 3 = 3D
+        ("h_acc_dm", "<u2"),  # horizontal position accuracy, decimetres; H_ACC_UNKNOWN
     ]
 )
 ENTRY_LEN = ENTRY_DTYPE.itemsize
@@ -79,6 +89,7 @@ class Status(IntFlag):
     LOST = 0x01  # the relayer holds this UAV lost (Table 2 suspicion, travelling)
     CUT_OFF = 0x02  # the UAV knows it is cut off from the swarm
     LINK_STALE = 0x04  # the UAV's own vehicle link is down; its state is not fresh
+    EKF_BAD = 0x08  # the vehicle's EKF has no good absolute position (its own report)
 
 
 class HeartbeatDecodeError(ProtocolError, ValueError):

@@ -60,6 +60,8 @@ class Peer:
     cost: float
     tier: int
     active: bool  # takes part in the mission (not cut off, not returning home)
+    fix_ok: bool = True  # its position can be trusted (fitness.fix_ok)
+    reach_m: float = math.inf  # how far its battery takes it to a target it can then hold (fitness.reach_m)
 
 
 @dataclass
@@ -86,6 +88,12 @@ class Decision:
 
 def distance(p: Peer, t: Target) -> float:
     return math.hypot(t.reference[0] - p.x, t.reference[1] - p.y)
+
+
+def can_take(p: Peer, t: Target) -> bool:
+    """Fit for ``t``: a trusted position, and the battery to reach and hold it (agent/protocol/fitness.py).
+    An unfit UAV neither contends nor gates anyone's tier or distance check."""
+    return p.fix_ok and distance(p, t) <= p.reach_m
 
 
 class Replacement:
@@ -118,12 +126,13 @@ class Replacement:
 
         UAVs busy contending for another target count in neither test (see the module
         docstring: they would starve this target until they arrive elsewhere)."""
-        tiers = [p.tier for p in peers if p.active and p.tier > t.priority and (p.want is None or p.want == t.id)]
+        tiers = [p.tier for p in peers if p.active and p.tier > t.priority and (p.want is None or p.want == t.id)
+                 and can_take(p, t)]
         if tiers and max(tiers) > me.tier:
             return False
         mine = distance(me, t)
         for p in peers:
-            if (p.active and p.tier == me.tier and (p.want is None or p.want == t.id)
+            if (p.active and p.tier == me.tier and (p.want is None or p.want == t.id) and can_take(p, t)
                     and mine > distance(p, t) + self.cfg.distance_tolerance_m):
                 return False
         return True
@@ -162,7 +171,7 @@ class Replacement:
         return False
 
     def _maybe_enter(self, now: float, me: Peer, peers: list[Peer], d: Decision) -> None:
-        cands = [t for t in self.candidates(me, self.free_targets(me, peers)) if not self._blocked(t, peers)]
+        cands = [t for t in self.candidates(me, self.free_targets(me, peers)) if not self._blocked(t, peers) and can_take(me, t)]
         t = self.pick(me, cands)
         if t is None or not self.my_turn(me, t, peers):
             return
@@ -178,7 +187,7 @@ class Replacement:
         assert c is not None
         mine = self.mission.targets[c.target].priority
         better = [t for t in self.candidates(me, self.free_targets(me, peers))
-                  if t.priority < mine and not self._blocked(t, peers)]
+                  if t.priority < mine and not self._blocked(t, peers) and can_take(me, t)]
         t = self.pick(me, better)
         if t is None or not self.my_turn(me, t, peers):
             return
@@ -193,7 +202,11 @@ class Replacement:
         if holders:
             self._withdraw(d, "taken", holders[0].uav, holders[0].cost)
             return
-        rivals = [p for p in peers if p.active and p.want == c.target]
+        if not can_take(me, t):  # the fix degraded or the battery ran down meanwhile
+            self._report(d, EventKind.CONTENTION_ABANDONED, target=c.target, cost=c.cost, reason="unfit")
+            self.contention = None
+            return
+        rivals = [p for p in peers if p.active and p.want == c.target and can_take(p, t)]
         lower = [p for p in rivals if p.cost < c.cost]
         if lower:
             best = min(lower, key=lambda p: (p.cost, p.uav))

@@ -64,7 +64,7 @@ STREAMS: dict[int, float | None] = {
     mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 1.0,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
-    mavlink.MAVLINK_MSG_ID_SYS_STATUS: None,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,  # battery remaining, for the heartbeat entry
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: None,
     mavlink.MAVLINK_MSG_ID_ATTITUDE: None,
     mavlink.MAVLINK_MSG_ID_VFR_HUD: None,

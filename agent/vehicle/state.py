@@ -198,6 +198,10 @@ class VehicleReport:
     vy: float
     vz: float
     airborne: bool
+    battery_pct: float | None = None  # SYS_STATUS.battery_remaining; None: not reported
+    fix_type: int = 0  # GPS_RAW_INT.fix_type
+    h_acc_m: float | None = None  # GPS_RAW_INT.h_acc; None: not reported
+    ekf_ok: bool = False  # EKF_STATUS_REPORT: attitude, velocity and absolute position good
 
 
 @dataclass
@@ -326,6 +330,8 @@ class VehicleState:
         self.custom_mode: int | None = None
         self.system_status: int | None = None
         self.gps_fix = 0
+        self.h_acc_m: float | None = None
+        self.battery_pct: float | None = None
         self.ekf_flags: int | None = None
         self.landed_state: int | None = None
         self.sample: VehicleReport | None = None
@@ -500,6 +506,8 @@ class VehicleState:
             "mode": self.mode_label(),
             "armed": self.armed,
             "gps_fix": self.gps_fix,
+            "h_acc_m": self.h_acc_m,
+            "battery_pct": self.battery_pct,
             "ekf_ok": self.ekf_ok(),
             "position": None if s is None else [round(s.x, 2), round(s.y, 2), round(s.z, 2)],
             "airborne": None if s is None else s.airborne,
@@ -601,12 +609,15 @@ class VehicleState:
         else:
             airborne = self.armed and self.relative_alt_m > 0.5
         # NED cm/s to ENU m/s
-        self.sample = VehicleReport(x, y, z, m.vy / 100.0, m.vx / 100.0, -m.vz / 100.0, airborne)
+        self.sample = VehicleReport(x, y, z, m.vy / 100.0, m.vx / 100.0, -m.vz / 100.0, airborne,
+                                    self.battery_pct, self.gps_fix, self.h_acc_m, self.ekf_ok())
         self.outbox.append(self.sample)
         self._reported = True
 
     def _on_gps_raw(self, m: Any) -> None:
         self.gps_fix = m.fix_type
+        h_acc = getattr(m, "h_acc", 0)  # mm, a MAVLink 2 extension: 0 when the autopilot does not fill it
+        self.h_acc_m = h_acc / 1000.0 if h_acc else None
         if m.fix_type >= 3 and m.time_usec > UNIX_US_PLAUSIBLE:
             self.outbox.append(GpsTime(m.time_usec / 1e6, self.now))
 
@@ -616,6 +627,9 @@ class VehicleState:
 
     def _on_ekf(self, m: Any) -> None:
         self.ekf_flags = m.flags
+
+    def _on_sys_status(self, m: Any) -> None:
+        self.battery_pct = None if m.battery_remaining < 0 else float(m.battery_remaining)
 
     def _on_extended_sys_state(self, m: Any) -> None:
         self.landed_state = m.landed_state
@@ -1139,6 +1153,7 @@ _HANDLERS: dict[str, Callable[[VehicleState, Any], None]] = {
     "GPS_RAW_INT": VehicleState._on_gps_raw,
     "SYSTEM_TIME": VehicleState._on_system_time,
     "EKF_STATUS_REPORT": VehicleState._on_ekf,
+    "SYS_STATUS": VehicleState._on_sys_status,
     "EXTENDED_SYS_STATE": VehicleState._on_extended_sys_state,
     "STATUSTEXT": VehicleState._on_statustext,
     "COMMAND_ACK": VehicleState._on_ack,

@@ -1,4 +1,5 @@
-"""A pilot's RC switch to LOITER on the priority-1 holder, with real processes.
+"""Hands off with real processes: a pilot's RC switch to LOITER on the priority-1 holder, and
+its battery failsafe while the would-be replacer's GPS is degraded.
 
 Three uav-agent processes fly three vehicles of one uav-sitl (which reports each mode change
 at once, as ArduCopter does). Once all hover on their targets, the sitl's control interface
@@ -8,12 +9,18 @@ exactly one UAV (515, the nearest on a lower-priority target) must take T0, hold
 edge of the hovering vehicle's keep-out: at least 30 m between any two vehicles throughout.
 A release on 514's control socket then hands the vehicle back: GUIDED again, and 514
 recovers to the target 515 left free.
+
+The second test degrades 515's GPS (8 m accuracy) and drops 514's battery below the low
+threshold: the autopilot's failsafe lands 514 (hands off, LAND), and 516, farther but fit,
+is the one replacer; 515 enters no contention.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -80,28 +87,41 @@ class Separation:
         return st
 
 
-def test_a_pilot_switch_to_loiter_is_hands_off_and_replaced_once(tmp_path: Path) -> None:
+@contextlib.contextmanager
+def flying(tmp_path: Path, sitl_params: tuple[str, ...] = ()) -> Iterator[tuple[dict, Separation, int]]:
+    """The three UAVs on their targets: the swarm, the separation meter and the sitl's control port."""
     mission = tmp_path / "mission.toml"
     mission.write_text(MISSION)
     control = free_port_block(1)
+    params = [a for p in sitl_params for a in ("--param", p)]
     with run_swarm(tmp_path, mission, IDS, HOMES,
-                   sitl_args=["--control", f"127.0.0.1:{control}", "--mode-heartbeat"]) as sw:
-        agents, status, logs = sw["agents"], sw["status"], sw["logs"]
-        procs = [*agents.values(), sw["sitl"]]
-        sep = Separation(control)
+                   sitl_args=["--control", f"127.0.0.1:{control}", "--mode-heartbeat", *params]) as sw:
+        status = sw["status"]
+        sw["procs"] = [*sw["agents"].values(), sw["sitl"]]
 
         def all_on_target():
             st = {uid: query(port) for uid, port in status.items()}
             ok = all(s is not None and s["mode"] == "ON_TARGET" and s["target"] == i for i, s in enumerate(st[u] for u in IDS))
             return st if ok else None
 
-        poll(all_on_target, 90, "all three agents on their targets", procs)
+        poll(all_on_target, 90, "all three agents on their targets", sw["procs"])
+        yield sw, Separation(control), control
+
+
+def watching(sep: Separation, pred):
+    """``pred`` for poll, sampling the separation on every look."""
+    def check():
+        sep.sample()
+        return pred()
+    return check
+
+
+def test_a_pilot_switch_to_loiter_is_hands_off_and_replaced_once(tmp_path: Path) -> None:
+    with flying(tmp_path) as (sw, sep, control):
+        status, logs, procs = sw["status"], sw["logs"], sw["procs"]
 
         def watched(pred):
-            def check():
-                sep.sample()
-                return pred()
-            return check
+            return watching(sep, pred)
 
         t_switch = time.time()
         reply = request_sync("127.0.0.1", control, {"op": "rc_mode", "uav": 1, "mode": "LOITER"})
@@ -128,5 +148,32 @@ def test_a_pilot_switch_to_loiter_is_hands_off_and_replaced_once(tmp_path: Path)
         st = sep.sample()
         assert {v["sysid"]: v["mode"] for v in st["vehicles"]}[1] == "GUIDED"
         assert [e["by"] for e in protocol_events(logs[514]) if e["event"] == "hands_on"] == ["operator"]
+        print(f"least separation {sep.least:.1f} m between {sep.where}")
+        assert sep.least >= SEPARATION_M, (sep.least, sep.where)
+
+
+def test_a_battery_failsafe_on_the_holder_is_replaced_by_the_fit_uav_not_the_degraded_one(tmp_path: Path) -> None:
+    with flying(tmp_path, ("BATT_LOW_MAH=1500", "BATT_LOW_TIMER=2", "BATT_FS_LOW_ACT=1")) as (sw, sep, control):
+        status, logs, procs = sw["status"], sw["logs"], sw["procs"]
+        reply = request_sync("127.0.0.1", control, {"op": "gps", "uav": 2, "eph_m": 8.0})
+        assert reply["ok"] and reply["gps"]["2"]["eph_m"] == 8.0
+        poll(watching(sep, lambda: (query(status[515]) or {}).get("vehicle", {}).get("h_acc_m") == 8.0), 10,
+             "515 reads its 8 m accuracy", procs)
+        t_low = time.time()
+        assert request_sync("127.0.0.1", control, {"op": "battery", "uav": 1, "remaining_pct": 14})["ok"]
+        poll(watching(sep, lambda: (query(status[514]) or {}).get("mode") == "HANDS_OFF"), 15,
+             "514 hands off when its battery failsafe lands it", procs)
+        s514 = query(status[514])
+        assert s514["vehicle"]["hands_off"]["mode"] == "LAND" and s514["vehicle"]["battery_pct"] <= 15
+        poll(watching(sep, lambda: (query(status[516]) or {}).get("target") == 0), 60, "516 takes T0", procs)
+        poll(watching(sep, lambda: all(v["landed"] for v in sep.sample()["vehicles"] if v["sysid"] == 1)), 60,
+             "514 landed", procs)
+        assert (query(status[515]) or {}).get("target") == 1
+        takers = {u for u in IDS if any(e["event"] == "target_taken" and e["target"] == 0 and e["t"] >= t_low
+                                        for e in protocol_events(logs[u]))}
+        assert takers == {516}
+        assert not [e for e in protocol_events(logs[515]) if e["event"].startswith("contention")]
+        texts = [e.get("text", "") for e in protocol_events(logs[514])]
+        assert [e["mode"] for e in protocol_events(logs[514]) if e["event"] == "hands_off"] == ["LAND"], texts
         print(f"least separation {sep.least:.1f} m between {sep.where}")
         assert sep.least >= SEPARATION_M, (sep.least, sep.where)

@@ -78,3 +78,28 @@ def test_a_pilot_switch_on_the_priority_1_holder_in_virtual_time() -> None:
     assert [(e["uav"], e["by"], e["t"]) for e in on] == [(1, "guided", 80.0)]
     done = [e for e in rec.events if e.get("kind") == "recovery_done" and e["uav"] == 1]
     assert done and done[0]["target"] == 2 and done[0]["t"] < 120.0
+
+
+def _hands_off_peer(h_acc_dm: int) -> float:
+    """The keep-out radius an agent builds for a peer announcing HANDS_OFF with this accuracy."""
+    from agent.protocol.core import Agent, VehicleSample
+    from agent.protocol.mission import Mission
+
+    scn = build([(1, (0.0, 0.0), 0), (2, (50.0, 0.0), 1)], [(0, 1, (0.0, 50.0)), (1, 3, (50.0, 50.0))])
+    agent = Agent(1, Mission.from_file(scn.mission_file), scn.mission_file.protocol)
+    agent.update_vehicle(100.0, VehicleSample(0.0, 0.0, 60.0))
+    peer = hb.empty_entries(1)
+    peer[0]["uav"], peer[0]["mode"], peer[0]["gps_us"] = 2, int(hb.Mode.HANDS_OFF), 100_000_000
+    peer[0]["f"][:3] = (50.0, 50.0, 60.0)
+    peer[0]["target"] = peer[0]["want"] = peer[0]["replacement"] = hb.NONE_ID
+    peer[0]["fix"], peer[0]["h_acc_dm"], peer[0]["battery"] = 3, h_acc_dm, 80
+    agent.receive(100.0, hb.encode(2, 0, 100_000_000, peer, hb.empty_entries(0)))
+    agent.tick(100.0)
+    (k,) = [k for k in agent._keepouts if k.uav == 2]
+    return k.r
+
+
+def test_a_keepout_grows_by_the_reported_accuracy_beyond_the_distance_tolerance() -> None:
+    good, unknown, bad = _hands_off_peer(12), _hands_off_peer(hb.H_ACC_UNKNOWN), _hands_off_peer(80)
+    assert good == unknown  # 1.2 m is within Δd = 2 m: the margins cover it
+    assert bad == pytest.approx(good + 8.0 - 2.0)
