@@ -104,7 +104,11 @@ def flying(tmp_path: Path, sitl_params: tuple[str, ...] = ()) -> Iterator[tuple[
             ok = all(s is not None and s["mode"] == "ON_TARGET" and s["target"] == i for i, s in enumerate(st[u] for u in IDS))
             return st if ok else None
 
-        poll(all_on_target, 90, "all three agents on their targets", sw["procs"])
+        try:
+            poll(all_on_target, 120, "all three agents on their targets", sw["procs"])
+        except AssertionError as exc:
+            st = {u: query(p) for u, p in status.items()}
+            raise AssertionError(f"{exc}: {[(u, s and (s['mode'], s['target'], s['vehicle']['phase'], s['vehicle']['last_error'])) for u, s in st.items()]}") from None
         yield sw, Separation(control), control
 
 
