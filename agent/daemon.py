@@ -39,6 +39,7 @@ from agent.protocol.auth import SwarmKeys, Tagger, Verifier
 from agent.protocol.config import ProtocolConfig
 from agent.protocol.core import Agent, Setpoint, VehicleSample
 from agent.protocol.events import SetpointKind
+from agent.protocol.failsafe import failsafe_params
 from agent.protocol.mission import Mission
 from agent.transport.addresses import Address, PeerSpec
 from agent.transport.udp import UdpTransport
@@ -212,6 +213,7 @@ class Daemon:
             on_time=self.clock.observe,
             log=self.log.bind(src="vehicle"),
             signing_key=opts.vehicle_key,
+            failsafe_params=tuple((p.name, float(p.value)) for p in failsafe_params(opts.mission, opts.protocol, opts.uav_id)),
         )
         self.stopping = asyncio.Event()
         self.started_mono = time.monotonic()

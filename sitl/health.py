@@ -9,6 +9,7 @@ request degrades it (fix type, accuracy, or the EKF's position solution lost).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 # ArduCopter's BATT_FS_LOW_ACT values (Copter::handle_battery_failsafe): the action's name and
@@ -82,3 +83,20 @@ class GpsQuality:
     fix_type: int = 3
     eph_m: float = GOOD_EPH_M
     ekf_position_lost: bool = False
+
+
+# ArduCopter's FENCE_ACTION values: the mode this simulator enters on a breach (None: report only).
+FENCE_ACTIONS: dict[int, str | None] = {0: None, 1: "RTL", 2: "LAND", 3: "RTL", 4: "BRAKE", 5: "LAND"}
+
+
+def fence_breach(enable: float, ftype: float, alt_max_m: float, radius_m: float,
+                 x: float, y: float, height_m: float, home: tuple[float, float]) -> str | None:
+    """Which fence the vehicle is outside of ("altitude", "circle"), or None."""
+    if not enable:
+        return None
+    kinds = int(ftype)
+    if kinds & 1 and height_m > alt_max_m:
+        return "altitude"
+    if kinds & 2 and math.hypot(x - home[0], y - home[1]) > radius_m:
+        return "circle"
+    return None

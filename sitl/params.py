@@ -77,6 +77,11 @@ PARAM_SPECS: dict[str, ParamSpec] = {
     "BATT_LOW_TIMER": ParamSpec(10, mavlink.MAV_PARAM_TYPE_INT8),  # s below the threshold before it fires
     "BATT_FS_LOW_ACT": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT8),  # 0 none, 1 Land, 2 RTL, ... (sitl.health)
     "SIM_BATT_AMP": ParamSpec(20.0),  # A drawn in flight (ArduPilot SITL derives it from the motors)
+    "FENCE_ENABLE": ParamSpec(0, mavlink.MAV_PARAM_TYPE_INT8),
+    "FENCE_TYPE": ParamSpec(7, mavlink.MAV_PARAM_TYPE_INT8),  # bit 0 max altitude, bit 1 circle (bit 2 polygon: none here)
+    "FENCE_ACTION": ParamSpec(1, mavlink.MAV_PARAM_TYPE_INT8),  # 0 report, 1 RTL or Land, 2 Land, 3/5 SmartRTL.., 4 Brake
+    "FENCE_ALT_MAX": ParamSpec(100.0),  # m above home
+    "FENCE_RADIUS": ParamSpec(300.0),  # m about home
 }
 
 PARAM_NAMES: tuple[str, ...] = tuple(sorted(PARAM_SPECS))

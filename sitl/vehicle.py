@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from mavkit.geo import Origin
 from mavkit.modes import CopterMode
 from sitl import model
-from sitl.health import Battery, GpsQuality, batt_fs_action
+from sitl.health import FENCE_ACTIONS, Battery, GpsQuality, batt_fs_action, fence_breach
 from sitl.model import Command, State
 from sitl.params import (
     FS_OPTION_CONTINUE_IF_LANDING,
@@ -186,6 +186,7 @@ class Vehicle:
         self.failsafe = False
         self.battery = Battery()
         self.gps = GpsQuality()
+        self.fence_breached: str | None = None
         self.land_pause_until = -math.inf
         self._timesync_at = TIMESYNC_PERIOD_S
         self._runtime_at = STAT_RUNTIME_PERIOD_S
@@ -498,6 +499,7 @@ class Vehicle:
         self._check_failsafe()
         self.battery.drain(dt, self.params["SIM_BATT_AMP"], self.armed, not self.landed)
         self._check_battery()
+        self._check_fence()
         if self.armed or not self.state.on_ground:
             self._fly(dt)
         if self.armed:
@@ -654,6 +656,21 @@ class Vehicle:
             self.disarm("battery failsafe")
         else:
             self._enter_failsafe_mode(action[1])
+
+    def _check_fence(self) -> None:
+        """ArduCopter's fence: armed and flying outside FENCE_ALT_MAX or FENCE_RADIUS about home, the
+        FENCE_ACTION once per breach (again only after the vehicle was back inside)."""
+        p, s = self.params, self.state
+        breach = None if not self.armed or self.landed else fence_breach(
+            p["FENCE_ENABLE"], p["FENCE_TYPE"], p["FENCE_ALT_MAX"], p["FENCE_RADIUS"], s.x, s.y, s.z, self.home)
+        if breach is None or breach == self.fence_breached:
+            self.fence_breached = breach
+            return
+        self.fence_breached = breach
+        self.say(mavlink.MAV_SEVERITY_CRITICAL, f"Fence Breached: {breach}")
+        mode = FENCE_ACTIONS.get(int(p["FENCE_ACTION"]), "LAND")
+        if mode is not None and mode != self.mode:
+            self._enter_failsafe_mode(mode)
 
     def set_gps(self, fix_type: int | None, eph_m: float | None, ekf_ok: bool | None) -> None:
         """A control request: the GPS fix type, horizontal accuracy and EKF position health from now on."""

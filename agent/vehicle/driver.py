@@ -74,6 +74,7 @@ class VehicleDriver:
         max_backoff_s: float = 5.0,
         signing_key: bytes | None = None,
         configure_failsafe: bool = True,
+        failsafe_params: tuple[tuple[str, float], ...] = (),
     ) -> None:
         self.conn = conn
         self.on_sample = on_sample or (lambda s: None)
@@ -91,7 +92,7 @@ class VehicleDriver:
             takeoff_timeout_s=takeoff_timeout_s, max_backoff_s=max_backoff_s,
             # our HEARTBEAT's system ID, which the vehicle's GCS failsafe is pointed at
             source_system=None if self._adopt_system else (source_system or 1),
-            configure_failsafe=configure_failsafe,
+            configure_failsafe=configure_failsafe, failsafe_params=failsafe_params,
         )
         self.state = VehicleState(origin, settings, log=self.log, now=time.monotonic())
         self.mav = mavlink.MAVLink(self, srcSystem=source_system or 1, srcComponent=source_component)

@@ -285,6 +285,9 @@ class DriverSettings:
     max_backoff_s: float = 5.0
     source_system: int | None = None  # the system ID of our HEARTBEAT; None: the vehicle's own
     configure_failsafe: bool = True  # False: the operator set the vehicle's GCS failsafe by hand
+    # the other failsafe parameters (agent.protocol.failsafe), set and read back after the GCS
+    # failsafe's; BATT_LOW_MAH's value is a percentage of the vehicle's BATT_CAPACITY
+    failsafe_params: tuple[tuple[str, float], ...] = ()
 
     @property
     def housekeeping_s(self) -> float:
@@ -790,7 +793,10 @@ class VehicleState:
         safe state to Land FS_GCS_TIMEOUT s later (seen on ArduCopter: RTL, then LAND 5.0 s
         after the agent exited). A frozen or killed agent never gets here: its vehicle lands.
         """
-        changed = [] if self.failsafe is None or not self.link_up else self.failsafe["changed"]
+        # only the GCS failsafe's: it would land the vehicle on our silence; the fence and the
+        # battery failsafe stay, protecting the vehicle whoever flies it next
+        changed = [] if self.failsafe is None or not self.link_up else [
+            n for n in self.failsafe["changed"] if n in (*GCS_SYSID_NAMES, "FS_GCS_ENABLE", "FS_GCS_TIMEOUT")]
         restore = {name: float(self.failsafe["before"][name]) for name in changed} if self.failsafe else {}
         for name, value in restore.items():
             self._params.pop(name, None)
@@ -804,7 +810,8 @@ class VehicleState:
 
         if (yield from self._wait(restored, timeout_s)):
             assert self.failsafe is not None
-            self.failsafe = {**self.failsafe, "changed": [], "restored": restore}
+            left = [n for n in self.failsafe["changed"] if n not in restore]
+            self.failsafe = {**self.failsafe, "changed": left, "restored": restore}
             self.log.info("vehicle_failsafe_restored", params=restore)
         else:
             self.record_error("parameter_failed", f"failsafe not restored to {restore}: the vehicle may land "
@@ -877,9 +884,23 @@ class VehicleState:
         before: dict[str, float] = {}
         for param, value in wanted.items():
             before[param] = yield from self._ensure_param(param, value, found if param == name else None)
+        for param, value in self.settings.failsafe_params:
+            if param == "BATT_LOW_MAH":
+                value = yield from self._of_capacity(value)
+            wanted[param] = value
+            before[param] = yield from self._ensure_param(param, value)
         changed = [p for p, v in wanted.items() if abs(before[p] - v) > PARAM_TOLERANCE]
         self.failsafe = {"params": wanted, "changed": changed, "before": before}
         self.log.info("vehicle_failsafe_configured", params=wanted, changed=changed)
+
+    def _of_capacity(self, pct: float) -> Steps[float]:
+        """``pct`` of the vehicle's BATT_CAPACITY, in mAh; a vehicle without a capacity is refused."""
+        cap = yield from self._read_param("BATT_CAPACITY")
+        if cap is None:
+            raise ParameterFailed("BATT_CAPACITY", "the vehicle has no such parameter (needed for BATT_LOW_MAH)")
+        if not cap[0] > 0:
+            raise ParameterFailed("BATT_CAPACITY", f"{cap[0]:g}: no capacity to set BATT_LOW_MAH from")
+        return float(round(cap[0] * pct / 100.0))
 
     def _check_failsafe_in_flight(self) -> Steps[None]:
         """Found flying (a reconnect, a restarted agent): set the failsafe up once, never hold the flight for it."""

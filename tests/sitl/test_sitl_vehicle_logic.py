@@ -315,3 +315,18 @@ def test_the_gps_can_be_degraded_and_the_ekf_loses_its_absolute_position():
     assert not ekf.flags & mavlink.EKF_POS_HORIZ_ABS and ekf.flags & mavlink.EKF_GPS_GLITCHING
     sim.v.set_gps(3, 1.2, True)
     assert sim.v.msg_ekf_status().flags & mavlink.EKF_POS_HORIZ_ABS
+
+
+def test_the_fence_lands_a_vehicle_that_leaves_its_circle_once_per_breach():
+    sim = Sim(FENCE_ENABLE=1, FENCE_TYPE=3, FENCE_RADIUS=20, FENCE_ALT_MAX=30, FENCE_ACTION=2)
+    sim.airborne(10)
+    sim.send(GCS.set_position_target_local_ned_encode(0, 5, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                                      0, 40, -10, 0, 0, 0, 0, 0, 0, 0, 0))
+    sim.run(20, until=lambda v: v.mode == "LAND")
+    assert sim.v.mode == "LAND" and sim.v.fence_breached == "circle"
+    assert 20.0 < math.hypot(sim.v.state.x, sim.v.state.y) < 25.0
+    sim.v.outbox.clear()
+    assert sim.mode(4) == 0  # the pilot takes it back outside: no second action until it was inside again
+    sim.run(1.0)
+    assert sim.v.mode == "GUIDED"
+    assert not [m for m in sim.v.outbox if m.get_type() == "STATUSTEXT" and "Fence" in m.text]

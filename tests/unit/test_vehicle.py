@@ -635,6 +635,43 @@ def test_a_failsafe_parameter_missing_or_refused_keeps_the_vehicle_on_the_ground
     assert st.status()["failsafe"] is None
 
 
+FAILSAFE = (("RTL_ALT", 4000.0), ("FENCE_ENABLE", 1.0), ("FENCE_TYPE", 3.0), ("FENCE_ALT_MAX", 95.0),
+            ("FENCE_RADIUS", 180.0), ("FENCE_ACTION", 2.0), ("BATT_FS_LOW_ACT", 1.0), ("BATT_LOW_MAH", 15.0))
+
+
+def _failsafe_settings() -> DriverSettings:
+    return DriverSettings(takeoff_altitude_m=30.0, command_timeout_s=0.5, max_backoff_s=0.5, failsafe_params=FAILSAFE)
+
+
+def test_the_other_failsafe_parameters_are_set_and_read_back_before_arming() -> None:
+    bench = flying_bench(settings=_failsafe_settings(), params={**FAST, "BATT_CAPACITY": 5200})
+    v, fs = bench.vehicle, bench.state.status()["failsafe"]
+    expected = {**dict(FAILSAFE), "BATT_LOW_MAH": 780.0}  # 15 % of the vehicle's 5200 mAh
+    assert {n: v.params[n] for n in expected} == expected
+    assert {n: fs["params"][n] for n in expected} == expected
+    assert set(fs["changed"]) >= {"RTL_ALT", "FENCE_ENABLE", "FENCE_ALT_MAX", "FENCE_RADIUS", "BATT_LOW_MAH"}
+    order = [m.get_type() if m.get_type() != "COMMAND_LONG" else m.command for _, m in bench.received]
+    sets = [i for i, m in enumerate(order) if m == "PARAM_SET"]
+    assert max(sets) < order.index(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+    # a deliberate stop hands back the GCS failsafe only: the fence and the battery failsafe stay
+    stop = bench.state.safe_stop("hold", 0.5, bench.t)
+    bench.fly_until(lambda: stop.done, 2.0, "safe stop")
+    assert v.params["FS_GCS_ENABLE"] == 0 and v.params["FENCE_ENABLE"] == 1 and v.params["BATT_FS_LOW_ACT"] == 1
+
+
+@pytest.mark.parametrize("fault, detail", [
+    ({"hidden_params": {"FENCE_RADIUS"}}, "FENCE_RADIUS: the vehicle has no such parameter"),
+    ({"refused_params": {"FENCE_ENABLE"}}, "FENCE_ENABLE: refused: set to 1, the vehicle keeps 0"),
+    ({"params": {**FAST, "BATT_CAPACITY": 0}}, "BATT_CAPACITY: 0: no capacity to set BATT_LOW_MAH from"),
+])
+def test_a_failsafe_the_vehicle_rejects_keeps_it_on_the_ground_with_its_name(fault: dict[str, Any], detail: str) -> None:
+    bench = Bench(settings=_failsafe_settings(), **fault)
+    bench.run(20.0)
+    assert bench.state.phase is DriverPhase.CONFIGURING_FAILSAFE and not bench.vehicle.armed
+    errors = bench.log.events("parameter_failed")
+    assert errors and detail in errors[-1]["detail"], errors[-1:]
+
+
 def test_a_hand_configured_vehicle_is_left_alone() -> None:
     bench = flying_bench(settings=DriverSettings(takeoff_altitude_m=30.0, command_timeout_s=0.5,
                                                  configure_failsafe=False))
