@@ -6,10 +6,13 @@
     uav-fault heal                         uav-fault vehicle-link cut|restore 515
     uav-fault freeze 515                   uav-fault thaw 515
     uav-fault crash 515 [--restart-after 10]
+    uav-fault rc-mode LOITER 515           uav-fault battery 14 515
+    uav-fault gps-degrade 515 [--fix 2] [--eph 8] [--ekf-bad]
     uav-fault stop --hold | --land         (every agent: hold, or land, where it is)
     uav-fault status
 
-Radio faults go to the medium's control interface, vehicle-link faults to the sitl's, and
+Radio faults go to the medium's control interface, vehicle-link faults and the vehicle's
+own events (a pilot's RC mode switch, the battery's charge, the GPS) to the sitl's, and
 companion-computer faults (freeze, thaw, crash: signals to an agent process) to the
 launcher's, which owns the agent processes. Where they are: ``--run RUN_DIR`` (the
 ``control.json`` that ``uav-launch`` writes there), or ``--control HOST:PORT`` /
@@ -224,8 +227,40 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--land", dest="stop_action", action="store_const", const="land")
     s.add_argument("--agent", dest="agents", type=hostport, action="append", default=None, metavar="HOST:PORT",
                    help="an agent's status socket (repeatable; default: every agent of --run)")
+    s = sub.add_parser("rc-mode", parents=[where], help="a pilot's RC mode switch on one UAV's vehicle")
+    s.add_argument("mode", type=str.upper, choices=("GUIDED", "LOITER", "POSHOLD", "ALT_HOLD", "STABILIZE", "BRAKE", "LAND"))
+    s.add_argument("uav", type=uav_id)
+    s = sub.add_parser("battery", parents=[where], help="the charge left on one UAV's battery, percent")
+    s.add_argument("remaining_pct", type=percent, metavar="PERCENT")
+    s.add_argument("uav", type=uav_id)
+    s = sub.add_parser("gps-degrade", parents=[where], help="what one UAV's GPS and EKF report from now on")
+    s.add_argument("uav", type=uav_id)
+    s.add_argument("--fix", dest="fix_type", type=int, choices=range(7), default=3, metavar="0-6")
+    s.add_argument("--eph", dest="eph_m", type=accuracy, default=1.2, metavar="M", help="horizontal accuracy, metres")
+    s.add_argument("--ekf-bad", dest="ekf_ok", action="store_false", help="the EKF loses its absolute position")
     sub.add_parser("status", parents=[where], help="what is in force")
     return p
+
+
+def accuracy(text: str) -> float:
+    """A horizontal accuracy in metres: above 0, at most 650 (GPS_RAW_INT's eph range)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and 0.0 < v <= 650.0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be within (0, 650] m")
+    return v
+
+
+def percent(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and 0.0 <= v <= 100.0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be within [0, 100]")
+    return v
 
 
 # -- the command ------------------------------------------------------------------------
@@ -302,6 +337,12 @@ def _event(args: argparse.Namespace):
         return FreezeEvent(at_s=0, action=a, uav=args.uav)
     if a == "crash":
         return CrashEvent(at_s=0, action=a, uav=args.uav, restart_after_s=args.restart_after_s)
+    if a == "rc-mode":
+        return RcModeEvent(at_s=0, action=a, uav=args.uav, mode=args.mode)
+    if a == "battery":
+        return BatteryEvent(at_s=0, action=a, uav=args.uav, remaining_pct=args.remaining_pct)
+    if a == "gps-degrade":
+        return GpsDegradeEvent(at_s=0, action=a, uav=args.uav, fix_type=args.fix_type, eph_m=args.eph_m, ekf_ok=args.ekf_ok)
     return VehicleLinkEvent(at_s=0, action=a, state=args.state, uav=args.uav)
 
 
@@ -403,7 +444,9 @@ def run(args: argparse.Namespace) -> str:
         return _status(reply, None, uavs)
     if target == "launcher":
         return f"agent of UAV {e.uav}: {e.action}" + (f", restart in {e.restart_after_s:g} s" if getattr(e, "restart_after_s", None) is not None else "")
-    return f"vehicle link of UAV {e.uav}: {e.state}"
+    if isinstance(e, VehicleLinkEvent):
+        return f"vehicle link of UAV {e.uav}: {e.state}"
+    return f"vehicle of UAV {e.uav}: {e.action} " + " ".join(f"{k}={v}" for k, v in e.model_dump(exclude={"at_s", "action", "uav"}).items())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -474,6 +474,8 @@ def _timeline(run: _Run, scenario: Scenario | None, out: Path) -> Path:
         elif act in ("freeze", "thaw", "crash", "restart") and fu is not None:
             marker, color = {"freeze": ("$F$", "#1f77b4"), "thaw": ("$T$", "#1f77b4"), "crash": ("X", "#d62728"), "restart": ("P", "#2ca02c")}[act]
             mark(int(fu), t, marker, color, 70, f"agent {act} (companion fault)", 0.0, 6)
+        elif fu is not None and act in ("rc-mode", "battery", "gps-degrade"):
+            mark(int(fu), t, "$V$", "#9467bd", 80, "vehicle event (pilot, battery, GPS)", 0.0, 6)
         elif fu is not None and act in ("latency", "loss"):
             mark(int(fu), t, "$\\sim$", "#8c564b", 80, f"{act} change (fault)", 0.0, 6)
         else:

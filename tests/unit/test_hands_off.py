@@ -103,3 +103,16 @@ def test_a_keepout_grows_by_the_reported_accuracy_beyond_the_distance_tolerance(
     good, unknown, bad = _hands_off_peer(12), _hands_off_peer(hb.H_ACC_UNKNOWN), _hands_off_peer(80)
     assert good == unknown  # 1.2 m is within Δd = 2 m: the margins cover it
     assert bad == pytest.approx(good + 8.0 - 2.0)
+
+
+@pytest.mark.parametrize("argv, req", [
+    (["rc-mode", "loiter", "515"], {"op": "rc_mode", "uav": 2, "mode": "LOITER"}),
+    (["battery", "14", "515"], {"op": "battery", "uav": 2, "remaining_pct": 14.0}),
+    (["gps-degrade", "515", "--eph", "8", "--ekf-bad"], {"op": "gps", "uav": 2, "fix_type": 3, "eph_m": 8.0, "ekf_ok": False}),
+])
+def test_uav_fault_sends_the_vehicle_events_to_the_sitl(argv: list[str], req: dict) -> None:
+    """The same actions as the scenario events: one request each to the sitl's control interface."""
+    from launcher.fault import _event, build_parser, event_request
+
+    e = _event(build_parser().parse_args(argv))
+    assert event_request(e, {514: 1, 515: 2}) == ("sitl", req)
