@@ -82,7 +82,7 @@ class StubbornAutopilot:
         conn.settimeout(0.05)
         mode = 0
         next_tx = 0.0
-        params: dict[str, float] = {}
+        params: dict[str, float] = {"BATT_CAPACITY": 5000.0}  # a vehicle with a battery monitor
 
         def send(msg) -> None:
             conn.sendall(msg.pack(out))

@@ -157,8 +157,11 @@ def test_a_pilot_switch_to_loiter_is_hands_off_and_replaced_once(tmp_path: Path)
 
 
 def test_a_battery_failsafe_on_the_holder_is_replaced_by_the_fit_uav_not_the_degraded_one(tmp_path: Path) -> None:
-    with flying(tmp_path, ("BATT_LOW_MAH=1500", "BATT_LOW_TIMER=2", "BATT_FS_LOW_ACT=1")) as (sw, sep, control):
+    # BATT_LOW_MAH and BATT_FS_LOW_ACT are the agents' (15 % of 10 000 mAh, land); a shorter timer saves 8 s
+    with flying(tmp_path, ("BATT_LOW_TIMER=2",)) as (sw, sep, control):
         status, logs, procs = sw["status"], sw["logs"], sw["procs"]
+        fs = query(status[514])["vehicle"]["failsafe"]["params"]
+        assert (fs["BATT_LOW_MAH"], fs["BATT_FS_LOW_ACT"], fs["FENCE_ENABLE"]) == (1500.0, 1.0, 1.0)
         reply = request_sync("127.0.0.1", control, {"op": "gps", "uav": 2, "eph_m": 8.0})
         assert reply["ok"] and reply["gps"]["2"]["eph_m"] == 8.0
         poll(watching(sep, lambda: (query(status[515]) or {}).get("vehicle", {}).get("h_acc_m") == 8.0), 10,

@@ -115,7 +115,9 @@ async def running(w: Watched) -> AsyncIterator[asyncio.Task[None]]:
 async def test_over_tcp_the_driver_brings_the_vehicle_up_flies_a_setpoint_and_stops_safely() -> None:
     async with sitl() as swarm:
         link = swarm.links[0]
-        w = Watched(f"tcp:127.0.0.1:{link.tcp_port}")
+        # at ten times real time FS_GCS_TIMEOUT (5 s) is 0.5 s of ours, less than our 1 Hz
+        # HEARTBEAT: the GCS failsafe would land the vehicle, and the agent keeps its hands off
+        w = Watched(f"tcp:127.0.0.1:{link.tcp_port}", configure_failsafe=False)
         async with running(w) as task:
             await w.until(w.flying, "flying")
             assert link.vehicle.armed and w.links == [True] and w.times
