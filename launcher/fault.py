@@ -6,10 +6,13 @@
     uav-fault heal                         uav-fault vehicle-link cut|restore 515
     uav-fault freeze 515                   uav-fault thaw 515
     uav-fault crash 515 [--restart-after 10]
+    uav-fault rc-mode LOITER 515           uav-fault battery 14 515
+    uav-fault gps-degrade 515 [--fix 2] [--eph 8] [--ekf-bad]
     uav-fault stop --hold | --land         (every agent: hold, or land, where it is)
     uav-fault status
 
-Radio faults go to the medium's control interface, vehicle-link faults to the sitl's, and
+Radio faults go to the medium's control interface, vehicle-link faults and the vehicle's
+own events (a pilot's RC mode switch, the battery's charge, the GPS) to the sitl's, and
 companion-computer faults (freeze, thaw, crash: signals to an agent process) to the
 launcher's, which owns the agent processes. Where they are: ``--run RUN_DIR`` (the
 ``control.json`` that ``uav-launch`` writes there), or ``--control HOST:PORT`` /
@@ -43,14 +46,17 @@ from typing import Any
 from launcher.control import DEFAULT_CONTROL as LAUNCHER_DEFAULT
 from launcher.medium import DEFAULT_CONTROL, sysid_map
 from launcher.scenario import (
+    BatteryEvent,
     CrashEvent,
     CutEvent,
     FreezeEvent,
+    GpsDegradeEvent,
     HealEvent,
     InsertEvent,
     LatencyEvent,
     LossEvent,
     PartitionEvent,
+    RcModeEvent,
     VehicleLinkEvent,
 )
 from mavkit.control_auth import SimpleKeys, signed_now
@@ -80,6 +86,12 @@ def event_request(e: Any, sysids: dict[int, int]) -> tuple[str, dict]:
         req: dict[str, Any] = {"op": "fault", "uav": sysids[e.uav]}
         req.update({"cut": True} if e.state == "cut" else {"restore": True})
         return "sitl", req
+    if isinstance(e, RcModeEvent):
+        return "sitl", {"op": "rc_mode", "uav": sysids[e.uav], "mode": e.mode}
+    if isinstance(e, BatteryEvent):
+        return "sitl", {"op": "battery", "uav": sysids[e.uav], "remaining_pct": e.remaining_pct}
+    if isinstance(e, GpsDegradeEvent):
+        return "sitl", {"op": "gps", "uav": sysids[e.uav], "fix_type": e.fix_type, "eph_m": e.eph_m, "ekf_ok": e.ekf_ok}
     if isinstance(e, FreezeEvent):
         return "launcher", {"op": e.action, "uav": e.uav}
     if isinstance(e, CrashEvent):
@@ -104,6 +116,12 @@ def event_record(e: Any) -> dict[str, Any]:
         rec["groups"] = e.groups
     elif isinstance(e, VehicleLinkEvent):
         rec.update(uav=e.uav, state=e.state)
+    elif isinstance(e, RcModeEvent):
+        rec.update(uav=e.uav, mode=e.mode)
+    elif isinstance(e, BatteryEvent):
+        rec.update(uav=e.uav, remaining_pct=e.remaining_pct)
+    elif isinstance(e, GpsDegradeEvent):
+        rec.update(uav=e.uav, fix_type=e.fix_type, eph_m=e.eph_m, ekf_ok=e.ekf_ok)
     return rec
 
 
@@ -210,8 +228,40 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--land", dest="stop_action", action="store_const", const="land")
     s.add_argument("--agent", dest="agents", type=hostport, action="append", default=None, metavar="HOST:PORT",
                    help="an agent's status socket (repeatable; default: every agent of --run)")
+    s = sub.add_parser("rc-mode", parents=[where], help="a pilot's RC mode switch on one UAV's vehicle")
+    s.add_argument("mode", type=str.upper, choices=("GUIDED", "LOITER", "POSHOLD", "ALT_HOLD", "STABILIZE", "BRAKE", "LAND"))
+    s.add_argument("uav", type=uav_id)
+    s = sub.add_parser("battery", parents=[where], help="the charge left on one UAV's battery, percent")
+    s.add_argument("remaining_pct", type=percent, metavar="PERCENT")
+    s.add_argument("uav", type=uav_id)
+    s = sub.add_parser("gps-degrade", parents=[where], help="what one UAV's GPS and EKF report from now on")
+    s.add_argument("uav", type=uav_id)
+    s.add_argument("--fix", dest="fix_type", type=int, choices=range(7), default=3, metavar="0-6")
+    s.add_argument("--eph", dest="eph_m", type=accuracy, default=1.2, metavar="M", help="horizontal accuracy, metres")
+    s.add_argument("--ekf-bad", dest="ekf_ok", action="store_false", help="the EKF loses its absolute position")
     sub.add_parser("status", parents=[where], help="what is in force")
     return p
+
+
+def accuracy(text: str) -> float:
+    """A horizontal accuracy in metres: above 0, at most 650 (GPS_RAW_INT's eph range)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and 0.0 < v <= 650.0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be within (0, 650] m")
+    return v
+
+
+def percent(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and 0.0 <= v <= 100.0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be within [0, 100]")
+    return v
 
 
 # -- the command ------------------------------------------------------------------------
@@ -288,6 +338,12 @@ def _event(args: argparse.Namespace):
         return FreezeEvent(at_s=0, action=a, uav=args.uav)
     if a == "crash":
         return CrashEvent(at_s=0, action=a, uav=args.uav, restart_after_s=args.restart_after_s)
+    if a == "rc-mode":
+        return RcModeEvent(at_s=0, action=a, uav=args.uav, mode=args.mode)
+    if a == "battery":
+        return BatteryEvent(at_s=0, action=a, uav=args.uav, remaining_pct=args.remaining_pct)
+    if a == "gps-degrade":
+        return GpsDegradeEvent(at_s=0, action=a, uav=args.uav, fix_type=args.fix_type, eph_m=args.eph_m, ekf_ok=args.ekf_ok)
     return VehicleLinkEvent(at_s=0, action=a, state=args.state, uav=args.uav)
 
 
@@ -420,7 +476,9 @@ def _run(args: argparse.Namespace, at: dict[str, Address], run_dir: Path | None)
         return _status(reply, None, uavs)
     if target == "launcher":
         return f"agent of UAV {e.uav}: {e.action}" + (f", restart in {e.restart_after_s:g} s" if getattr(e, "restart_after_s", None) is not None else "")
-    return f"vehicle link of UAV {e.uav}: {e.state}"
+    if isinstance(e, VehicleLinkEvent):
+        return f"vehicle link of UAV {e.uav}: {e.state}"
+    return f"vehicle of UAV {e.uav}: {e.action} " + " ".join(f"{k}={v}" for k, v in e.model_dump(exclude={"at_s", "action", "uav"}).items())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -615,7 +615,8 @@ def timeline_figure(run: _Run, scenario: Scenario | None) -> Any:
 def _is_swarm_wide(e: dict) -> bool:
     """A fault on the whole swarm (a partition, a heal, latency or loss of every link): a line, not a row's marker."""
     act, fu = e.get("action"), e.get("uav")
-    per_uav = ("cut", "restore", "vehicle-link", "insert", "freeze", "thaw", "crash", "restart", "latency", "loss")
+    per_uav = ("cut", "restore", "vehicle-link", "insert", "freeze", "thaw", "crash", "restart", "latency", "loss",
+               "rc-mode", "battery", "gps-degrade")
     return not (fu is not None and act in per_uav)
 
 
@@ -633,6 +634,8 @@ def _mark_fault(e: dict, mark: Any) -> None:
     elif act in ("freeze", "thaw", "crash", "restart"):
         marker, color = {"freeze": ("$F$", "#1f77b4"), "thaw": ("$T$", "#1f77b4"), "crash": ("X", "#d62728"), "restart": ("P", "#2ca02c")}[act]
         mark(u, t, marker, color, 70, f"agent {act} (companion fault)", 0.0, 6)
+    elif act in ("rc-mode", "battery", "gps-degrade"):
+        mark(u, t, "$V$", "#9467bd", 80, "vehicle event (pilot, battery, GPS)", 0.0, 6)
     else:
         mark(u, t, "$\\sim$", "#8c564b", 80, f"{act} change (fault)", 0.0, 6)
 

@@ -82,6 +82,34 @@ class CrashEvent(_At):
     restart_after_s: float | None = Field(None, ge=0, le=3600)
 
 
+class RcModeEvent(_At):
+    """A pilot's RC mode switch on the UAV's vehicle (``mode`` an ArduCopter mode name): any mode
+    but GUIDED takes the vehicle out of its agent's hands; GUIDED hands it back."""
+
+    action: Literal["rc-mode"]
+    uav: int
+    mode: Literal["GUIDED", "LOITER", "POSHOLD", "ALT_HOLD", "STABILIZE", "BRAKE", "LAND"]
+
+
+class BatteryEvent(_At):
+    """The charge left on the UAV's battery (it drains on from there; below the failsafe's
+    threshold the autopilot lands the vehicle)."""
+
+    action: Literal["battery"]
+    uav: int
+    remaining_pct: float = Field(ge=0, le=100)
+
+
+class GpsDegradeEvent(_At):
+    """The UAV's GPS as its vehicle reports it from now on: fix type, horizontal accuracy, EKF health."""
+
+    action: Literal["gps-degrade"]
+    uav: int
+    fix_type: int = Field(3, ge=0, le=6)
+    eph_m: float = Field(1.2, gt=0, le=650)
+    ekf_ok: bool = True
+
+
 class EndEvent(_At):
     action: Literal["end"]
 
@@ -93,7 +121,7 @@ class InsertEvent(_At):
 
 ScenarioEvent = Annotated[
     CutEvent | LatencyEvent | LossEvent | PartitionEvent | HealEvent | VehicleLinkEvent | FreezeEvent | CrashEvent
-    | EndEvent | InsertEvent,
+    | RcModeEvent | BatteryEvent | GpsDegradeEvent | EndEvent | InsertEvent,
     Field(discriminator="action"),
 ]
 _events = TypeAdapter(list[ScenarioEvent])

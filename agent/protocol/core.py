@@ -22,7 +22,10 @@ from agent.protocol.config import ProtocolConfig
 from agent.protocol.contingency import LAND_SWITCH_MAX_SPEED_MPS
 from agent.protocol.detection import LostClaims, SelfWatch, own_echoes, suspect_stale
 from agent.protocol.events import Event, EventKind, FlightPhase, SetpointKind
+from agent.protocol.fitness import fix_ok, reach_m
 from agent.protocol.fusion import HeartbeatTable
+from agent.protocol.handsoff import HandsOff
+from agent.protocol.handsoff import keepouts as hands_off_keepouts
 from agent.protocol.heartbeat import COST, NONE_ID, VX, VY, VZ, Mode, Status, X, Y, Z
 from agent.protocol.keepout import (
     KeepOut,
@@ -48,6 +51,7 @@ _CUT_OFF = int(Status.CUT_OFF)
 _GONE = _LOST | _CUT_OFF
 _RTL = int(Mode.RTL)
 _SAFE_HOLD = int(Mode.SAFE_HOLD)
+_HANDS_OFF = int(Mode.HANDS_OFF)
 _NO_IDS = np.empty(0, dtype=int)
 _NO_ROWS = np.empty((0, 3))
 _NO_OBSTACLES = np.empty((0, 3))
@@ -64,6 +68,10 @@ class VehicleSample:
     vy: float = 0.0
     vz: float = 0.0
     airborne: bool = True
+    battery_pct: float | None = None  # remaining, as the vehicle reports it; None: unknown
+    fix_type: int = 3  # GPS fix type (MAVLink GPS_FIX_TYPE): 3 = 3D
+    h_acc_m: float | None = None  # horizontal position accuracy; None: unknown
+    ekf_ok: bool = True  # the EKF has a good absolute position
 
 
 @dataclass(frozen=True, slots=True)
@@ -122,6 +130,7 @@ class Agent:
         self.table = HeartbeatTable(uav_id, config.max_swarm_size, listed=self.listed)
         self.own_sends = OwnSends(2 * (config.lost_after_s + config.max_clock_skew_s) + config.heartbeat_period_s)
         self.twin: dict[str, Any] | None = None  # evidence of another agent with our ID, until released
+        self.hands_off: dict[str, Any] | None = None  # the vehicle is flown by someone else (set_hands_off)
         self._stale_us = int(STALE_ENTRY_PERIODS * config.lost_after_s * US)
         self.start = StartGate(mission.initial_targets.get(uav_id))  # provisional until settled (recovery.StartGate)
         self.target: int | None = None
@@ -255,6 +264,31 @@ class Agent:
         self._emit(now, EventKind.DUPLICATE_ID_RELEASED)
         return True
 
+    def set_hands_off(self, now: float, mode: str | None, by: str = "vehicle") -> None:
+        """The vehicle is in ``mode``, which we did not command (a pilot, a ground station, the
+        autopilot's failsafe), or handed back to us (``mode`` None, ``by`` says how).
+
+        Hands off, the UAV commands nothing, holds no target (the protocol replaces it: its
+        heartbeat says HANDS_OFF) and claims nothing. Handed back, it runs recovery from
+        where it is, as a reconnected UAV: its old target has been taken meanwhile.
+        """
+        if mode is not None:
+            if self.hands_off is None:
+                self.hands_off = {"since": now, "mode": mode}
+                self._emit(now, EventKind.HANDS_OFF, mode=mode, target=self.target)
+                self._drop_target()
+                self.recovery.finish()
+            else:
+                self.hands_off["mode"] = mode
+            return
+        if self.hands_off is None:
+            return
+        self.hands_off = None
+        self.hold_xy = self._xy()
+        self._emit(now, EventKind.HANDS_ON, by=by)
+        if self.phase is FlightPhase.MISSION and not self.cut_off:
+            self._emit(now, EventKind.RECOVERY_STARTED, **self.recovery.start(now, "hands_on"))
+
     def _fuse(self, now: float, senders: list[int], entries: np.ndarray, counts: Callable[[], list[int]] | None = None) -> None:
         """Fuse the entries of datagrams from ``senders``, end to end (``counts()`` entries
         each: asked only to cut out our own echo from a batch of several)."""
@@ -353,12 +387,14 @@ class Agent:
         if self._end_at is not None and now >= self._end_at:
             self._go_home(now)
         self._detect(now)
-        self._keepouts = self._silent_keepouts(now)
+        self._keepouts = self._all_keepouts(now)
         self._watch_self(now)
         sp = None
         if self.sample is not None and not self.cut_off and self.start.pending and self.twin is None:
             self._start_target(now)
-        if self.sample is not None and not (self.start.pending and not self.sample.airborne):  # undecided: stay on the ground
+        if self.hands_off is not None:
+            pass  # flown by someone else: no setpoint, no claim
+        elif self.sample is not None and not (self.start.pending and not self.sample.airborne):  # undecided: stay on the ground
             fly_to, waiting = self._protocol(now) if self.phase is FlightPhase.MISSION else (None, False)
             sp = self._take_off_gate(self._avoiding(self._setpoint(fly_to, waiting)))
         out = Output(setpoint=sp)
@@ -461,7 +497,7 @@ class Agent:
             self._drop_target()
             self.recovery.finish()
             self._cut_sources = self._lost_before_cut()
-            self._keepouts = self._silent_keepouts(now)
+            self._keepouts = self._all_keepouts(now)
             self.hold_xy = self._hold_point()
             self.layer_z = self.cfg.safe_altitude_m
         elif not cut and self.cut_off:
@@ -515,8 +551,19 @@ class Agent:
 
     def _peers(self) -> tuple[Peer, list[Peer]]:
         x, y = self._at_standoff(*self._xy())
-        me = Peer(self.id, x, y, self.target, self.replacement.want, self._cost(), self.mission.tier_of(self.target), True)
+        battery, fix, h_acc, status = self._health()
+        me = Peer(self.id, x, y, self.target, self.replacement.want, self._cost(), self.mission.tier_of(self.target), True,
+                  fix_ok(fix, h_acc, status, self.cfg), reach_m(battery, self.cfg))
         return me, self._live_peers()
+
+    def _health(self) -> tuple[int, int, int, int]:
+        """The own vehicle's health as the wire carries it: battery %, fix type, accuracy (dm), status bits."""
+        s = self.sample
+        if s is None:
+            return hb.BATTERY_UNKNOWN, 0, hb.H_ACC_UNKNOWN, 0
+        battery = hb.BATTERY_UNKNOWN if s.battery_pct is None else max(0, min(100, round(s.battery_pct)))
+        h_acc = hb.H_ACC_UNKNOWN if s.h_acc_m is None else max(0, min(hb.H_ACC_UNKNOWN - 1, round(s.h_acc_m * 10)))
+        return battery, max(0, min(255, s.fix_type)), h_acc, 0 if s.ekf_ok else int(Status.EKF_BAD)
 
     def _at_standoff(self, x: float, y: float) -> tuple[float, float]:
         """Where the contention sees us: at the target's edge (arrival radius out) when we wait at
@@ -556,13 +603,16 @@ class Agent:
         f = rows["f"]
         tier_of = self.mission.tier_of
         peers = []
-        for uav, x, y, cost, target, want, st, mode in zip(
+        cfg = self.cfg
+        for uav, x, y, cost, target, want, st, mode, battery, fix, h_acc in zip(
             rows["uav"].tolist(), f[:, X].tolist(), f[:, Y].tolist(), f[:, COST].tolist(), rows["target"].tolist(),
-            rows["want"].tolist(), rows["status"].tolist(), rows["mode"].tolist(), strict=True,
+            rows["want"].tolist(), rows["status"].tolist(), rows["mode"].tolist(), rows["battery"].tolist(),
+            rows["fix"].tolist(), rows["h_acc_dm"].tolist(), strict=True,
         ):
             target = None if target == NONE_ID else target
-            active = not (st & _CUT_OFF) and mode != _RTL
-            peers.append(Peer(uav, x, y, target, None if want == NONE_ID else want, cost, tier_of(target), active))
+            active = not (st & _CUT_OFF) and mode != _RTL and mode != _HANDS_OFF
+            peers.append(Peer(uav, x, y, target, None if want == NONE_ID else want, cost, tier_of(target), active,
+                              fix_ok(fix, h_acc, st, cfg), reach_m(battery, cfg)))
         return peers
 
     def _cost(self) -> float:
@@ -802,7 +852,43 @@ class Agent:
                 near.append(np.array((k.x, k.y, r)))
         return np.array(near) if near else _NO_OBSTACLES
 
-    # -- silent UAVs -----------------------------------------------------------------
+    # -- silent and hands-off UAVs -------------------------------------------------------
+    def _all_keepouts(self, now: float) -> list[KeepOut]:
+        """This tick's keep-outs: of the lost UAVs (keepout.py) and of the live ones hands off (handsoff.py)."""
+        silent = self._silent_keepouts(now)
+        rows = self._of_table("hands_off", self._hands_off_rows)
+        if not len(rows) or self.cut_off:
+            return self._grown(silent)
+        t, now_us = self.table, now * US
+        uavs = []
+        for i in rows.tolist():
+            x, y, z, vx, vy = (float(v) for v in t.f[i, [X, Y, Z, VX, VY]])
+            uavs.append(HandsOff(int(t.uav[i]), x, y, z, vx, vy, max(0.0, (now_us - int(t.gps[i])) / US)))
+        return self._grown(silent + hands_off_keepouts(uavs, self._keep))
+
+    def _grown(self, discs: list[KeepOut]) -> list[KeepOut]:
+        """Each UAV's discs grown by the horizontal accuracy its vehicle last reported (wire v2),
+        beyond the GPS error Δd the margins already allow for: where it believed it was may be
+        that far from where it is."""
+        if not discs:
+            return discs
+        acc = self._of_table("accuracy", self._accuracies)
+        if not acc:
+            return discs
+        return [replace(k, r=k.r + acc[k.uav]) if k.uav in acc else k for k in discs]
+
+    def _accuracies(self) -> dict[int, float]:
+        """Reported horizontal accuracy beyond Δd (m) by UAV, for the rows that report a worse one."""
+        t, n = self.table, self.table.n
+        allowed = self.cfg.distance_tolerance_m
+        return {u: a / 10.0 - allowed for u, a in zip(t.uav[:n].tolist(), t.rows["h_acc_dm"][:n].tolist(), strict=True)
+                if a / 10.0 > allowed and a < hb.H_ACC_UNKNOWN}
+
+    def _hands_off_rows(self) -> np.ndarray:
+        """Rows of live UAVs whose newest entry says HANDS_OFF."""
+        t, n = self.table, self.table.n
+        return np.nonzero((t.rows["mode"][:n] == _HANDS_OFF) & ((t.status[:n] & _LOST) == 0))[0]
+
     def _silent_keepouts(self, now: float) -> list[KeepOut]:
         """The keep-out discs of every lost UAV now (keepout.py); while we are cut off, only of
         those lost before we were (we hold everyone lost then, and see nobody)."""
@@ -873,6 +959,8 @@ class Agent:
 
     def mode(self) -> Mode:
         """The heartbeat's mode field: the flight phase, and within the mission what the protocol is at."""
+        if self.hands_off is not None:
+            return Mode.HANDS_OFF
         if self.phase.homebound:
             return Mode.RTL
         if self.phase is FlightPhase.SAFE_HOLD:
@@ -897,17 +985,21 @@ class Agent:
             status |= Status.CUT_OFF
         if not self.link_up:
             status |= Status.LINK_STALE
+        battery, fix, h_acc, health = self._health()
         e[0] = (  # one record assignment: a numpy call per field would cost more than the rest of the heartbeat
             self.id,
             min(0xFFFF, sum(1 for t in self.direct.values() if now - t <= self._lost_s)),
             min(0xFFFF, 1 + int((~self.table.lost_mask()).sum())),
             self.mode(),
-            status,
+            status | health,
             (s.x, s.y, s.z, s.vx, s.vy, s.vz, self._cost()),
             int((now if self.link_up else self.sample_t) * US),
             NONE_ID if self.replaced is None else self.replaced,
             NONE_ID if self.target is None else self.target,
             NONE_ID if self.replacement.want is None else self.replacement.want,
+            battery,
+            fix,
+            h_acc,
         )
         return e
 
@@ -945,6 +1037,7 @@ class Agent:
             "lost": sorted(self.lost()),
             "vehicle_link": self.link_up and self.sample is not None,  # up once the vehicle has reported
             "duplicate_id": None if self.twin is None else dict(self.twin),
+            "hands_off": None if self.hands_off is None else dict(self.hands_off),
             "counters": {**self.counters, **{k: v for k, v in self.table.counters().items() if v}},
         }
 

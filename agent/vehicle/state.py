@@ -23,13 +23,20 @@ Bring-up, with every command waiting for its COMMAND_ACK (timeout, retries):
 5. arm and confirm it in the HEARTBEAT's base_mode;
 6. NAV_TAKEOFF to the mission altitude and wait for the climb;
 7. fly: send SET_POSITION_TARGET_GLOBAL_INT as the core gives setpoints (again after
-   ``setpoint_period_s`` if it falls silent), re-set GUIDED if the vehicle falls back to
-   another mode (seen in its HEARTBEAT), switch to LAND when asked. A LAND setpoint with a
+   ``setpoint_period_s`` if it falls silent), switch to LAND when asked. A LAND setpoint with a
    speed (the core's landing at home) is first flown as a position target at its point on
    the altitude the vehicle had, and LAND is set once the vehicle is within
    ``LAND_ALIGN_RADIUS_M`` of it and slow: ArduCopter's LAND lands where it starts, and the
    core asks for it anywhere within its arrival radius (3 m). A LAND setpoint without a
    speed (an operator's stop) lands at once where the vehicle is.
+
+Hands off: in flight, a HEARTBEAT showing a mode the agent did not command (a pilot's RC
+switch, a ground station, the autopilot's own failsafe) ends all commanding: no setpoint,
+no mode change, until the vehicle is back in GUIDED by the operator's hand or the operator
+releases it (``release``). Each change is handed to the caller (``ControlChanged``), and
+the core announces the UAV as HANDS_OFF so the swarm replaces it. A mode the agent caused
+itself is set again when it is no longer wanted, and so is one the vehicle entered while
+our HEARTBEATs had stopped long enough for the GCS failsafe the agent configured.
 
 A refusal (DENIED, TEMPORARILY_REJECTED, FAILED, UNSUPPORTED) or a missing ACK is logged
 with the vehicle's latest STATUSTEXT and the step is retried with back-off; it is never
@@ -201,6 +208,10 @@ class VehicleReport:
     vy: float
     vz: float
     airborne: bool
+    battery_pct: float | None = None  # SYS_STATUS.battery_remaining; None: not reported
+    fix_type: int = 0  # GPS_RAW_INT.fix_type
+    h_acc_m: float | None = None  # GPS_RAW_INT.h_acc; None: not reported
+    ekf_ok: bool = False  # EKF_STATUS_REPORT: attitude, velocity and absolute position good
 
 
 @dataclass
@@ -220,6 +231,7 @@ class VehicleCounters:
     commands_refused: int = 0
     command_timeouts: int = 0
     mode_fallbacks: int = 0
+    hands_off_events: int = 0  # times the vehicle was taken out of our hands
     setpoints_sent: int = 0
 
 
@@ -255,7 +267,16 @@ class Reconnect:
     reason: str
 
 
-Output = Send | VehicleReport | LinkChanged | GpsTime | Reconnect
+@dataclass(frozen=True)
+class ControlChanged:
+    """The vehicle was taken out of our hands (``mode``: the mode it is in) or handed back
+    (``mode`` None; ``by``: "guided" by the operator's hand, or "operator", a release)."""
+
+    mode: str | None
+    by: str = "vehicle"
+
+
+Output = Send | VehicleReport | LinkChanged | GpsTime | Reconnect | ControlChanged
 
 
 @dataclass(frozen=True)
@@ -274,6 +295,9 @@ class DriverSettings:
     max_backoff_s: float = 5.0
     source_system: int | None = None  # the system ID of our HEARTBEAT; None: the vehicle's own
     configure_failsafe: bool = True  # False: the operator set the vehicle's GCS failsafe by hand
+    # the other failsafe parameters (agent.protocol.failsafe), set and read back after the GCS
+    # failsafe's; BATT_LOW_MAH's value is a percentage of the vehicle's BATT_CAPACITY
+    failsafe_params: tuple[tuple[str, float], ...] = ()
 
     @property
     def housekeeping_s(self) -> float:
@@ -319,6 +343,8 @@ class VehicleState:
         self.custom_mode: int | None = None
         self.system_status: int | None = None
         self.gps_fix = 0
+        self.h_acc_m: float | None = None
+        self.battery_pct: float | None = None
         self.ekf_flags: int | None = None
         self.landed_state: int | None = None
         self.sample: VehicleReport | None = None
@@ -347,6 +373,8 @@ class VehicleState:
         self._land_over: tuple[float, float, float] | None = None  # a landing's point, flown to first (x, y, z)
         self._land_now = False  # over the land point (or told to land where it is): LAND, never back to GUIDED
         self._land_asked_at = 0.0
+        self._requested: CopterMode | None = None  # a mode change of ours not yet confirmed
+        self.hands_off: dict[str, Any] | None = None  # the vehicle is flown by someone else: mode, since
         self._released = False  # the safe stop ran: no more commands
 
     # -- inputs ------------------------------------------------------------------------
@@ -401,7 +429,7 @@ class VehicleState:
         self.now = now
         self.setpoint = setpoint
         self._track_landing(setpoint)
-        if self.phase is not DriverPhase.FLYING or self._released:
+        if self.phase is not DriverPhase.FLYING or self._released or self.hands_off is not None:
             return
         want = self._desired_mode()
         if want == CopterMode.GUIDED and self.custom_mode == CopterMode.GUIDED:
@@ -434,6 +462,15 @@ class VehicleState:
         self.now = now
         self._release()
         return self._start(Procedure("safe-stop", self._run_safe_stop(mode, timeout_s)))
+
+    def release(self, now: float) -> bool:
+        """The operator hands the vehicle back (a signed release): GUIDED is set again and the
+        core's setpoints flown. False when it was not hands off."""
+        self.now = now
+        if self.hands_off is None:
+            return False
+        self._hand_back("operator")
+        return True
 
     def _release(self) -> None:
         self._released = True
@@ -486,12 +523,15 @@ class VehicleState:
             "mode": self.mode_label(),
             "armed": self.armed,
             "gps_fix": self.gps_fix,
+            "h_acc_m": self.h_acc_m,
+            "battery_pct": self.battery_pct,
             "ekf_ok": self.ekf_ok(),
             "position": None if s is None else [round(s.x, 2), round(s.y, 2), round(s.z, 2)],
             "airborne": None if s is None else s.airborne,
             "last_error": self.last_error,
             "last_statustext": self.last_statustext,
             "failsafe": self.failsafe,
+            "hands_off": None if self.hands_off is None else dict(self.hands_off),
             **asdict(self.counters),
         }
 
@@ -533,10 +573,46 @@ class VehicleState:
             self._sent_setpoint = None  # a mode change drops the vehicle's target: the next setpoint goes out
         if m.custom_mode != self.custom_mode or armed != self.armed:
             self._fly_wake = True  # the fly loop checks the mode (a fallback, a disarm)
+        changed = self.custom_mode is not None and m.custom_mode != self.custom_mode
+        silent_s = self.now - self._beat_at  # before our HEARTBEAT of this round: how long the vehicle missed us
         self.armed = armed
         self.custom_mode = m.custom_mode
         self.system_status = m.system_status
         self._set_link(True)
+        if changed:
+            self._watch_control(silent_s)
+
+    def _watch_control(self, silent_s: float) -> None:
+        """A mode change in flight: someone else's takes the vehicle out of our hands; GUIDED
+        while hands off hands it back. Ours (asked for, or the failsafe of our own silence,
+        FS_GCS_ENABLE as we set it) changes nothing here."""
+        if self.phase is not DriverPhase.FLYING or self._released:
+            return
+        mode = self.custom_mode
+        if self.hands_off is not None:
+            if mode == CopterMode.GUIDED:
+                self._hand_back("guided")
+            else:
+                self.hands_off["mode"] = self.mode_label()
+                self.outbox.append(ControlChanged(str(self.mode_label())))
+            return
+        if mode in (self._caused, self._requested) or silent_s >= FS_GCS_TIMEOUT_S - BEAT_PERIOD_S:
+            return
+        self.hands_off = {"mode": self.mode_label(), "since": round(self.now, 3)}
+        self.counters.hands_off_events += 1
+        self._sent_setpoint = None
+        self.log.warning("vehicle_hands_off", mode=self.mode_label(), commanded=None if self._caused is None
+                         else self._caused.name)
+        self.outbox.append(ControlChanged(str(self.mode_label())))
+
+    def _hand_back(self, by: str) -> None:
+        """Commanding resumes: the mode the vehicle is in now counts as ours (no fallback)."""
+        self.hands_off = None
+        if self.custom_mode is not None and self.custom_mode in CopterMode._value2member_map_:
+            self._caused = CopterMode(self.custom_mode)
+        self._fly_wake = True
+        self.log.warning("vehicle_hands_on", by=by, mode=self.mode_label())
+        self.outbox.append(ControlChanged(None, by))
 
     def _on_position(self, m: Any) -> None:
         if m.lat == 0 and m.lon == 0:
@@ -550,13 +626,16 @@ class VehicleState:
         else:
             airborne = self.armed and self.relative_alt_m > 0.5
         # NED cm/s to ENU m/s
-        self.sample = VehicleReport(x, y, z, m.vy / 100.0, m.vx / 100.0, -m.vz / 100.0, airborne)
+        self.sample = VehicleReport(x, y, z, m.vy / 100.0, m.vx / 100.0, -m.vz / 100.0, airborne,
+                                    self.battery_pct, self.gps_fix, self.h_acc_m, self.ekf_ok())
         self._check_over_land_point()
         self.outbox.append(self.sample)
         self._reported = True
 
     def _on_gps_raw(self, m: Any) -> None:
         self.gps_fix = m.fix_type
+        h_acc = getattr(m, "h_acc", 0)  # mm, a MAVLink 2 extension: 0 when the autopilot does not fill it
+        self.h_acc_m = h_acc / 1000.0 if h_acc else None
         if m.fix_type >= 3 and m.time_usec > UNIX_US_PLAUSIBLE:
             self.outbox.append(GpsTime(m.time_usec / 1e6, self.now))
 
@@ -566,6 +645,9 @@ class VehicleState:
 
     def _on_ekf(self, m: Any) -> None:
         self.ekf_flags = m.flags
+
+    def _on_sys_status(self, m: Any) -> None:
+        self.battery_pct = None if m.battery_remaining < 0 else float(m.battery_remaining)
 
     def _on_extended_sys_state(self, m: Any) -> None:
         self.landed_state = m.landed_state
@@ -680,16 +762,20 @@ class VehicleState:
         raise CommandTimeout(name, f"not acknowledged after {tries} tries of {timeout:g} s")
 
     def _set_mode(self, mode: CopterMode) -> Steps[None]:
+        self._requested = mode  # ArduCopter may report the new mode before its ACK: that change is ours
         try:
-            yield from self._command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
-        except CommandRefused as exc:
-            if exc.result != mavlink.MAV_RESULT_UNSUPPORTED:
-                raise
-            # older autopilots: the SET_MODE message, confirmed by heartbeat only
-            self._send(mavlink.MAVLink_set_mode_message(self.target_system, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode))
-        self._caused = mode
-        if not (yield from self._wait(lambda: self.custom_mode == mode, CONFIRM_S)):
-            raise CommandFailed("DO_SET_MODE", f"accepted but heartbeat still shows {self.mode_label()}, not {mode.name}")
+            try:
+                yield from self._command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
+            except CommandRefused as exc:
+                if exc.result != mavlink.MAV_RESULT_UNSUPPORTED:
+                    raise
+                # older autopilots: the SET_MODE message, confirmed by heartbeat only
+                self._send(mavlink.MAVLink_set_mode_message(self.target_system, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode))
+            self._caused = mode
+            if not (yield from self._wait(lambda: self.custom_mode == mode, CONFIRM_S)):
+                raise CommandFailed("DO_SET_MODE", f"accepted but heartbeat still shows {self.mode_label()}, not {mode.name}")
+        finally:
+            self._requested = None
         self.log.info("vehicle_mode", mode=mode.name)
 
     def _run_safe_stop(self, mode: str, timeout_s: float) -> Steps[str]:
@@ -701,6 +787,8 @@ class VehicleState:
     def _enter_safe_mode(self, mode: str, timeout_s: float) -> Steps[str]:
         if not self.link_up or not self.armed:
             return "not flying"
+        if self.hands_off is not None:
+            return f"hands off ({self.hands_off['mode']})"  # the pilot or the failsafe flies it: leave it be
         want = CopterMode.RTL if mode == "rtl" else CopterMode.LOITER
         if self.custom_mode == want:
             return "already"
@@ -720,7 +808,10 @@ class VehicleState:
         safe state to Land FS_GCS_TIMEOUT s later (seen on ArduCopter: RTL, then LAND 5.0 s
         after the agent exited). A frozen or killed agent never gets here: its vehicle lands.
         """
-        changed = [] if self.failsafe is None or not self.link_up else self.failsafe["changed"]
+        # only the GCS failsafe's: it would land the vehicle on our silence; the fence and the
+        # battery failsafe stay, protecting the vehicle whoever flies it next
+        changed = [] if self.failsafe is None or not self.link_up else [
+            n for n in self.failsafe["changed"] if n in (*GCS_SYSID_NAMES, "FS_GCS_ENABLE", "FS_GCS_TIMEOUT")]
         restore = {name: float(self.failsafe["before"][name]) for name in changed} if self.failsafe else {}
         for name, value in restore.items():
             self._params.pop(name, None)
@@ -734,7 +825,8 @@ class VehicleState:
 
         if (yield from self._wait(restored, timeout_s)):
             assert self.failsafe is not None
-            self.failsafe = {**self.failsafe, "changed": [], "restored": restore}
+            left = [n for n in self.failsafe["changed"] if n not in restore]
+            self.failsafe = {**self.failsafe, "changed": left, "restored": restore}
             self.log.info("vehicle_failsafe_restored", params=restore)
         else:
             self.record_error("parameter_failed", f"failsafe not restored to {restore}: the vehicle may land "
@@ -755,7 +847,8 @@ class VehicleState:
             assert self.sample is not None
             self.log.info("vehicle_already_flying", z=round(self.sample.z, 1))
             yield from self._check_failsafe_in_flight()
-            yield from self._step(DriverPhase.SETTING_GUIDED, lambda: self._set_mode(CopterMode.GUIDED))
+            if self.hands_off is None:  # hands off across a link loss: still not ours
+                yield from self._step(DriverPhase.SETTING_GUIDED, lambda: self._set_mode(CopterMode.GUIDED))
         else:
             if self.settings.configure_failsafe:
                 yield from self._step(DriverPhase.CONFIGURING_FAILSAFE, self._configure_failsafe)
@@ -808,9 +901,23 @@ class VehicleState:
         before: dict[str, float] = {}
         for param, value in wanted.items():
             before[param] = yield from self._ensure_param(param, value, found if param == name else None)
+        for param, value in self.settings.failsafe_params:
+            if param == "BATT_LOW_MAH":
+                value = yield from self._of_capacity(value)
+            wanted[param] = value
+            before[param] = yield from self._ensure_param(param, value)
         changed = [p for p, v in wanted.items() if abs(before[p] - v) > PARAM_TOLERANCE]
         self.failsafe = {"params": wanted, "changed": changed, "before": before}
         self.log.info("vehicle_failsafe_configured", params=wanted, changed=changed)
+
+    def _of_capacity(self, pct: float) -> Steps[float]:
+        """``pct`` of the vehicle's BATT_CAPACITY, in mAh; a vehicle without a capacity is refused."""
+        cap = yield from self._read_param("BATT_CAPACITY")
+        if cap is None:
+            raise ParameterFailed("BATT_CAPACITY", "the vehicle has no such parameter (needed for BATT_LOW_MAH)")
+        if not cap[0] > 0:
+            raise ParameterFailed("BATT_CAPACITY", f"{cap[0]:g}: no capacity to set BATT_LOW_MAH from")
+        return float(round(cap[0] * pct / 100.0))
 
     def _check_failsafe_in_flight(self) -> Steps[None]:
         """Found flying (a reconnect, a restarted agent): set the failsafe up once, never hold the flight for it."""
@@ -974,15 +1081,19 @@ class VehicleState:
         Setpoints go out from ``set_setpoint`` as the core makes them, and again from the
         housekeeping when none went out for ``setpoint_period_s``. This loop waits until
         something needs a mode: a setpoint of another kind, or a HEARTBEAT with another
-        mode or arming state (a fallback). A refused mode change is tried again every
-        MODE_RETRY_S.
+        mode of ours (``_watch_control``: anyone else's is hands off), or a disarm.
+        A refused mode change is tried again every MODE_RETRY_S.
         """
         last_mode_try = -math.inf
+        if self.hands_off is not None and self.custom_mode == CopterMode.GUIDED:
+            self._hand_back("guided")  # back in GUIDED while the link was down
         while True:
             self._fly_wake = False
             want = self._desired_mode()
             retry_at: float | None = None
-            if want is not None and self.custom_mode != want:
+            if self.hands_off is not None:
+                pass  # flown by someone else: wait to be handed back
+            elif want is not None and self.custom_mode != want:
                 retry_at = last_mode_try + MODE_RETRY_S
                 if retry_at <= self.now:
                     last_mode_try = self.now
@@ -1087,7 +1198,7 @@ class VehicleState:
 
     def _keep_setpoint_alive(self, now: float) -> None:
         """Send the last setpoint again if none went out for ``setpoint_period_s``."""
-        if (self.phase is DriverPhase.FLYING and self.custom_mode == CopterMode.GUIDED
+        if (self.phase is DriverPhase.FLYING and self.custom_mode == CopterMode.GUIDED and self.hands_off is None
                 and self._desired_mode() == CopterMode.GUIDED
                 and now - self._setpoint_sent_at >= 0.9 * self.settings.setpoint_period_s):
             self._send_setpoint()
@@ -1119,6 +1230,7 @@ _HANDLERS: dict[str, Callable[[VehicleState, Any], None]] = {
     "GPS_RAW_INT": VehicleState._on_gps_raw,
     "SYSTEM_TIME": VehicleState._on_system_time,
     "EKF_STATUS_REPORT": VehicleState._on_ekf,
+    "SYS_STATUS": VehicleState._on_sys_status,
     "EXTENDED_SYS_STATE": VehicleState._on_extended_sys_state,
     "STATUSTEXT": VehicleState._on_statustext,
     "COMMAND_ACK": VehicleState._on_ack,
