@@ -794,8 +794,8 @@ class Agent:
             if (x - sx) ** 2 + (y - sy) ** 2 > r2 or abs(z - sz) > layer:
                 continue
             age = (now_us - g) / US
-            if st & _LOST or age > self._lost_s:
-                continue  # a lost UAV is a keep-out volume (keepout.py), not a neighbour
+            if st & _LOST:
+                continue  # a lost UAV is a keep-out volume (keepout.py), not a neighbour: every other row is live
             a = max(age, 0.0)
             row = (uav, x + vx * a, y + vy * a, z + vz * a, vx, vy, vz)
             rows.append(row)
@@ -807,7 +807,7 @@ class Agent:
     def _neighbours_many(self, t: HeartbeatTable, f: np.ndarray, idx: np.ndarray, s: VehicleSample, desired: tuple[float, float], within: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The same selection as the scalar loop above, vectorized for crowded neighbourhoods."""
         age = (self._now * US - t.gps[idx].astype(np.float64)) / US
-        keep = ((t.status[idx] & _LOST) == 0) & (age <= self._lost_s)  # lost UAVs are keep-outs (keepout.py)
+        keep = (t.status[idx] & _LOST) == 0  # lost UAVs are keep-outs (keepout.py): every other row is live
         idx, age = idx[keep], np.maximum(age[keep], 0.0)
         if len(idx) == 0:
             return _NO_IDS, _NO_ROWS, _NO_ROWS
@@ -833,9 +833,8 @@ class Agent:
         f = t.f[:n]
         p = self._avoid
         contact = 2 * (p.safety_radius_m + p.margin_m)
-        age = (self._now * US - t.gps[:n].astype(np.float64)) / US
         near = (np.hypot(f[:, X] - x, f[:, Y] - y) < contact) & (np.abs(f[:, Z] - z) < self.cfg.layer_separation_m)
-        return bool((near & ((t.status[:n] & _LOST) == 0) & (age <= self.cfg.lost_after_s)).any())
+        return bool((near & ((t.status[:n] & _LOST) == 0)).any())
 
     def _near_obstacles(self, s: VehicleSample) -> np.ndarray:
         """The mission's obstacles near us, and the keep-outs on our layer as obstacles of
@@ -950,8 +949,8 @@ class Agent:
         p = self._avoid
         horizon = z / self.cfg.climb_rate_mps + self._keep.time_margin_s
         within = 2 * (p.safety_radius_m + p.margin_m) + p.margin_m
-        for _uav, ox, oy, oz, vx, vy, _vz, st, g in self._table_rows():
-            if st & _LOST or abs(oz - z) >= self.cfg.layer_separation_m or (self._now * US - g) / US > self._lost_s:
+        for _uav, ox, oy, oz, vx, vy, _vz, st, _g in self._table_rows():
+            if st & _LOST or abs(oz - z) >= self.cfg.layer_separation_m:
                 continue
             if _conflict(ox - x, oy - y, vx, vy, horizon, within):
                 return True

@@ -206,3 +206,22 @@ def test_a_target_held_behind_a_partition_is_covered_and_a_cut_holders_is_not():
     assert "coverage" not in _kinds(soak.check(part, _record([])))
     cut = _scenario([{"at_s": 10.0, "action": "cut", "uav": 1}], duration_s=300)
     assert "coverage" in _kinds(soak.check(cut, _record([])))
+
+
+# Campaign scenarios that once broke separation, each kept as its file: the mechanism named.
+REGRESSIONS = {
+    # a frozen UAV in transit, its last entry older than Δ by its GPS stamp but not yet held
+    # lost by our clock (the latency between): it was neither avoided nor a keep-out, and a
+    # UAV took off under it (8.8 m)
+    "soak-2045457317.toml": "a row between Δ of GPS age and LOST",
+    # a cut vehicle link: the virtual vehicle hovered on instead of landing by its GCS
+    # failsafe, its keep-out expired under it, and its target's replacer flew onto it (4.2 m)
+    "soak-1205035877.toml": "a cut vehicle link and the GCS failsafe",
+}
+
+
+@pytest.mark.parametrize("name", sorted(REGRESSIONS))
+def test_campaign_regressions_keep_separation(name: str) -> None:
+    scn = soak.load(Path(__file__).parent.parent / "data" / "soak" / name)
+    run = soak.run(scn)
+    assert not [v for v in soak.check(scn, run) if v.guarantee == "separation"], REGRESSIONS[name]
