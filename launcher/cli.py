@@ -31,7 +31,8 @@ def run_virtual(scenario_path: Path, out: Path, seed: int | None, plots: bool = 
     swarm = VirtualSwarm(scn, seed)
     rec = swarm.run()
     wall = time.perf_counter() - t0
-    summary = summarize(scn, "virtual", swarm.seed, rec.events, rec.telemetry, wall, separation=swarm.separation)
+    summary = summarize(scn, "virtual", swarm.seed, rec.events, rec.telemetry, wall, separation=swarm.separation,
+                        bandwidth=swarm.radio_summary())
     write_run(out, summary, rec.events, rec.telemetry)
     shutil.copyfile(scenario_path, out / "scenario.toml")  # uav-report re-renders from it, as in real mode
     if plots:

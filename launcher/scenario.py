@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from agent.missionfile import read_mission_file
 from agent.protocol.mission import MissionFile, MissionFileError, _format_validation, parse_mission
+from launcher.radio import Air, BurstSpec, CapacitySpec, RangeSpec
 
 
 class SlackWarning(UserWarning):
@@ -28,6 +29,15 @@ class RadioSpec(_Strict):
     latency_s: float = Field(0.02, ge=0, le=10, description="one-way delay of every link")
     jitter_s: float = Field(0.005, ge=0, le=10, description="uniform extra delay in [0, jitter]")
     loss: float = Field(0.0, ge=0, le=1, description="probability a datagram is dropped on a link")
+    range: RangeSpec | None = Field(None, description="[radio.range]: links only within range of the true positions")
+    burst: BurstSpec | None = Field(None, description="[radio.burst]: Gilbert–Elliott burst loss per link")
+    capacity: CapacitySpec | None = Field(None, description="[radio.capacity]: one shared channel of limited bytes/s")
+
+    def air(self, uavs: list[int], seed: int | None) -> Air | None:
+        """The air model of this radio, or None when none of its sub-tables is given (today's radio)."""
+        if self.range is None and self.burst is None and self.capacity is None:
+            return None
+        return Air(uavs, seed, self.range, self.burst, self.capacity)
 
 
 class _At(_Strict):

@@ -13,8 +13,10 @@ from typing import Any
 
 import numpy as np
 
+from agent.protocol.config import ProtocolConfig
+from launcher.radio import hop_counts, range_adjacency
 from launcher.rundir import TelemetryRow
-from launcher.scenario import CutEvent, Scenario
+from launcher.scenario import CutEvent, RadioSpec, Scenario
 from launcher.separation import SeparationMeter
 
 ACCEL_MPS2 = 2.5  # the airframe's horizontal acceleration (sitl.model.Limits), for the replacement window
@@ -183,7 +185,32 @@ def losses(scn: Scenario, events: list[dict], telemetry: list[TelemetryRow] | No
                     "learned_by_later_joiners_at_s": learned,
                     "replacement": None if target is None else _replacement(events, q, target, t0, detected, window),
                     "recovery": _recovery(events, q, restore)})
+        if scn.radio.range is not None:
+            out[-1]["hops"] = _hops_at(scn, telemetry or [], q, t0)
     return out
+
+
+def _hops_at(scn: Scenario, telemetry: list[TelemetryRow], q: int, t: float) -> dict[str, int]:
+    """Fewest radio hops from q to each other UAV at time t, from the telemetry row at or just
+    before t (range-limited radios only; a UAV out of reach of q is left out)."""
+    assert scn.radio.range is not None
+    last: dict[int, TelemetryRow] = {}
+    for row in telemetry:
+        if row.t <= t + 1e-9:
+            last[row.uav] = row
+    if q not in last:
+        return {}
+    uavs = sorted(last)
+    xyz = np.array([(last[u].x, last[u].y, last[u].z) for u in uavs])
+    hops = hop_counts(range_adjacency(scn.radio.range, xyz), uavs.index(q))
+    return {str(u): int(h) for u, h in zip(uavs, hops.tolist(), strict=True) if u != q and h > 0}
+
+
+def detection_bound_s(cfg: ProtocolConfig, radio: RadioSpec, hops: int = 1) -> float:
+    """Δ + T, and over h hops (T + L + J)·(h − 1) more: each relay adds its link's delay and
+    at most one period of waiting for its heartbeat (docs/protocol.md, Loss detection)."""
+    T = cfg.heartbeat_period_s
+    return cfg.lost_after_s + T + max(0, hops - 1) * (cfg.relay_interval_s + radio.latency_s + radio.jitter_s)
 
 
 def min_separation(telemetry: list[TelemetryRow], layer_separation_m: float) -> tuple[float | None, list[dict]]:
@@ -248,8 +275,11 @@ def check_invariants(scn: Scenario, events: list[dict], telemetry: list[Telemetr
         if L["restored_at_s"] is not None and L["restored_at_s"] - L["cut_at_s"] < bound:
             continue
         for obs, t in L["detected_at_s"].items():
-            if t - L["cut_at_s"] > bound + 1e-6:
-                v.append(f"UAV {obs} detected the loss of {L['uav']} after {t - L['cut_at_s']:.2f} s (> Δ+T = {bound:.2f} s)")
+            h = L.get("hops", {}).get(obs, 1)
+            b = detection_bound_s(cfg, scn.radio, h)
+            if t - L["cut_at_s"] > b + 1e-6:
+                what = "Δ+T" if h <= 1 else f"the {h}-hop bound"
+                v.append(f"UAV {obs} detected the loss of {L['uav']} after {t - L['cut_at_s']:.2f} s (> {what} = {b:.2f} s)")
     if cfg.avoidance_enabled and min_sep is not None and min_sep < 2 * cfg.safety_radius_m - 1e-6:
         v.append(f"minimum same-layer separation {min_sep:.2f} m < {2 * cfg.safety_radius_m:.0f} m")
     if cfg.avoidance_enabled and clearance is not None and clearance < cfg.safety_radius_m - 1e-6:
@@ -295,7 +325,7 @@ def _homecoming(scn: Scenario, telemetry: list[TelemetryRow]) -> list[str]:
 
 
 def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry: list[TelemetryRow], wall_s: float | None = None,
-              separation: SeparationMeter | None = None) -> dict[str, Any]:
+              separation: SeparationMeter | None = None, bandwidth: dict[str, Any] | None = None) -> dict[str, Any]:
     """The run's summary.json. Separation comes only from ``separation`` (true vehicle states):
     without a meter it is reported as not measured (null), never estimated from telemetry."""
     mf = scn.mission_file
@@ -320,6 +350,8 @@ def summarize(scn: Scenario, mode: str, seed: int, events: list[dict], telemetry
         "returned_home": not _homecoming(scn, telemetry) if any(getattr(e, "action", None) == "end" for e in scn.events) else None,
         "violations": check_invariants(scn, events, telemetry, loss_list, min_sep, clearance),
     }
+    if bandwidth is not None:
+        summary["bandwidth"] = bandwidth
     if wall_s is not None:
         summary["wall_time_s"] = round(wall_s, 3)
     return summary

@@ -19,7 +19,7 @@ from agent.protocol.core import Agent, Setpoint, VehicleSample
 from agent.protocol.events import SetpointKind
 from agent.protocol.mission import Mission
 from launcher.autopilot import VirtualAutopilot
-from launcher.radio import LinkConditions, RadioModel
+from launcher.radio import BandwidthMeter, LinkConditions, RadioModel
 from launcher.rundir import TelemetryRow
 from launcher.scenario import (
     CrashEvent,
@@ -83,7 +83,8 @@ class VirtualSwarm:
         self.cfg = mf.protocol
         self.mission = Mission.from_file(mf)
         r = scenario.radio
-        self.radio = RadioModel(default=LinkConditions(r.latency_s, r.jitter_s, r.loss))
+        self.radio = RadioModel(default=LinkConditions(r.latency_s, r.jitter_s, r.loss), air=r.air([u.id for u in mf.uavs], self.seed))
+        self.bandwidth = BandwidthMeter()
         self.limits = model.Limits(max_speed_mps=max(self.cfg.cruise_speed_mps, model.Limits().max_speed_mps))
         self.uavs: dict[int, SimUav] = {}
         self.separation = SeparationMeter([u.id for u in mf.uavs], self.cfg.layer_separation_m)
@@ -242,6 +243,8 @@ class VirtualSwarm:
         ids = sorted(self.uavs)
         id_array = np.array(ids, dtype=np.int64)
         tick = self.cfg.control_period_s
+        if self.radio.air is not None:  # the air decides on where the vehicles truly are now
+            self.radio.air.set_positions(ids, np.array([(s.x, s.y, s.z) for s in (self.uavs[u].state for u in ids)]))
         for uav in ids:
             u = self.uavs[uav]
             if u.process is not AgentProcess.RUNNING:
@@ -264,7 +267,8 @@ class VirtualSwarm:
                 u.autopilot.setpoint(self.t)
             for data in out.datagrams:
                 dg = hb.decode(data, self.cfg.datagram_budget_bytes)  # once per datagram, shared by all receivers
-                got, delays = self.radio.deliveries_array(uav, id_array, self.rng)
+                self.bandwidth.sent(uav, self.t, len(data))
+                got, delays = self.radio.deliveries_array(uav, id_array, self.rng, self.t, len(data))
                 # delivered at the first tick at or after arrival (never the sending tick itself)
                 due = np.maximum(self._k + 1, np.ceil((self.t + delays) / tick - 1e-9).astype(np.int64))
                 if len(due) and due.min() == due.max():
@@ -272,6 +276,14 @@ class VirtualSwarm:
                     continue
                 for k in np.unique(due).tolist():
                     self.in_flight[k].append((got[due == k], dg))
+
+    def radio_summary(self) -> dict[str, Any]:
+        """The summary's bandwidth figures: bytes per UAV-second, and the air's drops and utilisation."""
+        mf = self.scenario.mission_file
+        out = self.bandwidth.summary([u.id for u in mf.uavs], mf.duration_s)
+        if self.radio.air is not None:
+            out.update(self.radio.air.describe(mf.duration_s))
+        return out
 
     def _command(self, u: SimUav, sp: Setpoint) -> model.Command:
         """Fly a setpoint as the vehicle driver would: take off vertically, then track; LAND descends onto home."""
