@@ -7,7 +7,7 @@ of small multicopters elsewhere; docs/protocol.md explains each choice.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -40,11 +40,24 @@ class ProtocolConfig(BaseModel):
     avoidance_margin_m: float = Field(default=3.0, ge=0, le=100, description="avoidance: added to the safety radius for lag and heartbeat age (contact = 2 × (radius + margin))")
     layer_separation_m: float = Field(default=10.0, ge=0, le=1000, description="avoidance: UAVs further apart vertically are on other layers")
     avoidance_enabled: bool = Field(default=True, description="fly velocity-obstacle-safe velocities instead of straight setpoints")
+    heartbeat_mode: Literal["full", "budgeted"] = Field(
+        default="full", description="full: the own entry and the whole fused table every T (the paper); "
+        "budgeted: the own entry and the others chosen by news value and rotation within heartbeat_budget_bytes")
+    heartbeat_budget_bytes: int = Field(default=1400, ge=128, le=1_000_000, description="budgeted mode: bytes of heartbeat per period T, all datagrams together")
+    relay_every_periods: int = Field(default=2, ge=1, le=100, description="budgeted mode: k, every entry is relayed at least every k periods")
+    dead_reckoning_error_m: float = Field(default=5.0, gt=0, le=1000, description="budgeted mode: a position further than this from its dead-reckoned track is news")
 
     @property
     def lost_after_s(self) -> float:
         """Δ, seconds."""
         return self.lost_after_periods * self.heartbeat_period_s
+
+    @property
+    def relay_interval_s(self) -> float:
+        """The longest a relay may take to pass on a newer entry: T, or k·T in budgeted mode."""
+        if self.heartbeat_mode == "budgeted":
+            return self.relay_every_periods * self.heartbeat_period_s
+        return self.heartbeat_period_s
 
     @model_validator(mode="before")
     @classmethod

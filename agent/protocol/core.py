@@ -37,6 +37,7 @@ from agent.protocol.keepout import (
 )
 from agent.protocol.mission import Mission, TargetTracker
 from agent.protocol.recovery import Recovery, StartGate
+from agent.protocol.relay import RelaySchedule
 from agent.protocol.replacement import Peer, Replacement
 
 US = 1_000_000
@@ -142,6 +143,7 @@ class Agent:
         self.layer_z = mission.altitude_m  # the safe altitude from a cut-off until a target is taken again
         self.direct: dict[int, float] = {}
         self.next_hb: float | None = None
+        self.relay = RelaySchedule(config) if config.heartbeat_mode == "budgeted" else None  # None: the full table
         self.seq = 0
         self.counters: Counter[str] = Counter()
         self._events: list[Event] = []
@@ -369,7 +371,7 @@ class Agent:
                 self.next_hb = now + self.cfg.heartbeat_period_s
             self.claims.due(now)  # a scheduled heartbeat answers a pending claim too
         elif self.claims.due(now):
-            out.datagrams = self._heartbeat(now)  # a peer holds us lost: tell it at once
+            out.datagrams = self._heartbeat(now, scheduled=False)  # a peer holds us lost: tell it at once
         out.events, self._events = self._events, []
         return out
 
@@ -909,11 +911,16 @@ class Agent:
         )
         return e
 
-    def _heartbeat(self, now: float) -> list[bytes]:
+    def _heartbeat(self, now: float, scheduled: bool = True) -> list[bytes]:
+        """The own entry and the others: the whole fused table, or in budgeted mode this period's
+        choice (relay.py); an unscheduled answer to a claim then carries the own entry alone."""
         if self.sample is None:
             return []  # nothing true to say about ourselves yet
         own = self.own_entry(now)
         others = self.table.view
+        if self.relay is not None:
+            others = others[self.relay.select(others, self.tagger is not None)] if scheduled else others[:0]
+            self.counters["relay_overdue"] = self.relay.overdue
         dgs = hb.encode(self.id, self.seq, int(now * US), own, others, self.cfg.datagram_budget_bytes, self.tagger,
                         getattr(self.tagger, "key_id", 0))
         self.seq = (self.seq + len(dgs)) & 0xFFFFFFFF
