@@ -17,6 +17,11 @@ Control interface: JSON lines over TCP, like the sitl's (``sitl/control.py``)::
     {"op": "heal"}
     {"op": "ping"}
 
+With ``--scenario FILE`` the scenario's ``[radio]`` sub-tables (``range``, ``burst``,
+``capacity``) apply to real datagrams as in the virtual swarm, and with ``--sitl-control
+HOST:PORT`` the air reads the vehicles' true positions from the sitl (its status, polled
+``POSITION_HZ`` times a second; until the first answer everyone is at the origin).
+
 Every reply has ``ok``; a failed request has ``"ok": false, "error": "..."``. With a swarm
 key (``--control-key FILE``, which ``uav-launch`` passes), every request but status and
 ping must carry a tag made with it inside the replay window (``mavkit.control_auth``);
@@ -42,15 +47,17 @@ from typing import Any, cast
 import numpy as np
 
 from agent.protocol import heartbeat as hb
-from launcher.radio import LinkConditions, RadioModel
+from launcher.radio import BandwidthMeter, LinkConditions, RadioModel
 from mavkit.control_auth import ControlGate, is_loopback
 from mavkit.errors import ControlError
 from mavkit.keyfile import KeyFileError, load_keys
+from sitl.control import request as sitl_request
 from sitl.control import serve_json_lines
 
 DEFAULT_CONTROL = ("127.0.0.1", 47900)
 DEFAULT_LISTEN = ("127.0.0.1", 47100)
 EXIT_USAGE = 2
+POSITION_HZ = 5.0  # how often the air reads the vehicles' positions from the sitl
 
 
 def sysid_map(uavs: list[int]) -> dict[int, int]:
@@ -78,6 +85,8 @@ class Medium(asyncio.DatagramProtocol):
         self.loop: asyncio.AbstractEventLoop | None = None
         self.resolved: dict[int, tuple[str, int]] = {}
         self.listen: tuple[str, int] | None = None
+        self.bandwidth = BandwidthMeter()
+        self.started: float | None = None  # loop time of the first datagram, the bandwidth's time zero
 
     # -- datagrams ---------------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -93,7 +102,12 @@ class Medium(asyncio.DatagramProtocol):
             return
         self.rx_by_uav[sender] += 1
         receivers = [u for u in self.agents if u != sender]
-        deliveries = self.radio.deliveries(sender, receivers, self.rng)
+        assert self.loop is not None
+        now = self.loop.time()
+        if self.started is None:
+            self.started = now
+        self.bandwidth.sent(sender, now - self.started, len(data))
+        deliveries = self.radio.deliveries(sender, receivers, self.rng, now, len(data))
         self.counters["blocked"] += len(receivers) - len(deliveries)
         for r, delay in deliveries:
             assert self.loop is not None
@@ -150,13 +164,36 @@ class Medium(asyncio.DatagramProtocol):
             return {"ok": False, "error": str(exc)}
 
     def status(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "uavs": list(self.agents),
             "listen": list(self.listen) if self.listen else None,
             "radio": self.radio.describe(),
             "counters": dict(self.counters),
             "rx_by_uav": {str(k): v for k, v in sorted(self.rx_by_uav.items())},
         }
+        if self.started is not None and self.loop is not None:
+            elapsed = self.loop.time() - self.started
+            bw = {**self.bandwidth.summary(list(self.agents), elapsed), "elapsed_s": round(elapsed, 3)}
+            if self.radio.air is not None:
+                bw.update(self.radio.air.describe(elapsed))
+            out["bandwidth"] = bw
+        return out
+
+    def observe_sitl(self, st: dict[str, Any]) -> int:
+        """Positions from one sitl status into the air; how many of our UAVs it placed."""
+        if self.radio.air is None:
+            return 0
+        uav_of = {sid: u for u, sid in sysid_map(list(self.agents)).items()}
+        ids, xyz = [], []
+        for v in st.get("vehicles", []):
+            u = uav_of.get(v.get("sysid"))
+            if u is not None:
+                loc = v["local"]
+                ids.append(u)
+                xyz.append((loc["x"], loc["y"], loc["z"]))
+        if ids:
+            self.radio.air.set_positions(ids, np.array(xyz, dtype=float))
+        return len(ids)
 
     def _uav(self, req: dict, required: bool) -> int | None:
         uav = req.get("uav")
@@ -167,6 +204,17 @@ class Medium(asyncio.DatagramProtocol):
         if uav not in self.agents:
             raise ControlError(f"unknown UAV {uav} (known: {', '.join(map(str, self.agents))})")
         return uav
+
+
+async def follow_sitl(medium: Medium, host: str, port: int) -> None:
+    """Keep the air's positions those of the sitl's vehicles (its status; errors are counted, not fatal)."""
+    while True:
+        try:
+            medium.observe_sitl(await sitl_request(host, port, {"op": "status"}, timeout=2.0))
+            medium.counters["sitl_polls"] += 1
+        except (TimeoutError, OSError, ValueError, KeyError, TypeError):
+            medium.counters["sitl_poll_errors"] += 1
+        await asyncio.sleep(1.0 / POSITION_HZ)
 
 
 def _number(req: dict, key: str, lo: float, hi: float, default: float | None = None) -> float:
@@ -273,6 +321,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", type=_nonneg, default=0.0, metavar="P", help="drop probability per link (0..1)")
     p.add_argument("--seed", type=int, default=None, help="seed of the loss and jitter draws")
     p.add_argument("--stats-file", type=Path, default=None, help="write the final status here as JSON on exit")
+    p.add_argument("--scenario", type=Path, default=None, metavar="FILE",
+                   help="apply this scenario's [radio.range], [radio.burst] and [radio.capacity] (the air)")
+    p.add_argument("--sitl-control", type=_hostport, default=None, metavar="HOST:PORT",
+                   help="the sitl's control address: the air reads the vehicles' true positions there")
     return p
 
 
@@ -285,6 +337,14 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     if len(set(ids)) != len(ids):
         p.error("--agent: a UAV is given twice")
     args.gate = None
+    args.air_spec = None
+    if args.scenario is not None:
+        from agent.protocol.mission import MissionFileError
+        from launcher.scenario import load_scenario  # the scenario's loader, its messages name file and field
+        try:
+            args.air_spec = load_scenario(args.scenario).radio
+        except (MissionFileError, OSError) as exc:
+            p.error(f"--scenario {exc}")
     if args.control_key is not None:
         try:
             args.gate = ControlGate(load_keys(args.control_key)[1])
@@ -298,6 +358,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
 async def run(args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     radio = RadioModel(default=LinkConditions(args.latency, args.jitter, args.loss))
+    if args.air_spec is not None:
+        radio.air = args.air_spec.air([u for u, _ in args.agent], args.seed)
     medium = Medium(dict(args.agent), radio, args.seed)
     try:
         transport, _ = await loop.create_datagram_endpoint(lambda: medium, local_addr=args.listen)
@@ -306,12 +368,17 @@ async def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"medium: cannot open {exc}", file=sys.stderr)
         return 1
+    follow = None
+    if args.sitl_control is not None and radio.air is not None:
+        follow = asyncio.ensure_future(follow_sitl(medium, *args.sitl_control))
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     print(f"medium: heartbeats on udp {args.listen[0]}:{args.listen[1]}, control tcp {args.control[0]}:{args.control[1]}, "
           f"{len(medium.agents)} agents", file=sys.stderr, flush=True)
     await stop.wait()
+    if follow is not None:
+        follow.cancel()
     server.close()
     transport.close()
     if args.stats_file is not None:

@@ -282,6 +282,8 @@ class RealRun:
                 "--control", f"{HOST}:{self.ports.medium_control}", "--latency", str(r.latency_s),
                 "--jitter", str(r.jitter_s), "--loss", str(r.loss), "--seed", str(self.seed),
                 "--stats-file", str(self.out / "medium.json"), "--control-key", str(self.swarm_key)]
+        if r.air(self.uavs, self.seed) is not None:  # range, bursts, capacity: the sitl's positions decide
+            argv += ["--scenario", str(self.out / "scenario.toml"), "--sitl-control", f"{HOST}:{self.ports.sitl_control}"]
         for u in self.uavs:
             argv += ["--agent", f"{u}={HOST}:{self.ports.heartbeat[u]}"]
         child = self.sup.spawn("medium", argv, self.out / "medium.log")
@@ -592,6 +594,14 @@ def parse_agent_log(path: Path, t0: float) -> list[dict]:
     return out
 
 
+def _medium_bandwidth(out: Path) -> dict | None:
+    """The medium's bandwidth figures from its final status (medium.json), if it wrote one."""
+    try:
+        return json.loads((out / "medium.json").read_text()).get("bandwidth")
+    except (OSError, ValueError):
+        return None
+
+
 def live_faults(out: Path, t0: float) -> list[dict]:
     """Faults injected by ``uav-fault --run`` during the run (its faults.jsonl), in scenario seconds."""
     path = out / "faults.jsonl"
@@ -668,7 +678,7 @@ def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, plots: bool) -
     events = run.rec.events + run.agent_events() + live_faults(run.out, run.t0 or 0.0)
     events.sort(key=lambda e: e["t"])
     summary = summarize(scn, "real", seed, events, run.rec.telemetry, time.perf_counter() - wall0,
-                        separation=run.separation)
+                        separation=run.separation, bandwidth=_medium_bandwidth(run.out))
     write_run(run.out, summary, events, run.rec.telemetry)
     offs = run.rec.clock_offsets
     info = {"t0_unix": run.t0, "wall_time_s": summary.get("wall_time_s"), "telemetry_rows": len(run.rec.telemetry),

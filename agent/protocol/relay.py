@@ -71,7 +71,7 @@ class RelaySchedule:
             return np.empty(0, dtype=np.intp)
         slots = self._slots(view["uav"])
         age = self.period - self._told_at[slots]
-        due = age >= self.k
+        due = (age >= self.k) & (self._told_at[slots] != _NEVER)  # a UAV never relayed is news, not overdue
         rank = np.where(due, 0, np.where(self._news(view, slots), 1, 2))
         order = np.lexsort((-age, rank))  # by class, then longest unrelayed first
         chosen = order[:room]

@@ -1,0 +1,98 @@
+"""Budgeted heartbeats (agent/protocol/relay.py): rotation bound, news first, byte budget."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from agent.protocol import heartbeat as hb
+from agent.protocol.config import ProtocolConfig
+from agent.protocol.core import Agent, VehicleSample
+from agent.protocol.mission import Mission
+from agent.protocol.relay import RelaySchedule, entries_within
+from tests.unit.swarms import build
+
+T_US = 500_000
+
+
+def table(n: int, period: int) -> np.ndarray:
+    """n hovering UAVs whose entries all got newer this period (nothing unpredictable)."""
+    e = hb.empty_entries(n)
+    e["uav"] = np.arange(10, 10 + n)
+    e["gps_us"] = 1_700_000_000_000_000 + period * T_US
+    e["f"][:, hb.X] = np.arange(n) * 50.0
+    e["target"] = np.arange(n)
+    e["want"] = hb.NONE_ID
+    e["replacement"] = hb.NONE_ID
+    return e
+
+
+def cfg(budget: int, k: int, **kw) -> ProtocolConfig:
+    return ProtocolConfig(heartbeat_period_s=0.5, control_period_s=0.1, heartbeat_mode="budgeted",
+                          heartbeat_budget_bytes=budget, relay_every_periods=k, **kw)
+
+
+@given(n=st.integers(1, 120), k=st.integers(1, 6), budget=st.integers(128, 6000), tagged=st.booleans(),
+       changes=st.lists(st.tuples(st.integers(0, 40), st.integers(0, 119)), max_size=30))
+def test_every_entry_within_k_periods_and_the_budget_holds(n, k, budget, tagged, changes):
+    sched = RelaySchedule(cfg(budget, k))
+    room = entries_within(budget, 1400, tagged)
+    last = {u: None for u in range(10, 10 + n)}
+    worst = 0
+    for period in range(40):
+        view = table(n, period)
+        for p, i in changes:  # some entries change mode now and then: news
+            if p == period and i < n:
+                view["mode"][i] = hb.Mode.CONTENDING
+        chosen = sched.select(view, tagged)
+        assert len(set(chosen.tolist())) == len(chosen) <= room
+        own = table(1, period)
+        own["uav"] = 1
+        sent = hb.encode(1, 0, 0, own, view[chosen], 1400, (lambda b: b"\0" * hb.TAG_LEN) if tagged else None)
+        assert sum(len(d) for d in sent) <= budget
+        for u in view["uav"][chosen].tolist():
+            if last[u] is not None:
+                worst = max(worst, period - last[u])
+            last[u] = period
+    if room >= math.ceil(n / k):  # the budget holds the rotation: the bound of k periods holds
+        assert worst <= k
+        assert all(v is not None for v in last.values())
+        assert sched.overdue == 0
+
+
+def test_news_goes_first_and_a_predictable_entry_waits_its_turn():
+    sched = RelaySchedule(cfg(budget=22 + 50 + 3 * 50, k=20))  # own entry and 3 others per period
+    for p in range(12):  # settle: all 30 relayed once in periods 1-10, then entries 0-5 again
+        sched.select(table(30, p), False)
+    view = table(30, 12)
+    view["status"][17] = hb.Status.LOST  # a LOST mark: news, at the same GPS time too
+    view["f"][23, hb.X] += 40.0  # 40 m off its dead-reckoned (hovering) track: news
+    view["f"][6, hb.X] += 1.0  # 1 m: within the 5 m error, no news
+    view["f"][5, hb.X] += 1.0
+    chosen = view["uav"][sched.select(view, False)].tolist()
+    assert chosen == [27, 33, 16]  # the two with news, then the longest unrelayed (entry 6), not entry 5
+
+
+def _agent_bytes(mode: str, n: int) -> int:
+    """Bytes one UAV sends per period with n − 1 peers in its table."""
+    scn = build(uavs=[(i + 1, (60.0 * i, 0.0), i) for i in range(n)], targets=[(i, 3, (60.0 * i, 0.0)) for i in range(n)],
+                heartbeat_period_s=0.5, control_period_s=0.1, heartbeat_mode=mode, heartbeat_budget_bytes=1250,
+                relay_every_periods=4)
+    cfg_ = scn.mission_file.protocol
+    mission = Mission.from_file(scn.mission_file)
+    agents = [Agent(i + 1, mission, cfg_) for i in range(n)]
+    t = 1_700_000_000.0
+    for a in agents:
+        a.update_vehicle(t, VehicleSample(0.0, 0.0, 0.0, airborne=False))
+    sent = [d for a in agents for d in a.tick(t).datagrams]
+    for a in agents:
+        a.receive(t + 0.1, sent)
+    return sum(len(d) for d in agents[0].tick(t + 0.5).datagrams)
+
+
+def test_budgeted_mode_stays_within_its_budget_where_the_full_table_does_not():
+    assert _agent_bytes("full", 100) == 4 * (22 + 50) + 99 * 50  # the paper's table: own entry in each of 4 datagrams
+    assert _agent_bytes("budgeted", 100) <= 1250
+    assert _agent_bytes("budgeted", 100) >= 1250 - 50  # filled: the spare room is not wasted
