@@ -207,10 +207,12 @@ def _hops_at(scn: Scenario, telemetry: list[TelemetryRow], q: int, t: float) -> 
 
 
 def detection_bound_s(cfg: ProtocolConfig, radio: RadioSpec, hops: int = 1) -> float:
-    """Δ + T, and over h hops (T + L + J)·(h − 1) more: each relay adds its link's delay and
-    at most one period of waiting for its heartbeat (docs/protocol.md, Loss detection)."""
-    T = cfg.heartbeat_period_s
-    return cfg.lost_after_s + T + max(0, hops - 1) * (cfg.relay_interval_s + radio.latency_s + radio.jitter_s)
+    """Δ + T, and over h hops (T_r + L + J)·(h − 1) more: each relay adds its link's delay and
+    at most T_r of waiting for its turn to relay (T_r = T, or k·T budgeted). Budgeted, the last
+    entry may come by a relay even from one hop (its direct copy lost): T_r − T more
+    (docs/protocol.md, Loss detection and Budgeted heartbeats)."""
+    T, relay = cfg.heartbeat_period_s, cfg.relay_interval_s
+    return cfg.lost_after_s + T + (relay - T) + max(0, hops - 1) * (relay + radio.latency_s + radio.jitter_s)
 
 
 def min_separation(telemetry: list[TelemetryRow], layer_separation_m: float) -> tuple[float | None, list[dict]]:
