@@ -70,17 +70,41 @@ def run(d: dict) -> tuple[dict, list[dict]]:
 
 # -- bytes -------------------------------------------------------------------------------
 def one_bytes(job: tuple[str, int]) -> tuple[str, int, float, float]:
+    """Bytes per UAV per second at steady state: N cores on a grid, every datagram delivered to
+    everyone (one hop), over PERIODS periods after the tables filled; the virtual swarm's radio
+    path without its flight, which at N = 300 in full mode would take an hour."""
+    from agent.protocol.core import Agent, VehicleSample
+    from agent.protocol.mission import Mission
+
     mode, n = job
-    s, _ = run(swarm_dict(f"bytes-{mode}-{n}", grid(n), protocol(mode, n), {}, 30.0, 1))
-    bw = s["bandwidth"]
-    return mode, n, bw["bytes_per_uav_s_mean"], bw["bytes_per_uav_s_p99"]
+    scn = scenario_from_dict(swarm_dict(f"bytes-{mode}-{n}", grid(n), protocol(mode, n), {}, 30.0, 1))
+    cfg, mission = scn.mission_file.protocol, Mission.from_file(scn.mission_file)
+    agents = [Agent(u.id, mission, cfg) for u in scn.mission_file.uavs]
+    t = 1_700_000_000.0
+    per_uav: list[int] = []
+    for k in range(2 + PERIODS):
+        now = t + k * T
+        sent = []
+        for a, (x, y) in zip(agents, grid(n), strict=True):
+            a.update_vehicle(now, VehicleSample(x, y, 30.0))
+            sent.append(a.tick(now).datagrams)
+        if k >= 2:
+            per_uav += [sum(len(d) for d in dgs) for dgs in sent]
+        flat = [d for dgs in sent for d in dgs]
+        for a in agents:
+            a.receive(now + 0.05, flat)
+    per_s = np.array(per_uav) / T
+    return mode, n, float(per_s.mean()), float(np.percentile(per_s, 99))
+
+
+PERIODS = 8
 
 
 def bench_bytes(workers: int) -> None:
     jobs = [(m, n) for n in (10, 30, 100, 300) for m in ("full", "budgeted")]
     with ProcessPoolExecutor(workers) as pool:
         got = {(m, n): (mean, p99) for m, n, mean, p99 in pool.map(one_bytes, jobs)}
-    print(f"bytes per UAV per second (mean / p99 over UAV-seconds), T = {T} s, 30 s hovering, budget {BUDGET} B/period, k = {K}")
+    print(f"bytes per UAV per second (mean / p99 over UAV-periods), T = {T} s, unkeyed, budget {BUDGET} B/period, k = {K}")
     print("| N | full table | budgeted | budgeted / full |")
     print("|---|---|---|---|")
     for n in (10, 30, 100, 300):
