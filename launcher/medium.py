@@ -47,7 +47,9 @@ from typing import Any, cast
 import numpy as np
 
 from agent.protocol import heartbeat as hb
+from launcher import sendmmsg
 from launcher.radio import BandwidthMeter, LinkConditions, RadioModel
+from launcher.sendmmsg import BatchSender, sockaddr_in
 from mavkit.control_auth import ControlGate, is_loopback
 from mavkit.errors import ControlError
 from mavkit.keyfile import KeyFileError, load_keys
@@ -58,6 +60,7 @@ DEFAULT_CONTROL = ("127.0.0.1", 47900)
 DEFAULT_LISTEN = ("127.0.0.1", 47100)
 EXIT_USAGE = 2
 POSITION_HZ = 5.0  # how often the air reads the vehicles' positions from the sitl
+DELIVERY_QUANTUM_S = 0.001  # receivers due within the same millisecond are sent to together
 
 
 def sysid_map(uavs: list[int]) -> dict[int, int]:
@@ -75,8 +78,12 @@ def sysid_map(uavs: list[int]) -> dict[int, int]:
 class Medium(asyncio.DatagramProtocol):
     """The relay: one UDP socket in, the same socket out, the radio model in between."""
 
-    def __init__(self, agents: dict[int, tuple[str, int]], radio: RadioModel, seed: int | None = None) -> None:
+    def __init__(self, agents: dict[int, tuple[str, int]], radio: RadioModel, seed: int | None = None,
+                 batch: bool = True) -> None:
         self.agents = dict(agents)
+        # one sendmmsg per datagram and delivery millisecond, instead of a timer and a sendto per receiver
+        self.batch = BatchSender() if batch and sendmmsg.available() else None
+        self.sockaddrs: dict[int, bytes] = {}
         self.radio = radio
         self.rng = np.random.default_rng(seed)
         self.counters: Counter[str] = Counter()
@@ -109,9 +116,12 @@ class Medium(asyncio.DatagramProtocol):
         self.bandwidth.sent(sender, now - self.started, len(data))
         deliveries = self.radio.deliveries(sender, receivers, self.rng, now, len(data))
         self.counters["blocked"] += len(receivers) - len(deliveries)
-        for r, delay in deliveries:
-            assert self.loop is not None
-            self.loop.call_later(delay, self._deliver, r, data)
+        if self.batch is None:
+            for r, delay in deliveries:
+                self.loop.call_later(delay, self._deliver, r, data)
+            return
+        for delay, group in _by_delay(deliveries):
+            self.loop.call_later(delay, self._deliver_many, group, data)
 
     def error_received(self, exc: Exception) -> None:  # ICMP port unreachable: an agent not (yet) up
         self.counters["send_errors"] += 1
@@ -135,6 +145,38 @@ class Medium(asyncio.DatagramProtocol):
             self.counters["delivered"] += 1
         except OSError:
             self.counters["send_errors"] += 1
+
+    def _deliver_many(self, receivers: list[int], data: bytes) -> None:
+        """One datagram to a group of receivers due at the same millisecond: one sendmmsg call
+        (what the socket buffer cannot take now goes through the transport, which queues it)."""
+        assert self.batch is not None
+        names, addrs = [], []
+        for r in receivers:
+            addr = self._address(r)
+            if addr is None:
+                self.counters["send_errors"] += 1
+                continue
+            names.append(self._sockaddr(r, addr))
+            addrs.append(addr)
+        if self.transport is None or not names:
+            return
+        sock = self.transport.get_extra_info("socket")
+        sent, failed = self.batch.send(sock.fileno(), data, names)
+        self.counters["delivered"] += sent
+        self.counters["send_errors"] += failed
+        self.counters["sendmmsg_calls"] += 1
+        for addr in addrs[sent + failed:]:
+            try:
+                self.transport.sendto(data, addr)
+                self.counters["delivered"] += 1
+            except OSError:
+                self.counters["send_errors"] += 1
+
+    def _sockaddr(self, uav: int, addr: tuple[str, int]) -> bytes:
+        got = self.sockaddrs.get(uav)
+        if got is None:
+            got = self.sockaddrs[uav] = sockaddr_in(*addr)
+        return got
 
     def _address(self, uav: int) -> tuple[str, int] | None:
         """The receiver's numeric address; host names (compose services) resolve once up."""
@@ -204,6 +246,14 @@ class Medium(asyncio.DatagramProtocol):
         if uav not in self.agents:
             raise ControlError(f"unknown UAV {uav} (known: {', '.join(map(str, self.agents))})")
         return uav
+
+
+def _by_delay(deliveries: list[tuple[int, float]]) -> list[tuple[float, list[int]]]:
+    """The receivers grouped by their delay, rounded up to DELIVERY_QUANTUM_S (at most 1 ms late)."""
+    groups: dict[int, list[int]] = {}
+    for r, delay in deliveries:
+        groups.setdefault(math.ceil(delay / DELIVERY_QUANTUM_S - 1e-9), []).append(r)
+    return [(k * DELIVERY_QUANTUM_S, rs) for k, rs in groups.items()]
 
 
 async def follow_sitl(medium: Medium, host: str, port: int) -> None:
@@ -323,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-file", type=Path, default=None, help="write the final status here as JSON on exit")
     p.add_argument("--scenario", type=Path, default=None, metavar="FILE",
                    help="apply this scenario's [radio.range], [radio.burst] and [radio.capacity] (the air)")
+    p.add_argument("--no-sendmmsg", action="store_true",
+                   help="a timer and a sendto per receiver instead of one sendmmsg per delivery millisecond")
     p.add_argument("--sitl-control", type=_hostport, default=None, metavar="HOST:PORT",
                    help="the sitl's control address: the air reads the vehicles' true positions there")
     return p
@@ -360,7 +412,7 @@ async def run(args: argparse.Namespace) -> int:
     radio = RadioModel(default=LinkConditions(args.latency, args.jitter, args.loss))
     if args.air_spec is not None:
         radio.air = args.air_spec.air([u for u, _ in args.agent], args.seed)
-    medium = Medium(dict(args.agent), radio, args.seed)
+    medium = Medium(dict(args.agent), radio, args.seed, batch=not args.no_sendmmsg)
     try:
         transport, _ = await loop.create_datagram_endpoint(lambda: medium, local_addr=args.listen)
         medium.listen = tuple(transport.get_extra_info("sockname")[:2])

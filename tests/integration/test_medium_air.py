@@ -121,3 +121,26 @@ def test_range_follows_the_positions_the_sitl_reports(air_medium) -> None:
     polls = status["counters"]["sitl_polls"]
     _wait(lambda: m["ctl"]({"op": "status"})["counters"]["sitl_polls"] >= polls + 2)
     assert set(exchange(m, 1, 2.0)) == {2, 3}
+
+
+def test_one_sendmmsg_reaches_every_receiver() -> None:
+    from launcher.sendmmsg import BatchSender, available, sockaddr_in
+
+    if not available():
+        pytest.skip("no sendmmsg on this system")
+    socks = []
+    for _ in range(5):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.settimeout(2.0)
+        socks.append(s)
+    out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        batch = BatchSender(capacity=2)  # five addresses over three calls
+        data = b"UH" + bytes(range(200))
+        assert batch.send(out.fileno(), data, [sockaddr_in(*s.getsockname()) for s in socks]) == (5, 0)
+        assert [s.recvfrom(4096)[0] for s in socks] == [data] * 5
+    finally:
+        out.close()
+        for s in socks:
+            s.close()
