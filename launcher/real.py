@@ -54,6 +54,7 @@ TELEMETRY_PERIOD_S = 1.0
 SITL_PARAMS = {"LAND_SPEED": 150}
 LAND_WAIT_S = 60.0  # after the scenario's duration, how long to wait for every vehicle to land
 START_TIMEOUT_S = 30.0
+AGENT_START_S = 1.0  # more start-up time per agent: a hundred Python processes importing at once take a minute on 2 cores
 START_ATTEMPTS = 3
 STATUS_TIMEOUT_S = 0.4
 
@@ -203,7 +204,8 @@ class RealRun:
         for u in self.uavs:
             if u not in self.scn.inserted:
                 self.start_agent(u)
-        self._wait("every agent's vehicle armed", self._all_armed, list(self.agents.values()))
+        self._wait("every agent's vehicle armed", self._all_armed, list(self.agents.values()),
+                   START_TIMEOUT_S + AGENT_START_S * len(self.agents))
         self.t0 = time.time()
         self.sampler = SeparationSampler(self.ports.sitl_control, self.sysids, self.separation, self.t0)
         self.sampler.start()
@@ -300,14 +302,14 @@ class RealRun:
         if self.t0 is not None:
             self.awaiting_start[uav] = self.now()
 
-    def _wait(self, what: str, pred, children: list[Child]) -> None:
-        deadline = time.monotonic() + START_TIMEOUT_S
+    def _wait(self, what: str, pred, children: list[Child], timeout_s: float = START_TIMEOUT_S) -> None:
+        deadline = time.monotonic() + timeout_s
         while not pred():
             for c in children:
                 if c.proc.poll() is not None:
                     raise _ExitedEarly(f"{c.name} exited with code {c.proc.returncode} before {what} (see {self.out})")
             if time.monotonic() > deadline:
-                raise LaunchError(f"{what}: not reached within {START_TIMEOUT_S:.0f} s (see {self.out})")
+                raise LaunchError(f"{what}: not reached within {timeout_s:.0f} s (see {self.out})")
             time.sleep(0.1)
 
     # -- control interfaces -------------------------------------------------------------
