@@ -7,6 +7,7 @@ is seeded virtual time (the swarm of launcher/virtual.py, with the air of launch
     .venv/bin/python benchmarks/bench_radio.py onehop          # p99 detection, budgeted, one hop, 10 % loss
     .venv/bin/python benchmarks/bench_radio.py hops            # p99 detection against hop count (ladder, 1-4 hops)
     .venv/bin/python benchmarks/bench_radio.py bursts          # false losses, 20 % burst vs independent loss
+    .venv/bin/python benchmarks/bench_radio.py channel         # a 250 kbit/s channel, 30 UAVs: full vs budgeted
     .venv/bin/python benchmarks/bench_radio.py big [N] [S]     # wall time of N UAVs x S s, range-limited, budgeted
 
 Options: ``--seeds K`` runs per cell (default 6), ``--workers W`` (default 2).
@@ -213,6 +214,34 @@ def bench_bursts(seeds: int, workers: int, duration: float = 300.0) -> None:
         print(f"| {mode} | " + " | ".join(row) + " |")
 
 
+# -- channel -----------------------------------------------------------------------------
+def one_channel(job: tuple[str, int]) -> tuple[str, int, dict, int]:
+    mode, seed = job
+    n = 30
+    radio = {"capacity": {"bytes_per_s": 31250, "max_queue_s": 0.45}}  # 250 kbit/s, everyone in range
+    events = [{"at_s": 40.0, "action": "cut", "uav": 1}]
+    s, ev = run(swarm_dict("channel", grid(n, 60.0), protocol(mode, n, heartbeat_budget_bytes=400, relay_every_periods=4),
+                           radio, 80.0, seed, events))
+    false = sum(1 for e in ev if e["kind"] == "lost" and e["subject"] != 1 and e["uav"] != 1)
+    return mode, seed, s["bandwidth"], false
+
+
+def bench_channel(seeds: int, workers: int) -> None:
+    jobs = [(m, s) for m in ("full", "budgeted") for s in range(seeds)]
+    with ProcessPoolExecutor(workers) as pool:
+        got = list(pool.map(one_channel, jobs))
+    print(f"a 250 kbit/s channel (31 250 B/s) shared by 30 UAVs in one hop, queue 0.45 s, 80 s, {seeds} runs per mode "
+          "(budgeted: 400 B/period, k = 4)")
+    print("| mode | B/UAV/s | utilisation | channel_full drops | queued | false losses |")
+    print("|---|---|---|---|---|---|")
+    for mode in ("full", "budgeted"):
+        rows = [(bw, f) for m, _, bw, f in got if m == mode]
+        print(f"| {mode} | {np.mean([b['bytes_per_uav_s_mean'] for b, _ in rows]):.0f} | "
+              f"{np.mean([b['utilisation']['mean'] for b, _ in rows]):.2f} | "
+              f"{sum(b['counters']['channel_full'] for b, _ in rows)} | {sum(b['counters']['queued'] for b, _ in rows)} | "
+              f"{sum(f for _, f in rows)} |")
+
+
 # -- big ---------------------------------------------------------------------------------
 def bench_big(n: int, duration: float) -> None:
     pts = grid(n, 100.0)  # a square of side 100·⌈√N⌉ m
@@ -232,7 +261,7 @@ def bench_big(n: int, duration: float) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["bytes", "onehop", "hops", "bursts", "big"])
+    ap.add_argument("what", choices=["bytes", "onehop", "hops", "bursts", "channel", "big"])
     ap.add_argument("args", nargs="*", type=float)
     ap.add_argument("--seeds", type=int, default=6)
     ap.add_argument("--workers", type=int, default=2)
@@ -245,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
         bench_hops(a.seeds, a.workers)
     elif a.what == "bursts":
         bench_bursts(a.seeds, a.workers)
+    elif a.what == "channel":
+        bench_channel(a.seeds, a.workers)
     else:
         bench_big(int(a.args[0]) if a.args else 300, a.args[1] if len(a.args) > 1 else 600.0)
     return 0
