@@ -6,6 +6,7 @@ action of ``uav-fault`` (or ``end`` / ``insert``) at a scenario time.
 from __future__ import annotations
 
 import logging
+import math
 import warnings
 from pathlib import Path
 from typing import Annotated, Literal
@@ -14,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from agent.missionfile import read_mission_file
 from agent.protocol.mission import MissionFile, MissionFileError, _format_validation, parse_mission
+from agent.protocol.relay import entries_within
 from launcher.radio import Air, BurstSpec, CapacitySpec, RangeSpec
 
 
@@ -154,7 +156,25 @@ def _validate(mf: MissionFile, path: str) -> Scenario:
         if e.at_s > mf.duration_s:
             raise MissionFileError(f"{path}: field 'events.{i}.at_s': {e.at_s} is after duration_s {mf.duration_s}")
     _warn_slack(mf, radio, events, path)
+    _warn_budget(mf, path)
     return Scenario(mf, radio, events, str(path))
+
+
+def _warn_budget(mf: MissionFile, path: str) -> None:
+    """Warn (SlackWarning) when a budgeted heartbeat cannot hold its rotation for this swarm:
+    fewer than ⌈(N − 1) / k⌉ others fit the budget, so entries come less often than every k
+    periods and the detection bound stretches (docs/protocol.md, Budgeted heartbeats)."""
+    cfg = mf.protocol
+    if cfg.heartbeat_mode != "budgeted":
+        return
+    room = entries_within(cfg.heartbeat_budget_bytes, cfg.datagram_budget_bytes, with_tag=True)
+    need = math.ceil((len(mf.uavs) - 1) / cfg.relay_every_periods)
+    if room < need:
+        text = (f"{path}: fields 'protocol.heartbeat_budget_bytes', 'protocol.relay_every_periods': {cfg.heartbeat_budget_bytes} B "
+                f"per period holds {room} others (tagged), but {len(mf.uavs) - 1} others every {cfg.relay_every_periods} periods "
+                f"need {need}: entries will be relayed only every {math.ceil((len(mf.uavs) - 1) / max(room, 1))} periods")
+        logging.getLogger(__name__).warning(text)
+        warnings.warn(text, SlackWarning, stacklevel=3)
 
 
 def _warn_slack(mf: MissionFile, radio: RadioSpec, events: list, path: str) -> None:

@@ -96,3 +96,22 @@ def test_budgeted_mode_stays_within_its_budget_where_the_full_table_does_not():
     assert _agent_bytes("full", 100) == 4 * (22 + 50) + 99 * 50  # the paper's table: own entry in each of 4 datagrams
     assert _agent_bytes("budgeted", 100) <= 1250
     assert _agent_bytes("budgeted", 100) >= 1250 - 50  # filled: the spare room is not wasted
+
+
+def test_a_budget_too_small_for_the_rotation_is_warned_about():
+    import pytest
+
+    from launcher.scenario import SlackWarning
+
+    def scn(budget: int):
+        return build(uavs=[(i + 1, (60.0 * i, 0.0), i) for i in range(30)], targets=[(i, 3, (60.0 * i, 0.0)) for i in range(30)],
+                     heartbeat_period_s=0.5, control_period_s=0.1, heartbeat_mode="budgeted", heartbeat_budget_bytes=budget,
+                     relay_every_periods=2)
+
+    with pytest.warns(SlackWarning, match=r"'protocol.heartbeat_budget_bytes'.*holds 6 others.*need 15.*every 5 periods"):
+        scn(400)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SlackWarning)
+        scn(22 + 16 + 50 + 15 * 50)  # room for exactly 15 others, tagged
