@@ -35,6 +35,7 @@ from launcher.virtual import VirtualSwarm  # noqa: E402
 T = 0.5
 BUDGET = 1250  # bytes per period: under 25 % of the full table at N = 100 (5238 B)
 K = 5  # rotation: 23 others per period cover 99 in 5 periods
+BIG_BUDGET = 4200  # the 300-UAV run: 78 others per period, every entry within 4 periods
 
 
 def protocol(mode: str, n: int, **kw) -> dict:
@@ -246,7 +247,9 @@ def bench_channel(seeds: int, workers: int) -> None:
 def bench_big(n: int, duration: float) -> None:
     pts = grid(n, 100.0)  # a square of side 100·⌈√N⌉ m
     events = [{"at_s": duration / 3, "action": "cut", "uav": 1}, {"at_s": 2 * duration / 3, "action": "restore", "uav": 1}]
-    d = swarm_dict(f"big-{n}", pts, protocol("budgeted", n), {"range": {"range_m": 600.0}}, duration, 0, events)
+    # many hops: Δ = 8T, and a budget whose rotation (78 others per period, k = 4 for 300) stays within it
+    proto = protocol("budgeted", n, heartbeat_budget_bytes=BIG_BUDGET, relay_every_periods=4, lost_after_periods=8)
+    d = swarm_dict(f"big-{n}", pts, proto, {"range": {"range_m": 600.0}}, duration, 0, events)
     t0 = time.perf_counter()
     s, ev = run(d)
     wall = time.perf_counter() - t0
@@ -254,7 +257,7 @@ def bench_big(n: int, duration: float) -> None:
     lost = s["losses"][0]
     hops = lost.get("hops", {})
     print(f"{n} UAVs x {duration:.0f} s, range 600 m over a {100 * math.ceil(math.sqrt(n))} m square, budgeted "
-          f"({BUDGET} B/period, k = {K}): wall {wall:.1f} s; {bw['bytes_per_uav_s_mean']:.0f} B/UAV/s; "
+          f"({BIG_BUDGET} B/period, k = 4, Δ = 8T): wall {wall:.1f} s; {bw['bytes_per_uav_s_mean']:.0f} B/UAV/s; "
           f"UAV 1 detected by {len(lost['detected_at_s'])} of {n - 1} (up to {max(hops.values(), default=0)} hops); "
           f"lost events {sum(1 for e in ev if e['kind'] == 'lost')}")
 

@@ -96,6 +96,8 @@ class Air:
                  burst: BurstSpec | None = None, capacity: CapacitySpec | None = None) -> None:
         self.uavs = list(uavs)
         self.index = {u: i for i, u in enumerate(self.uavs)}
+        self._lut = np.full(max(self.uavs, default=0) + 1, -1, dtype=np.int64)  # UAV ID -> row, one numpy lookup
+        self._lut[self.uavs] = np.arange(len(self.uavs))
         self.range, self.burst, self.capacity = range_, burst, capacity
         self.rng = np.random.default_rng([0xA1, 0 if seed is None else seed])
         n = len(self.uavs)
@@ -109,13 +111,15 @@ class Air:
 
     def set_positions(self, uavs: list[int] | np.ndarray, xyz: np.ndarray) -> None:
         """The vehicles' true positions (m, mission frame), one row per UAV of ``uavs``."""
-        rows = [self.index[int(u)] for u in uavs]
-        self.pos[rows] = xyz
+        self.pos[self.rows(np.asarray(uavs, dtype=np.int64))] = xyz
+
+    def rows(self, receivers: np.ndarray) -> np.ndarray:
+        """The rows of these UAV IDs in the air's arrays."""
+        return self._lut[receivers]
 
     def distances(self, sender: int, receivers: np.ndarray) -> np.ndarray:
-        s = self.pos[self.index[sender]]
-        r = self.pos[[self.index[int(u)] for u in receivers.tolist()]]
-        return np.sqrt(((r - s) ** 2).sum(axis=1))
+        d = self.pos[self.rows(receivers)] - self.pos[self.index[sender]]
+        return np.sqrt(np.einsum("ij,ij->i", d, d))
 
     def in_range(self, sender: int, receivers: np.ndarray) -> np.ndarray:
         """Which receivers get the datagram as far as distance goes (a seeded draw per link)."""
@@ -135,7 +139,7 @@ class Air:
             return np.ones(len(receivers), dtype=bool)
         b = self.burst
         i = self.index[sender]
-        js = np.array([self.index[int(u)] for u in receivers.tolist()], dtype=np.int64)
+        js = self.rows(receivers)
         rate = 1 / b.mean_good_s + 1 / b.mean_bad_s
         dt = now - self.bad_since[i, js]
         settle = 1 - np.exp(-rate * np.where(np.isfinite(dt), np.maximum(dt, 0.0), math.inf))
