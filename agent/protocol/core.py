@@ -143,7 +143,7 @@ class Agent:
         self.layer_z = mission.altitude_m  # the safe altitude from a cut-off until a target is taken again
         self.direct: dict[int, float] = {}
         self.next_hb: float | None = None
-        self.relay = RelaySchedule(config) if config.heartbeat_mode == "budgeted" else None  # None: the full table
+        self.relay = RelaySchedule(config, uav_id) if config.heartbeat_mode == "budgeted" else None  # None: the full table
         self.seq = 0
         self.counters: Counter[str] = Counter()
         self._events: list[Event] = []

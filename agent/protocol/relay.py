@@ -15,7 +15,9 @@ T, and the others are chosen here, within ``heartbeat_budget_bytes`` per period:
    and velocity;
 3. the rest, longest unrelayed first, while room is left.
 
-Within each class the entry relayed longest ago goes first. Pure and deterministic: the
+Within each class the entry relayed longest ago goes first, and among equals each relay
+keeps an order of its own (from its ID), so the relays of one UAV's entry take turns in
+different periods: its echoes keep coming every period or two. Pure and deterministic: the
 schedule counts periods, it reads no clock. Encoding stays ``heartbeat.encode``'s.
 """
 from __future__ import annotations
@@ -49,8 +51,9 @@ def entries_within(budget_bytes: int, datagram_bytes: int, with_tag: bool) -> in
 class RelaySchedule:
     """What we last relayed of each UAV, and the choice of this period's relayed entries."""
 
-    def __init__(self, config: ProtocolConfig) -> None:
+    def __init__(self, config: ProtocolConfig, own_id: int = 0) -> None:
         self.k = config.relay_every_periods
+        self._salt = np.uint32((own_id * 0x9E3779B1) & 0xFFFFFFFF)  # this relay's own order among equals
         self.error_m = config.dead_reckoning_error_m
         self.budget_bytes = config.heartbeat_budget_bytes
         self.datagram_bytes = config.datagram_budget_bytes
@@ -59,7 +62,8 @@ class RelaySchedule:
         self._slot = np.full(_IDS, -1, dtype=np.int16)  # UAV ID -> row of the arrays below
         n = config.max_swarm_size + 1
         self._told = hb.empty_entries(n)  # the entry we last relayed of each UAV
-        self._told_at = np.full(n, _NEVER, dtype=np.int64)
+        self._told_at = np.full(n, _NEVER, dtype=np.int64)  # when we last relayed it, for any reason
+        self._turn_at = np.full(n, _NEVER, dtype=np.int64)  # its last turn of the rotation (not news)
         self._used = 0
 
     def select(self, view: NDArray[np.void], with_tag: bool) -> NDArray[np.intp]:
@@ -70,14 +74,23 @@ class RelaySchedule:
         if not len(view) or room <= 0:
             return np.empty(0, dtype=np.intp)
         slots = self._slots(view["uav"])
-        age = self.period - self._told_at[slots]
-        due = (age >= self.k) & (self._told_at[slots] != _NEVER)  # a UAV never relayed is news, not overdue
+        turned = self._turn_at[slots]
+        age = self.period - turned
+        due = (age >= self.k) & (turned != _NEVER)  # a UAV never relayed is news, not overdue
         rank = np.where(due, 0, np.where(self._news(view, slots), 1, 2))
-        order = np.lexsort((-age, rank))  # by class, then longest unrelayed first
+        # by class, then longest since its turn, then an order of this relay's own: relays that
+        # started together would otherwise relay each UAV in the same period, and its echoes
+        # (detection.SelfWatch) would all come k periods apart
+        spread = (view["uav"].astype(np.uint32) * np.uint32(0x85EBCA6B)) ^ self._salt
+        order = np.lexsort((spread, -age, rank))
         chosen = order[:room]
         self.overdue += int(np.count_nonzero(due)) - int(np.count_nonzero(due[chosen]))
         self._told[slots[chosen]] = view[chosen]
         self._told_at[slots[chosen]] = self.period
+        # news sent to everyone at once must not line the rotation up across relays: a relayed
+        # piece of news keeps its rotation turn, unless it is the UAV's first relay (its phase)
+        turn = chosen[(rank[chosen] != 1) | (turned[chosen] == _NEVER)]
+        self._turn_at[slots[turn]] = self.period
         return chosen
 
     def _slots(self, ids: NDArray[np.uint16]) -> NDArray[np.intp]:

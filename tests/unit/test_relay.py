@@ -64,15 +64,19 @@ def test_every_entry_within_k_periods_and_the_budget_holds(n, k, budget, tagged,
 
 def test_news_goes_first_and_a_predictable_entry_waits_its_turn():
     sched = RelaySchedule(cfg(budget=22 + 50 + 3 * 50, k=20))  # own entry and 3 others per period
-    for p in range(12):  # settle: all 30 relayed once in periods 1-10, then entries 0-5 again
+    for p in range(12):  # settle: all 30 relayed once in periods 1-10, then six of them again
         sched.select(table(30, p), False)
     view = table(30, 12)
     view["status"][17] = hb.Status.LOST  # a LOST mark: news, at the same GPS time too
     view["f"][23, hb.X] += 40.0  # 40 m off its dead-reckoned (hovering) track: news
-    view["f"][6, hb.X] += 1.0  # 1 m: within the 5 m error, no news
-    view["f"][5, hb.X] += 1.0
+    last = {u: int(sched._turn_at[sched._slot[u]]) for u in view["uav"].tolist()}
+    recent = [u for u, p in last.items() if p == max(last.values())]  # the three relayed last period
+    for u in recent:
+        view["f"][u - 10, hb.X] += 1.0  # 1 m: within the 5 m error, no news
     chosen = view["uav"][sched.select(view, False)].tolist()
-    assert chosen == [27, 33, 16]  # the two with news, then the longest unrelayed (entry 6), not entry 5
+    assert set(chosen[:2]) == {27, 33}  # the two with news first
+    assert last[chosen[2]] == min(last.values())  # then one of the longest unrelayed
+    assert not set(recent) & set(chosen)
 
 
 def _agent_bytes(mode: str, n: int) -> int:
@@ -115,3 +119,39 @@ def test_a_budget_too_small_for_the_rotation_is_warned_about():
     with warnings.catch_warnings():
         warnings.simplefilter("error", SlackWarning)
         scn(22 + 16 + 50 + 15 * 50)  # room for exactly 15 others, tagged
+
+
+def test_relays_take_turns_in_different_periods():
+    """Relays that start together do not all relay one UAV in the same period (its echoes would
+    come k periods apart, and a lone UAV would find itself cut off)."""
+    config = cfg(budget=22 + 50 + 3 * 50, k=5)
+    periods = {}
+    for relay in range(1, 21):
+        sched = RelaySchedule(config, relay)
+        for p in range(5):
+            if 12 in table(15, p)["uav"][sched.select(table(15, p), False)].tolist():
+                periods.setdefault(relay, p)
+    assert len(set(periods.values())) >= 3
+
+
+def test_news_does_not_line_the_rotation_up_across_relays():
+    """A change every relay sees at once (a UAV arriving on target) is relayed by all of them in
+    that period; their rotation turns of that UAV stay where they were, so its echoes keep coming."""
+    config = cfg(budget=22 + 50 + 5 * 50, k=5)  # 14 others: 3 due per period, room for 2 more
+    relays = [RelaySchedule(config, r) for r in range(1, 21)]
+    for p in range(10):
+        for sched in relays:
+            sched.select(table(15, p), False)
+    view = table(15, 10)
+    view["mode"][2] = hb.Mode.ON_TARGET  # UAV 12 arrives: news for everyone
+    for sched in relays:
+        assert 12 in view["uav"][sched.select(view, False)].tolist()
+    next_turn = {}
+    for p in range(11, 17):
+        later = table(15, p)
+        later["mode"][2] = hb.Mode.ON_TARGET  # and stays there: no more news
+        for r, sched in enumerate(relays):
+            if 12 in later["uav"][sched.select(later, False)].tolist():
+                next_turn.setdefault(r, p)
+    assert len(next_turn) == len(relays)  # within k + 1 periods, every relay's turn came
+    assert len(set(next_turn.values())) >= 3  # and the turns still spread over the periods
