@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow(110)]  # an 80 s scenario in real time, 20 agents
+pytestmark = [pytest.mark.integration, pytest.mark.slow(120)]  # an 80 s scenario in real time, 20 agents: 100 s measured
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[2]
 
