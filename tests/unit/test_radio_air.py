@@ -88,15 +88,19 @@ def test_the_channel_is_shared_only_within_hearing():
     assert air.counters["channel_full"] == 1
 
 
-def test_without_air_the_draws_are_the_old_ones():
-    """A radio without the sub-tables draws exactly as before: two numbers per candidate link."""
-    old = RadioModel(default=LinkConditions(0.02, 0.01, 0.3))
+def test_the_air_leaves_the_link_conditions_draws_as_they_were():
+    """With everyone in range, the air changes nothing of who gets a datagram or its delay:
+    its own draws come from its own generator, the link conditions' from the run's."""
+    plain = RadioModel(default=LinkConditions(0.02, 0.01, 0.3))
+    air = Air(UAVS, seed=4, range_=RangeSpec(model="log_distance", range_m=1e5), burst=BurstSpec(loss_bad=0.0))
+    line(air, 10.0)
+    aired = RadioModel(default=LinkConditions(0.02, 0.01, 0.3), air=air)
     a, b = np.random.default_rng(9), np.random.default_rng(9)
-    got = old.deliveries_array(1, np.array(UAVS), a)
-    u_loss, u_jit = b.random(3), b.random(3)
-    keep = u_loss >= 0.3
-    assert got[0].tolist() == np.array([2, 3, 4])[keep].tolist()
-    assert np.allclose(got[1], (0.02 + u_jit * 0.01)[keep])
+    for i in range(50):
+        got_a = plain.deliveries_array(1 + i % 4, np.array(UAVS), a)
+        got_b = aired.deliveries_array(1 + i % 4, np.array(UAVS), b, now=0.1 * i, nbytes=500)
+        assert got_a[0].tolist() == got_b[0].tolist()
+        assert np.allclose(got_a[1], got_b[1])
 
 
 def test_hops_over_a_line():
