@@ -83,7 +83,7 @@ def _agent_bytes(mode: str, n: int) -> int:
     """Bytes one UAV sends per period with n − 1 peers in its table."""
     scn = build(uavs=[(i + 1, (60.0 * i, 0.0), i) for i in range(n)], targets=[(i, 3, (60.0 * i, 0.0)) for i in range(n)],
                 heartbeat_period_s=0.5, control_period_s=0.1, heartbeat_mode=mode, heartbeat_budget_bytes=1250,
-                relay_every_periods=4)
+                relay_every_periods=5)  # 23 others per period: all 99 within 5
     cfg_ = scn.mission_file.protocol
     mission = Mission.from_file(scn.mission_file)
     agents = [Agent(i + 1, mission, cfg_) for i in range(n)]
