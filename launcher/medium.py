@@ -17,6 +17,11 @@ Control interface: JSON lines over TCP, like the sitl's (``sitl/control.py``)::
     {"op": "heal"}
     {"op": "ping"}
 
+With ``--scenario FILE`` the scenario's ``[radio]`` sub-tables (``range``, ``burst``,
+``capacity``) apply to real datagrams as in the virtual swarm, and with ``--sitl-control
+HOST:PORT`` the air reads the vehicles' true positions from the sitl (its status, polled
+``POSITION_HZ`` times a second; until the first answer everyone is at the origin).
+
 Every reply has ``ok``; a failed request has ``"ok": false, "error": "..."``. With a swarm
 key (``--control-key FILE``, which ``uav-launch`` passes), every request but status and
 ping must carry a tag made with it inside the replay window (``mavkit.control_auth``);
@@ -42,23 +47,32 @@ from typing import Any, cast
 import numpy as np
 
 from agent.protocol import heartbeat as hb
-from launcher.radio import LinkConditions, RadioModel
+from launcher import sendmmsg
+from launcher.radio import BandwidthMeter, LinkConditions, RadioModel
+from launcher.sendmmsg import BatchSender, sockaddr_in
 from mavkit.control_auth import ControlGate, is_loopback
 from mavkit.errors import ControlError
 from mavkit.keyfile import KeyFileError, load_keys
-from mavkit.sysids import sysid_map  # noqa: F401  (re-exported: the launcher and uav-fault import it from here)
+from mavkit.sysids import sysid_map  # also imported from here by the launcher and uav-fault
+from sitl.control import request as sitl_request
 from sitl.control import serve_json_lines
 
 DEFAULT_CONTROL = ("127.0.0.1", 47900)
 DEFAULT_LISTEN = ("127.0.0.1", 47100)
 EXIT_USAGE = 2
+POSITION_HZ = 5.0  # how often the air reads the vehicles' positions from the sitl
+DELIVERY_QUANTUM_S = 0.001  # receivers due within the same millisecond are sent to together
 
 
 class Medium(asyncio.DatagramProtocol):
     """The relay: one UDP socket in, the same socket out, the radio model in between."""
 
-    def __init__(self, agents: dict[int, tuple[str, int]], radio: RadioModel, seed: int | None = None) -> None:
+    def __init__(self, agents: dict[int, tuple[str, int]], radio: RadioModel, seed: int | None = None,
+                 batch: bool = True) -> None:
         self.agents = dict(agents)
+        # one sendmmsg per datagram and delivery millisecond, instead of a timer and a sendto per receiver
+        self.batch = BatchSender() if batch and sendmmsg.available() else None
+        self.sockaddrs: dict[int, bytes] = {}
         self.radio = radio
         self.rng = np.random.default_rng(seed)
         self.counters: Counter[str] = Counter()
@@ -67,6 +81,8 @@ class Medium(asyncio.DatagramProtocol):
         self.loop: asyncio.AbstractEventLoop | None = None
         self.resolved: dict[int, tuple[str, int]] = {}
         self.listen: tuple[str, int] | None = None
+        self.bandwidth = BandwidthMeter()
+        self.started: float | None = None  # loop time of the first datagram, the bandwidth's time zero
 
     # -- datagrams ---------------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -82,11 +98,19 @@ class Medium(asyncio.DatagramProtocol):
             return
         self.rx_by_uav[sender] += 1
         receivers = [u for u in self.agents if u != sender]
-        deliveries = self.radio.deliveries(sender, receivers, self.rng)
+        assert self.loop is not None
+        now = self.loop.time()
+        if self.started is None:
+            self.started = now
+        self.bandwidth.sent(sender, now - self.started, len(data))
+        deliveries = self.radio.deliveries(sender, receivers, self.rng, now, len(data))
         self.counters["blocked"] += len(receivers) - len(deliveries)
-        for r, delay in deliveries:
-            assert self.loop is not None
-            self.loop.call_later(delay, self._deliver, r, data)
+        if self.batch is None:
+            for r, delay in deliveries:
+                self.loop.call_later(delay, self._deliver, r, data)
+            return
+        for delay, group in _by_delay(deliveries):
+            self.loop.call_later(delay, self._deliver_many, group, data)
 
     def error_received(self, exc: Exception) -> None:  # ICMP port unreachable: an agent not (yet) up
         self.counters["send_errors"] += 1
@@ -110,6 +134,38 @@ class Medium(asyncio.DatagramProtocol):
             self.counters["delivered"] += 1
         except OSError:
             self.counters["send_errors"] += 1
+
+    def _deliver_many(self, receivers: list[int], data: bytes) -> None:
+        """One datagram to a group of receivers due at the same millisecond: one sendmmsg call
+        (what the socket buffer cannot take now goes through the transport, which queues it)."""
+        assert self.batch is not None
+        names, addrs = [], []
+        for r in receivers:
+            addr = self._address(r)
+            if addr is None:
+                self.counters["send_errors"] += 1
+                continue
+            names.append(self._sockaddr(r, addr))
+            addrs.append(addr)
+        if self.transport is None or not names:
+            return
+        sock = self.transport.get_extra_info("socket")
+        sent, failed = self.batch.send(sock.fileno(), data, names)
+        self.counters["delivered"] += sent
+        self.counters["send_errors"] += failed
+        self.counters["sendmmsg_calls"] += 1
+        for addr in addrs[sent + failed:]:
+            try:
+                self.transport.sendto(data, addr)
+                self.counters["delivered"] += 1
+            except OSError:
+                self.counters["send_errors"] += 1
+
+    def _sockaddr(self, uav: int, addr: tuple[str, int]) -> bytes:
+        got = self.sockaddrs.get(uav)
+        if got is None:
+            got = self.sockaddrs[uav] = sockaddr_in(*addr)
+        return got
 
     def _address(self, uav: int) -> tuple[str, int] | None:
         """The receiver's numeric address; host names (compose services) resolve once up."""
@@ -139,13 +195,36 @@ class Medium(asyncio.DatagramProtocol):
             return {"ok": False, "error": str(exc)}
 
     def status(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "uavs": list(self.agents),
             "listen": list(self.listen) if self.listen else None,
             "radio": self.radio.describe(),
             "counters": dict(self.counters),
             "rx_by_uav": {str(k): v for k, v in sorted(self.rx_by_uav.items())},
         }
+        if self.started is not None and self.loop is not None:
+            elapsed = self.loop.time() - self.started
+            bw = {**self.bandwidth.summary(list(self.agents), elapsed), "elapsed_s": round(elapsed, 3)}
+            if self.radio.air is not None:
+                bw.update(self.radio.air.describe(elapsed))
+            out["bandwidth"] = bw
+        return out
+
+    def observe_sitl(self, st: dict[str, Any]) -> int:
+        """Positions from one sitl status into the air; how many of our UAVs it placed."""
+        if self.radio.air is None:
+            return 0
+        uav_of = {sid: u for u, sid in sysid_map(list(self.agents)).items()}
+        ids, xyz = [], []
+        for v in st.get("vehicles", []):
+            u = uav_of.get(v.get("sysid"))
+            if u is not None:
+                loc = v["local"]
+                ids.append(u)
+                xyz.append((loc["x"], loc["y"], loc["z"]))
+        if ids:
+            self.radio.air.set_positions(ids, np.array(xyz, dtype=float))
+        return len(ids)
 
     def _uav(self, req: dict, required: bool) -> int | None:
         uav = req.get("uav")
@@ -156,6 +235,25 @@ class Medium(asyncio.DatagramProtocol):
         if uav not in self.agents:
             raise ControlError(f"unknown UAV {uav} (known: {', '.join(map(str, self.agents))})")
         return uav
+
+
+def _by_delay(deliveries: list[tuple[int, float]]) -> list[tuple[float, list[int]]]:
+    """The receivers grouped by their delay, rounded up to DELIVERY_QUANTUM_S (at most 1 ms late)."""
+    groups: dict[int, list[int]] = {}
+    for r, delay in deliveries:
+        groups.setdefault(math.ceil(delay / DELIVERY_QUANTUM_S - 1e-9), []).append(r)
+    return [(k * DELIVERY_QUANTUM_S, rs) for k, rs in groups.items()]
+
+
+async def follow_sitl(medium: Medium, host: str, port: int) -> None:
+    """Keep the air's positions those of the sitl's vehicles (its status; errors are counted, not fatal)."""
+    while True:
+        try:
+            medium.observe_sitl(await sitl_request(host, port, {"op": "status"}, timeout=2.0))
+            medium.counters["sitl_polls"] += 1
+        except (TimeoutError, OSError, ValueError, KeyError, TypeError):
+            medium.counters["sitl_poll_errors"] += 1
+        await asyncio.sleep(1.0 / POSITION_HZ)
 
 
 def _number(req: dict, key: str, lo: float, hi: float, default: float | None = None) -> float:
@@ -262,6 +360,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", type=_nonneg, default=0.0, metavar="P", help="drop probability per link (0..1)")
     p.add_argument("--seed", type=int, default=None, help="seed of the loss and jitter draws")
     p.add_argument("--stats-file", type=Path, default=None, help="write the final status here as JSON on exit")
+    p.add_argument("--scenario", type=Path, default=None, metavar="FILE",
+                   help="apply this scenario's [radio.range], [radio.burst] and [radio.capacity] (the air)")
+    p.add_argument("--no-sendmmsg", action="store_true",
+                   help="a timer and a sendto per receiver instead of one sendmmsg per delivery millisecond")
+    p.add_argument("--sitl-control", type=_hostport, default=None, metavar="HOST:PORT",
+                   help="the sitl's control address: the air reads the vehicles' true positions there")
     return p
 
 
@@ -274,6 +378,14 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     if len(set(ids)) != len(ids):
         p.error("--agent: a UAV is given twice")
     args.gate = None
+    args.air_spec = None
+    if args.scenario is not None:
+        from agent.protocol.mission import MissionFileError
+        from launcher.scenario import load_scenario  # the scenario's loader, its messages name file and field
+        try:
+            args.air_spec = load_scenario(args.scenario).radio
+        except (MissionFileError, OSError) as exc:
+            p.error(f"--scenario {exc}")
     if args.control_key is not None:
         try:
             args.gate = ControlGate(load_keys(args.control_key)[1])
@@ -287,7 +399,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
 async def run(args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     radio = RadioModel(default=LinkConditions(args.latency, args.jitter, args.loss))
-    medium = Medium(dict(args.agent), radio, args.seed)
+    if args.air_spec is not None:
+        radio.air = args.air_spec.air([u for u, _ in args.agent], args.seed)
+    medium = Medium(dict(args.agent), radio, args.seed, batch=not args.no_sendmmsg)
     try:
         transport, _ = await loop.create_datagram_endpoint(lambda: medium, local_addr=args.listen)
         medium.listen = tuple(transport.get_extra_info("sockname")[:2])
@@ -295,12 +409,17 @@ async def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"medium: cannot open {exc}", file=sys.stderr)
         return 1
+    follow = None
+    if args.sitl_control is not None and radio.air is not None:
+        follow = asyncio.ensure_future(follow_sitl(medium, *args.sitl_control))
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     print(f"medium: heartbeats on udp {args.listen[0]}:{args.listen[1]}, control tcp {args.control[0]}:{args.control[1]}, "
           f"{len(medium.agents)} agents", file=sys.stderr, flush=True)
     await stop.wait()
+    if follow is not None:
+        follow.cancel()
     server.close()
     transport.close()
     if args.stats_file is not None:

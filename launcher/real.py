@@ -63,6 +63,7 @@ SITL_PARAMS = {"LAND_SPEED": 150}
 LAND_WAIT_S = 60.0  # after the scenario's duration, how long to wait for every vehicle to land
 START_TIMEOUT_S = 30.0
 ARDUCOPTER_ARM_TIMEOUT_S = 150.0  # ArduCopter SITL's EKF takes ~40 s to use GPS; three vehicles boot together
+AGENT_START_S = 1.0  # more start-up time per agent: a hundred Python processes importing at once take a minute on 2 cores
 START_ATTEMPTS = 3
 STATUS_TIMEOUT_S = 0.4
 
@@ -240,7 +241,8 @@ class RealRun:
         for u in self.uavs:
             if u not in self.scn.inserted:
                 self.start_agent(u)
-        arm_timeout = ARDUCOPTER_ARM_TIMEOUT_S if self.fleet is not None else START_TIMEOUT_S + self.sitl_ready_s
+        arm_timeout = (ARDUCOPTER_ARM_TIMEOUT_S if self.fleet is not None
+                       else START_TIMEOUT_S + self.sitl_ready_s + AGENT_START_S * len(self.agents))
         self._wait("every agent's vehicle armed", self._all_armed, list(self.agents.values()) + self._fleet_children(),
                    arm_timeout)
         self.t0 = time.time()
@@ -360,6 +362,8 @@ class RealRun:
                 "--control", f"{HOST}:{self.ports.medium_control}", "--latency", str(r.latency_s),
                 "--jitter", str(r.jitter_s), "--loss", str(r.loss), "--seed", str(self.seed),
                 "--stats-file", str(self.out / "medium.json"), "--control-key", str(self.swarm_key)]
+        if r.air(self.uavs, self.seed) is not None:  # range, bursts, capacity: the sitl's positions decide
+            argv += ["--scenario", str(self.out / "scenario.toml"), "--sitl-control", f"{HOST}:{self.ports.sitl_control}"]
         for u in self.uavs:
             argv += ["--agent", f"{u}={HOST}:{self.ports.heartbeat[u]}"]
         child = self.sup.spawn("medium", argv, self.out / "medium.log")
@@ -760,6 +764,14 @@ def _clock_offset(recs: list[dict]) -> float | None:
     return round(diffs[len(diffs) // 2], 4)
 
 
+def _medium_bandwidth(out: Path) -> dict | None:
+    """The medium's bandwidth figures from its final status (medium.json), if it wrote one."""
+    try:
+        return json.loads((out / "medium.json").read_text()).get("bandwidth")
+    except (OSError, ValueError):
+        return None
+
+
 def live_faults(out: Path, t0: float) -> list[dict]:
     """Faults injected by ``uav-fault --run`` during the run (its faults.jsonl), in scenario seconds."""
     path = out / "faults.jsonl"
@@ -847,7 +859,7 @@ def _finish(run: RealRun, scn: Scenario, seed: int, wall0: float, plots: bool) -
     events = run.rec.events + run.agent_events() + live_faults(run.out, run.t0 or 0.0)
     events.sort(key=lambda e: e["t"])
     summary = summarize(scn, "real", seed, events, run.rec.telemetry, time.perf_counter() - wall0,
-                        separation=run.separation)
+                        separation=run.separation, bandwidth=_medium_bandwidth(run.out))
     write_run(run.out, summary, events, run.rec.telemetry)
     offs = run.rec.clock_offsets
     info = {"t0_unix": run.t0, "wall_time_s": summary.get("wall_time_s"), "telemetry_rows": len(run.rec.telemetry),
