@@ -21,6 +21,7 @@ from agent.protocol.avoidance import AvoidanceParams, Rows, choose_velocity
 from agent.protocol.config import ProtocolConfig
 from agent.protocol.contingency import LAND_SWITCH_MAX_SPEED_MPS
 from agent.protocol.detection import LostClaims, SelfWatch, own_echoes, suspect_stale
+from agent.protocol.detour import NO_DETOUR, DetourParams, detour
 from agent.protocol.events import Event, EventKind, FlightPhase, SetpointKind
 from agent.protocol.fusion import HeartbeatTable
 from agent.protocol.heartbeat import COST, NONE_ID, VX, VY, VZ, Mode, Status, X, Y, Z
@@ -51,6 +52,7 @@ _SAFE_HOLD = int(Mode.SAFE_HOLD)
 _NO_IDS = np.empty(0, dtype=int)
 _NO_ROWS = np.empty((0, 3))
 _NO_OBSTACLES = np.empty((0, 3))
+DETOUR = DetourParams()  # when a UAV stalled in front of static obstacles goes round them
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,6 +175,8 @@ class Agent:
         self._fuse_every_s = config.fusion_every_s - 0.1 * config.control_period_s
         self._end_at: float | None = None  # when the mission ends, if that is still to come
         self._per_table: dict[str, tuple[tuple[Any, ...], Any]] = {}  # what _of_table keeps, by name
+        # The way round static obstacles (detour.py): the goal it was chosen for and the side kept.
+        self._detour: tuple[float, float, int] = (math.nan, math.nan, NO_DETOUR)
 
     # -- inputs ----------------------------------------------------------------
     def receive(self, now: float, datagrams: Iterable[Incoming]) -> None:
@@ -654,6 +658,10 @@ class Agent:
             return sp
         here, moving = (s.x, s.y, s.z), (s.vx, s.vy, s.vz)
         v = choose_velocity(self.id, here, moving, desired, ids, pos, vel, obstacles, self._avoid)
+        around = self._way_round(s, sp, desired, v, obstacles, len(ids) > 0)
+        if around is not None:  # the straight way is blocked by static obstacles: a tangent round them
+            v = choose_velocity(self.id, here, moving, around, ids, pos, vel, obstacles, self._avoid)
+            return Setpoint(SetpointKind.VELOCITY, sp.x, sp.y, sp.z, float(v[0]), float(v[1]), want[2], sp.speed)
         if v[0] == desired[0] and v[1] == desired[1]:
             return sp  # nobody in the way: keep the exact position target
         # Velocity obstacles extrapolate the desired velocity over the whole horizon, past the
@@ -667,6 +675,40 @@ class Agent:
             if v[0] == slow[0] and v[1] == slow[1]:
                 return sp  # the braking approach is clear: the autopilot stops on the point
         return Setpoint(SetpointKind.VELOCITY, sp.x, sp.y, sp.z, float(v[0]), float(v[1]), want[2], sp.speed)
+
+    def _way_round(self, s: VehicleSample, sp: Setpoint, desired: tuple[float, float], chosen: Rows,
+                   near: np.ndarray, crowded: bool) -> tuple[float, float] | None:
+        """The velocity to want round the static obstacles in the way to the setpoint, or None.
+
+        detour.py decides; the side it took is kept here from tick to tick, so the UAV does
+        not turn back and forth, and decided afresh for a goal more than a contact distance
+        from the one it was taken for (another waypoint or target; a standoff goal slides).
+        A stall counts only if the static obstacles alone make it: a UAV that neighbours slow
+        down keeps its straight way (ORCA passes them reciprocally).
+        """
+        gx, gy, side = self._detour
+        p = self._avoid
+        if side != NO_DETOUR and math.hypot(sp.x - gx, sp.y - gy) > 2 * (p.safety_radius_m + p.margin_m):
+            side = NO_DETOUR
+            self._detour = (math.nan, math.nan, NO_DETOUR)
+        if side == NO_DETOUR:
+            if len(near) == 0 or math.hypot(chosen[0], chosen[1]) >= DETOUR.slow_fraction * math.hypot(*desired):
+                return None  # not stalled by anything static: the common case, and no work
+            if crowded:  # as ORCA answers for the static obstacles alone
+                chosen = choose_velocity(self.id, (s.x, s.y, s.z), (s.vx, s.vy, s.vz), desired, _NO_IDS, _NO_ROWS,
+                                         _NO_ROWS, near, p)
+        turn = detour((s.x, s.y), (sp.x, sp.y), desired, chosen, self._static_obstacles(s), p, side, DETOUR)
+        if turn.side != side:
+            self._detour = (sp.x, sp.y, turn.side)
+        return turn.desired if turn.side != NO_DETOUR else None
+
+    def _static_obstacles(self, s: VehicleSample) -> list[tuple[float, ...]]:
+        """Every mission obstacle and every keep-out on our layer (as ``_near_obstacles`` makes
+        them), near or not: a chain is gone round as a whole."""
+        p = self._avoid
+        rows = list(self._obstacle_list)
+        rows.extend((k.x, k.y, k.r + p.safety_radius_m) for k in self._keepouts if k.on_layer(s.z, p.layer_separation_m))
+        return rows
 
     def _neighbours(self, s: VehicleSample, desired: tuple[float, float]) -> Neighbours:
         """Same-layer, live, fresh neighbours near us, or none if no conflict lies within the horizon.

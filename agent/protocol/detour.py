@@ -67,8 +67,7 @@ class _Disc:
     r: float  # the clearance: obstacle radius + safety radius + margin
 
 
-def detour(pos: Sequence[float], goal: Sequence[float], desired: Sequence[float],
-           chosen: Sequence[float], obstacles: Rows, params: AvoidanceParams,
+def detour(pos: Rows, goal: Rows, desired: Rows, chosen: Rows, obstacles: Rows, params: AvoidanceParams,
            side: int = NO_DETOUR, tuning: DetourParams = DetourParams()) -> Detour:
     """The wanted velocity for this tick, turned round the static obstacles if they block.
 
