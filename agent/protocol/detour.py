@@ -15,6 +15,8 @@ again with it. ORCA still checks every constraint, so every clearance it keeps i
   (a UAV in its middle would be less than ``slack_m`` from either), are one obstacle. The
   UAV aims along the outermost tangent of the whole chain, as seen from where it is,
   ``slack_m`` outside the clearance.
+* Blocked: the segment to the goal comes within ``slack_m`` of a clearance, so a way
+  through a closed gap does not count as open.
 * Side: the shorter way round the chain's convex hull from the UAV to the goal; a tie goes
   right, as in ORCA's keep-right rule. The side is the caller's state: it is kept, tick
   after tick, until the goal is visible again, so the UAV does not turn back and forth.
@@ -84,7 +86,7 @@ def detour(pos: Rows, goal: Rows, desired: Rows, chosen: Rows, obstacles: Rows, 
     discs = _discs(obstacles, params)
     if not discs or any(math.hypot(gx - d.x, gy - d.y) < d.r - _TOL for d in discs):
         return Detour(want, NO_DETOUR)  # nothing static, or the goal inside a clearance: no way to it
-    first = _first_blocking(px, py, gx, gy, discs)
+    first = _first_blocking(px, py, gx, gy, discs, tuning.slack_m)
     if first is None:
         return Detour(want, NO_DETOUR)  # the goal is visible: fly to it
     if _extent(gx, gy, 0.0, _chain(first, discs, tuning.slack_m), discs, tuning.slack_m) is None:
@@ -110,11 +112,13 @@ def _discs(obstacles: Rows, params: AvoidanceParams) -> list[_Disc]:
     return out
 
 
-def _blocks(px: float, py: float, qx: float, qy: float, d: _Disc) -> float | None:
-    """Where along p→q (0..1) the segment comes nearest the disc, if it runs inside it.
+def _blocks(px: float, py: float, qx: float, qy: float, d: _Disc, slack: float) -> float | None:
+    """Where along p→q (0..1) the segment comes nearest the disc, if it comes within ``slack``
+    of its clearance (never counting the disc's own ring round q, the end of the way).
 
-    A segment from inside a clearance that leads away from the centre is not blocked: ORCA
-    is already taking the UAV out.
+    The slack makes a way through a closed gap (``_joined``) blocked, so the UAV is not led
+    into a slot it cannot fly. A segment from inside that ring leading away from the centre
+    is not blocked: ORCA is already taking the UAV out.
     """
     sx, sy = qx - px, qy - py
     length2 = sx * sx + sy * sy
@@ -124,19 +128,20 @@ def _blocks(px: float, py: float, qx: float, qy: float, d: _Disc) -> float | Non
     if t <= 0.0:
         return None
     t = min(t, 1.0)
-    if math.hypot(px + t * sx - d.x, py + t * sy - d.y) < d.r - _TOL:
+    reach = min(d.r + slack, math.hypot(qx - d.x, qy - d.y))
+    if math.hypot(px + t * sx - d.x, py + t * sy - d.y) < reach - _TOL:
         return t
     return None
 
 
-def _first_blocking(px: float, py: float, qx: float, qy: float, discs: Sequence[_Disc],
+def _first_blocking(px: float, py: float, qx: float, qy: float, discs: Sequence[_Disc], slack: float,
                     skip: frozenset[int] = frozenset()) -> int | None:
     """Index of the disc that blocks p→q nearest to p, or None if q is visible."""
     best: tuple[float, int] | None = None
     for i, d in enumerate(discs):
         if i in skip:
             continue
-        t = _blocks(px, py, qx, qy, d)
+        t = _blocks(px, py, qx, qy, d, slack)
         if t is not None and (best is None or t < best[0]):
             best = (t, i)
     return None if best is None else best[1]
@@ -207,7 +212,7 @@ def _aim(px: float, py: float, gx: float, gy: float, discs: Sequence[_Disc], sid
     used: frozenset[int] = frozenset()
     heading: float | None = None
     for _ in range(_MAX_CHAINS):
-        first = _first_blocking(px, py, qx, qy, discs, used)
+        first = _first_blocking(px, py, qx, qy, discs, slack, used)
         if first is None:
             break
         chain = _chain(first, discs, slack)
@@ -237,7 +242,7 @@ def _shorter_side(px: float, py: float, gx: float, gy: float, discs: Sequence[_D
     If the UAV or the goal lies inside the hull (in a bay of the chain), the side whose
     tangent turns least from the goal's direction is taken instead.
     """
-    first = _first_blocking(px, py, gx, gy, discs)
+    first = _first_blocking(px, py, gx, gy, discs, slack)
     if first is None:
         return RIGHT
     chain = _chain(first, discs, slack)

@@ -16,7 +16,7 @@ from unittest import mock
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from agent.protocol import avoidance
@@ -275,6 +275,11 @@ def obstacle_fields(draw):
 @settings(max_examples=max(10, settings.default.max_examples // 4), deadline=None,
           suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
 @given(obstacle_fields())
+# Found by this property: a UAV stopped in a 1.45 m slot between two chains, and one led
+# into a 0.46 m slot whose straight way through counted as open.
+@example(((-110.0, 44.0), (100.0, 0.0),
+          [(0.0, -52.0, 0.0), (-52.0, -21.0, 22.25), (-2.0, 45.5, 23.5), (0.0, 14.0, 0.0), (0.0, 14.0, 0.0)]))
+@example(((-100.0, 0.0), (104.0, 54.0), [(15.5, 8.0, 0.0), (0.0, 41.0, 0.0)]))
 def test_random_obstacles_the_goal_is_reached_where_a_way_exists(scene):
     start, goal, obs = scene
     exists = way_exists(start, goal, obs)
