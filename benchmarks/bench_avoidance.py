@@ -1,10 +1,13 @@
 """Time one avoidance step: 100 same-layer neighbours and 10 static obstacles.
 
-Run: .venv/bin/python benchmarks/bench_avoidance.py        (add "few" for the small-scene table)
+Run: .venv/bin/python benchmarks/bench_avoidance.py        (add "few" for the small-scene table,
+"detour" for the way round static obstacles)
 Prints the median microseconds per call of agent.avoidance.choose_velocity for a few
 scenes built from a fixed seed, so figures are comparable between runs and machines.
 "few": scenes of k neighbours all within reach, on the plain-float path and forced onto
 the vectorized one, to show where one overtakes the other (agent.avoidance.FEW).
+"detour": agent.protocol.detour.detour on the stall seen in a virtual run (the side chosen
+afresh, and kept), on a chain of ten discs, and with the goal visible.
 """
 from __future__ import annotations
 
@@ -106,9 +109,38 @@ def few_versus_vectorized(repeat: int = 300) -> None:
         print(f"{k:3d} neighbours: plain floats {medians[0]:6.1f} us, vectorized {medians[1]:6.1f} us")
 
 
+def detour_steps(repeat: int = 5000) -> None:
+    """Median µs per call of the detour rule on fixed scenes, as the core calls it."""
+    from agent.protocol.detour import LEFT, NO_DETOUR, detour
+
+    params = AvoidanceParams()
+    notch = [(-26.7, -4.9, 18.0), (-40.0, -40.0, 18.0)]
+    wall = [(100.0, -180.0 + 40.0 * k, 10.0) for k in range(10)]  # ten discs, clearances overlapping
+    scenes = [
+        ("notch stall, side chosen (hull)", (-3.2, -33.9), (-80.0, -40.0), notch, NO_DETOUR),
+        ("notch stall, side kept", (-3.2, -33.9), (-80.0, -40.0), notch, LEFT),
+        ("wall of 10 discs, side chosen (hull)", (0.0, 0.0), (200.0, 0.0), wall, NO_DETOUR),
+        ("wall of 10 discs, side kept", (0.0, 0.0), (200.0, 0.0), wall, LEFT),
+        ("goal visible, 10 discs", (0.0, 300.0), (200.0, 300.0), wall, NO_DETOUR),
+    ]
+    for name, pos, goal, obstacles, side in scenes:
+        args = (pos, goal, (5.0, 0.0), (0.0, 0.0), obstacles, params, side)
+        for _ in range(200):
+            detour(*args)
+        samples = []
+        for _ in range(repeat):
+            t0 = time.perf_counter_ns()
+            detour(*args)
+            samples.append(time.perf_counter_ns() - t0)
+        print(f"{name:<42s} {statistics.median(samples) / 1000.0:7.1f} us/call (median of {repeat})")
+
+
 def main() -> None:
     if "few" in sys.argv[1:]:
         few_versus_vectorized()
+        return
+    if "detour" in sys.argv[1:]:
+        detour_steps()
         return
     rng = np.random.default_rng(20240514)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")

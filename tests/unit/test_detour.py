@@ -290,3 +290,19 @@ def test_random_obstacles_the_goal_is_reached_where_a_way_exists(scene):
         assert flight.reached, f"stopped at {flight.path[-1]}"
         kept = [s for k, s in enumerate(flight.sides) if k == 0 or s != flight.sides[k - 1]]
         assert len(kept) <= 8, f"the side changed {len(kept)} times"  # one per chain gone round
+
+
+finite = st.floats(-400.0, 400.0, allow_nan=False)
+anything = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@settings(deadline=None)
+@given(st.tuples(finite, finite), st.tuples(finite, finite), st.tuples(finite, finite),
+       st.lists(st.tuples(st.one_of(finite, anything), finite, st.floats(0.0, 60.0)), max_size=6),
+       st.sampled_from([NO_DETOUR, LEFT, RIGHT]))
+def test_any_input_gives_a_flyable_answer(pos, goal, desired, obstacles, side):
+    """Never faster than wanted, finite, a known side; a non-finite obstacle row is ignored."""
+    turn = detour(pos, goal, desired, (0.0, 0.0), obstacles, PARAMS, side)
+    assert turn.side in (NO_DETOUR, LEFT, RIGHT)
+    assert all(math.isfinite(c) for c in turn.desired)
+    assert math.hypot(*turn.desired) <= math.hypot(*desired) * (1.0 + 1e-12) + 1e-12
