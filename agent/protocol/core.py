@@ -691,13 +691,15 @@ class Agent:
         if side != NO_DETOUR and math.hypot(sp.x - gx, sp.y - gy) > 2 * (p.safety_radius_m + p.margin_m):
             side = NO_DETOUR
             self._detour = (math.nan, math.nan, NO_DETOUR)
-        if side == NO_DETOUR:
-            if len(near) == 0 or math.hypot(chosen[0], chosen[1]) >= DETOUR.slow_fraction * math.hypot(*desired):
-                return None  # not stalled by anything static: the common case, and no work
-            if crowded:  # as ORCA answers for the static obstacles alone
-                chosen = choose_velocity(self.id, (s.x, s.y, s.z), (s.vx, s.vy, s.vz), desired, _NO_IDS, _NO_ROWS,
-                                         _NO_ROWS, near, p)
-        turn = detour((s.x, s.y), (sp.x, sp.y), desired, chosen, self._static_obstacles(s), p, side, DETOUR)
+        if side == NO_DETOUR and (len(near) == 0 or math.hypot(chosen[0], chosen[1]) >= DETOUR.slow_fraction * math.hypot(*desired)):
+            return None  # not stalled by anything static: the common case, and no work
+        statics = self._static_obstacles(s)
+        turn = detour((s.x, s.y), (sp.x, sp.y), desired, chosen, statics, p, side, DETOUR)
+        if side == NO_DETOUR and turn.side != NO_DETOUR and crowded:
+            # Blocked and slow: but is it the static obstacles that stop us? ORCA without the neighbours.
+            alone = choose_velocity(self.id, (s.x, s.y, s.z), (s.vx, s.vy, s.vz), desired, _NO_IDS, _NO_ROWS,
+                                    _NO_ROWS, near, p)
+            turn = detour((s.x, s.y), (sp.x, sp.y), desired, alone, statics, p, side, DETOUR)
         if turn.side != side:
             self._detour = (sp.x, sp.y, turn.side)
         return turn.desired if turn.side != NO_DETOUR else None
