@@ -8,17 +8,19 @@ tick; ORCA still checks every step, so the clearance holds.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from unittest import mock
 
 from agent.protocol import core
 from agent.protocol.detour import NO_DETOUR, Detour
-from launcher.scenario import scenario_from_dict
+from launcher.scenario import load_scenario, scenario_from_dict
 from launcher.virtual import VirtualSwarm
 
 HOME, TARGET = (-3.2, -33.9), (-80.0, -40.0)
 COLUMNS = [(-26.7, -4.9), (-40.0, -40.0)]
 RADIUS = 18.0
 SAFETY = 15.0
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 
 def notch_swarm(duration_s: float = 90.0) -> VirtualSwarm:
@@ -55,3 +57,20 @@ def test_without_the_detour_the_same_uav_hovers_in_the_notch():
     with mock.patch.object(core, "detour", never):
         rows = notch_swarm().run().telemetry
     assert _distance_to_target(rows) > 60.0
+
+
+def test_neighbours_that_slow_a_uav_down_start_no_detour():
+    """paper-case1: at take-off the UAVs slow each other down with an obstacle far along
+    their straight way; ORCA for the obstacles alone is not slowed, so no detour starts
+    and the case flies as it did without the rule."""
+    real, engaged = core.Agent._way_round, []
+
+    def spy(agent, *args, **kwargs):
+        around = real(agent, *args, **kwargs)
+        if around is not None:
+            engaged.append((agent.id, around))
+        return around
+
+    with mock.patch.object(core.Agent, "_way_round", spy):
+        VirtualSwarm(load_scenario(CONFIGS / "paper-case1.toml")).run()
+    assert engaged == []
