@@ -90,6 +90,9 @@ STREAM_TIMEOUT_S, STREAM_TRIES = 1.0, 2  # per SET_MESSAGE_INTERVAL: optional, s
 # ours, so the failsafe watches our HEARTBEAT; Land, so a vehicle whose agent froze comes
 # down where it is, the path the swarm can predict; ArduCopter's default 5 s timeout.
 GCS_SYSID_NAMES = ("MAV_GCS_SYSID", "SYSID_MYGCS")  # ArduCopter 4.8's name first, then the older one
+# Parameters ArduCopter 4.8 renamed with a new unit: old name -> (4.8 name, factor from the old unit).
+# The 4.8 name is read first (older firmware and uav-sitl answer PARAM_ERROR or nothing), then the old one.
+PARAM_RENAMES: dict[str, tuple[str, float]] = {"RTL_ALT": ("RTL_ALT_M", 0.01)}
 FS_GCS_ENABLE_LAND = 5
 FS_GCS_TIMEOUT_S = 5.0
 PARAM_TOLERANCE = 1e-3
@@ -904,11 +907,28 @@ class VehicleState:
         for param, value in self.settings.failsafe_params:
             if param == "BATT_LOW_MAH":
                 value = yield from self._of_capacity(value)
+            param, value, found = yield from self._firmware_name(param, value)
             wanted[param] = value
-            before[param] = yield from self._ensure_param(param, value)
+            before[param] = yield from self._ensure_param(param, value, found)
         changed = [p for p, v in wanted.items() if abs(before[p] - v) > PARAM_TOLERANCE]
         self.failsafe = {"params": wanted, "changed": changed, "before": before}
         self.log.info("vehicle_failsafe_configured", params=wanted, changed=changed)
+
+    def _firmware_name(self, name: str, value: float) -> Steps[tuple[str, float, tuple[float, int] | None]]:
+        """The name (and value in its unit) this firmware knows ``name`` by, with what it holds when renamed.
+
+        ArduCopter 4.8 has RTL_ALT_M (m) for RTL_ALT (cm): setting the old name there fails
+        with "no such parameter", and the agent would never fly. None as the third item: the
+        old name, not read yet.
+        """
+        renamed = PARAM_RENAMES.get(name)
+        if renamed is None:
+            return name, value, None
+        new, factor = renamed
+        found = yield from self._read_param(new)
+        if found is None:
+            return name, value, None
+        return new, round(value * factor, 2), found
 
     def _of_capacity(self, pct: float) -> Steps[float]:
         """``pct`` of the vehicle's BATT_CAPACITY, in mAh; a vehicle without a capacity is refused."""

@@ -93,6 +93,8 @@ class Bench:
     hidden_params: set[str] = field(default_factory=set)  # names the vehicle never answers (an old firmware)
     renamed_params: dict[str, str] = field(default_factory=dict)  # the agent's name -> the simulator's
     refused_params: set[str] = field(default_factory=set)  # PARAM_SET is ignored: the echo keeps the old value
+    # a parameter the firmware renamed with a new unit: its name -> (the simulator's name, new unit per old unit)
+    rescaled_params: dict[str, tuple[str, float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.t = 0.0
@@ -226,6 +228,9 @@ class Bench:
         if m.param_id in self.refused_params and m.get_type() == "PARAM_SET":
             self.vehicle.emit(self.vehicle.msg_param(m.param_id))
             return False
+        if m.param_id in self.rescaled_params:
+            self._rescaled(m)
+            return False
         name = self.renamed_params.get(m.param_id)
         if name is None:
             return True
@@ -235,6 +240,14 @@ class Bench:
                    mav.param_set_encode(m.target_system, m.target_component, name.encode(), m.param_value, m.param_type))
         self.vehicle.handle(self.sitl_rx.parse_buffer(renamed.pack(mav))[0], self.t)
         return False
+
+    def _rescaled(self, m: Any) -> None:
+        """Answer a renamed parameter in its new unit (ArduCopter 4.8's RTL_ALT_M, m, for RTL_ALT, cm)."""
+        name, factor = self.rescaled_params[m.param_id]
+        if m.get_type() == "PARAM_SET":
+            self.vehicle.params.set(name, m.param_value / factor)
+        self.vehicle.emit(self.vehicle.mav.param_value_encode(m.param_id.encode(), self.vehicle.params[name] * factor,
+                                                              mavlink.MAV_PARAM_TYPE_REAL32, 1, 65535))
 
     # -- what happened -------------------------------------------------------------------
 
@@ -693,6 +706,22 @@ def test_the_other_failsafe_parameters_are_set_and_read_back_before_arming() -> 
     stop = bench.state.safe_stop("hold", 0.5, bench.t)
     bench.fly_until(lambda: stop.done, 2.0, "safe stop")
     assert v.params["FS_GCS_ENABLE"] == 0 and v.params["FENCE_ENABLE"] == 1 and v.params["BATT_FS_LOW_ACT"] == 1
+
+
+def test_arducopter_4_8s_rtl_alt_m_is_set_in_metres() -> None:
+    """4.8 has RTL_ALT_M (m) for RTL_ALT (cm): asking for RTL_ALT kept the vehicle on the ground
+    ("RTL_ALT: the vehicle has no such parameter", every bring-up retry on real ArduCopter)."""
+    bench = flying_bench(settings=_failsafe_settings(), hidden_params={"RTL_ALT"},
+                         rescaled_params={"RTL_ALT_M": ("RTL_ALT", 0.01)})
+    fs = bench.state.status()["failsafe"]
+    assert bench.vehicle.params["RTL_ALT"] == 4000  # 40 m, what RTL_ALT 4000 cm asks for
+    assert fs["params"]["RTL_ALT_M"] == 40.0 and "RTL_ALT" not in fs["params"] and "RTL_ALT_M" in fs["changed"]
+    assert "RTL_ALT" not in [m.param_id for m in bench.sent("PARAM_REQUEST_READ")]
+
+
+def test_an_older_autopilot_gets_rtl_alt_in_centimetres() -> None:
+    bench = flying_bench(settings=_failsafe_settings())  # uav-sitl: PARAM_ERROR for RTL_ALT_M
+    assert bench.vehicle.params["RTL_ALT"] == 4000 and bench.state.status()["failsafe"]["params"]["RTL_ALT"] == 4000.0
 
 
 @pytest.mark.parametrize("fault, detail", [
