@@ -907,9 +907,9 @@ class VehicleState:
         for param, value in self.settings.failsafe_params:
             if param == "BATT_LOW_MAH":
                 value = yield from self._of_capacity(value)
-            param, value, found = yield from self._firmware_name(param, value)
+            param, value, held = yield from self._firmware_name(param, value)
             wanted[param] = value
-            before[param] = yield from self._ensure_param(param, value, found)
+            before[param] = yield from self._ensure_param(param, value, held)
         changed = [p for p, v in wanted.items() if abs(before[p] - v) > PARAM_TOLERANCE]
         self.failsafe = {"params": wanted, "changed": changed, "before": before}
         self.log.info("vehicle_failsafe_configured", params=wanted, changed=changed)
