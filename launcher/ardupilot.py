@@ -30,6 +30,7 @@ import os
 import random
 import socket
 import statistics
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from launcher.procs import Child, Supervisor, free_port, port_free
 from mavkit.geo import Origin
+from mavkit.modes import CopterMode
 
 ENV_BINARY = "UAV_ARDUCOPTER"
 DEFAULTS_NAME = "copter.parm"
@@ -53,6 +55,17 @@ POSITION_HZ = 10.0
 # ArduCopter 4.8 calls it LAND_SPD_MS (m/s), older firmware LAND_SPEED (cm/s); each ignores the other.
 SWARM_PARAMS: dict[str, float] = {"LAND_SPD_MS": 1.5, "LAND_SPEED": 150}
 UNIX_US_PLAUSIBLE = 1_500_000_000 * 10**6  # a GPS time after 2017: the fix is in
+# The pilots' transmitters on the firmware's RC input (UDP, 8 channels of PWM), on from boot:
+# roll, pitch and yaw centred, the throttle down (ArduCopter 4.8 arms only with the throttle
+# stick at its bottom: "Arm: Throttle (RC3) is not neutral"), channels 5-8 low where the firmware
+# starts them (another channel 5 would move the flight-mode switch). Before a mode switch the
+# pilot centres the throttle (THROTTLE_MID_PWM): LOITER, POSHOLD and ALT_HOLD then hold the
+# height. With the throttle left down a switch to LOITER lands the vehicle (11 m to the ground in
+# ~5 s, disarmed 10 s later), what ArduCopter does with a pilot's stick at the bottom.
+STICKS_PWM = (1500, 1500, 1000, 1500, 1000, 1000, 1000, 1000)
+THROTTLE_CHANNEL, THROTTLE_MID_PWM = 2, 1500  # RC3, 0-based
+STICKS_HZ = 10.0
+MODE_TRIES, MODE_WAIT_S = 3, 1.0  # a mode change from the tap: DO_SET_MODE sent up to 3 times, 1 s for each answer
 
 
 class ArduPilotError(RuntimeError):
@@ -102,6 +115,7 @@ class VehicleReading:
     positions_without_fix: int = 0
     bad_frames: int = 0
     clock_offsets: list[float] = field(default_factory=list)  # vehicle GPS time minus wall clock, s
+    mode_ack: int | None = None  # MAV_RESULT of the last DO_SET_MODE the tap sent
 
 
 class VehicleTap:
@@ -142,7 +156,7 @@ class VehicleTap:
         with self._lock:
             r = self.reading
             return VehicleReading(r.heard_at, r.armed, r.mode, r.landed_state, r.local, r.velocity, r.position_at,
-                                  r.positions, r.positions_without_fix, r.bad_frames, list(r.clock_offsets))
+                                  r.positions, r.positions_without_fix, r.bad_frames, list(r.clock_offsets), r.mode_ack)
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -205,6 +219,9 @@ class VehicleTap:
             r.landed_state = m.landed_state
         elif mtype == "SYSTEM_TIME" and m.time_unix_usec > UNIX_US_PLAUSIBLE:
             r.clock_offsets.append(round(m.time_unix_usec / 1e6 - now, 4))
+        elif (mtype == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_DO_SET_MODE
+              and m.target_system in (0, TAP_SYSTEM)):
+            r.mode_ack = m.result
 
     def _request_streams(self) -> None:
         """Our channel's streams: position at POSITION_HZ, the rest at 1-2 Hz."""
@@ -222,10 +239,75 @@ class VehicleTap:
         with contextlib.suppress(OSError):
             sock.sendall(msg.pack(self._mav))
 
+    def set_mode(self, mode: CopterMode) -> str | None:
+        """Switch the vehicle's flight mode from SERIAL0, standing in for the pilot's RC switch.
+
+        ArduCopter takes a mode change from any link, unsigned as the launcher leaves them,
+        exactly as from its RC mode channel: the agent on SERIAL1 sees only the HEARTBEAT with
+        the new mode. Done when the firmware has accepted it (COMMAND_ACK) and its HEARTBEAT
+        shows the mode; returns None then, else what went wrong.
+        """
+        msg = self._mav.command_long_encode(self.sysid, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode), 0, 0, 0, 0, 0)
+        result: int | None = None
+        for _ in range(MODE_TRIES):
+            with self._lock:
+                self.reading.mode_ack = None
+            self._send(msg)
+            deadline = time.monotonic() + MODE_WAIT_S
+            while time.monotonic() < deadline:
+                r = self.snapshot()
+                result = r.mode_ack if r.mode_ack is not None else result
+                if result == mavlink.MAV_RESULT_ACCEPTED and r.mode == int(mode):
+                    return None
+                if result not in (None, mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
+                    return f"vehicle {self.sysid}: {mode.name} refused (MAV_RESULT {result})"
+                time.sleep(0.02)
+        last = self.snapshot().mode
+        return (f"vehicle {self.sysid}: no {mode.name} within {MODE_TRIES * MODE_WAIT_S:.0f} s "
+                f"(ack {result}, mode {last})")
+
     def landed(self) -> bool:
         """On the ground and disarmed, as ArduCopter reports it."""
         r = self.reading
         return not r.armed and (r.landed_state in (mavlink.MAV_LANDED_STATE_ON_GROUND, mavlink.MAV_LANDED_STATE_UNDEFINED))
+
+
+class Transmitters:
+    """The pilots' RC transmitters, one per vehicle, each sending STICKS_PWM to its RC input port."""
+
+    def __init__(self, ports: list[int]) -> None:
+        self.ports = ports
+        self.pwm = [list(STICKS_PWM) for _ in ports]
+        self.frames = 0
+        self._stop = threading.Event()
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._thread = threading.Thread(target=self._run, name="arducopter-rc", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(1.0)
+        self._sock.close()
+
+    def centre_throttle(self, i: int) -> None:
+        """Vehicle ``i``'s pilot puts the throttle stick at mid, as before a switch to a hold mode."""
+        self.pwm[i][THROTTLE_CHANNEL] = THROTTLE_MID_PWM
+        self._send(i)
+
+    def _send(self, i: int) -> None:
+        with contextlib.suppress(OSError):  # not bound yet, or gone: the next frame goes again
+            self._sock.sendto(struct.pack(f"<{len(self.pwm[i])}H", *self.pwm[i]), ("127.0.0.1", self.ports[i]))
+            self.frames += 1
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for i in range(len(self.ports)):
+                self._send(i)
+            self._stop.wait(1.0 / STICKS_HZ)
 
 
 class ArduCopterFleet:
@@ -237,6 +319,7 @@ class ArduCopterFleet:
         self.taken = taken
         self.children: list[Child] = []
         self.taps: list[VehicleTap] = []
+        self.sticks: Transmitters | None = None
         self.base = 0
         self.rc_in: list[int] = []
         self.move_ports()
@@ -272,6 +355,8 @@ class ArduCopterFleet:
             tap = VehicleTap(sysid, self.base + PORT_STEP * i, self.origin, self.out / "tlogs" / f"vehicle-{sysid}.tlog")
             tap.start()
             self.taps.append(tap)
+        self.sticks = Transmitters(list(self.rc_in))
+        self.sticks.start()
 
     def abandon(self, sup: Supervisor) -> None:
         """A start that failed (a port taken meanwhile): its processes and taps go, for a start on new ports."""
@@ -287,6 +372,9 @@ class ArduCopterFleet:
     def stop(self) -> None:
         for tap in self.taps:
             tap.stop()
+        if self.sticks is not None:
+            self.sticks.stop()
+            self.sticks = None
 
     def status(self) -> dict[str, Any]:
         """All vehicles now, in ``uav-sitl``'s status shape; ``time_unix_us`` is the wall clock."""
@@ -301,6 +389,16 @@ class ArduCopterFleet:
                              "local": {"x": x, "y": y, "z": z}, "velocity": {"vx": vx, "vy": vy, "vz": vz},
                              "position_age_s": None if r.position_at is None else round(now - r.position_at, 3)})
         return {"ok": True, "time_unix_us": int(now * 1e6), "vehicles": vehicles}
+
+    def set_mode(self, sysid: int, mode: CopterMode) -> str | None:
+        """A pilot's mode switch on vehicle ``sysid`` (the scenario's ``rc-mode``): None when done, else why not."""
+        i = next((i for i, t in enumerate(self.taps) if t.sysid == sysid), None)
+        if i is None:
+            return f"no vehicle with system ID {sysid}"
+        if self.sticks is not None and mode != CopterMode.GUIDED:
+            self.sticks.centre_throttle(i)
+            time.sleep(2.0 / STICKS_HZ)  # a frame or two in before the switch
+        return self.taps[i].set_mode(mode)
 
     def tap_report(self) -> dict[str, Any]:
         """What each tap heard, for run.json: position reports, those without a fix (lat = lon = 0), bad frames."""

@@ -46,11 +46,23 @@ from launcher.medium import DEFAULT_CONTROL as MEDIUM_CONTROL
 from launcher.medium import sysid_map
 from launcher.procs import Child, ChildCrashed, Supervisor, free_port, free_port_block, prefer_port
 from launcher.rundir import TelemetryRow, copy_scenario, write_run
-from launcher.scenario import CrashEvent, EndEvent, FreezeEvent, InsertEvent, Scenario, VehicleLinkEvent, load_scenario
+from launcher.scenario import (
+    BatteryEvent,
+    CrashEvent,
+    EndEvent,
+    FreezeEvent,
+    GpsDegradeEvent,
+    InsertEvent,
+    RcModeEvent,
+    Scenario,
+    VehicleLinkEvent,
+    load_scenario,
+)
 from launcher.separation import REAL_RATE_HZ, SeparationMeter
 from launcher.summary import summarize
 from mavkit.control_auth import signed_now
 from mavkit.geo import Origin
+from mavkit.modes import CopterMode
 from sitl.control import request_sync
 
 HOST = "127.0.0.1"
@@ -214,9 +226,11 @@ class RealRun:
         self.clock_offsets: dict[int, float] = {}  # per UAV: its agent's GPS clock minus the wall clock, s
 
     def _refuse_sitl_only_events(self) -> None:
-        """A vehicle-link fault is carried out by uav-sitl; ArduCopter SITL has no such control."""
+        """A vehicle-link fault, a battery charge and a GPS degradation are carried out by
+        uav-sitl's control; ArduCopter SITL has no such control (an ``rc-mode`` it has: the tap
+        sets the mode, ArduCopterFleet.set_mode)."""
         for e in self.scn.events:
-            if isinstance(e, VehicleLinkEvent):
+            if isinstance(e, VehicleLinkEvent | BatteryEvent | GpsDegradeEvent):
                 raise LaunchError(f"{self.scn.path}: event {e.action!r} at {e.at_s} s needs uav-sitl's control "
                                   f"(not available with --autopilot arducopter)")
 
@@ -470,6 +484,10 @@ class RealRun:
         elif isinstance(e, FreezeEvent | CrashEvent):
             restart = e.restart_after_s if isinstance(e, CrashEvent) else None
             self.companion(e.action, e.uav, restart)
+        elif isinstance(e, RcModeEvent) and self.fleet is not None:
+            error = self.fleet.set_mode(self.sysids[e.uav], CopterMode[e.mode])
+            if error is not None:
+                raise LaunchError(f"event {e.action} at {e.at_s} s failed: {error}")
         else:
             target, req = event_request(e, self.sysids)
             req = signed_now(self.keys, req)  # the medium's and the sitl's control need the swarm key's tag

@@ -1,7 +1,8 @@
 """uav-launch --autopilot arducopter: its inputs are checked before any process starts.
 
 A missing or unusable binary or defaults file is named with what is wrong (uav-launch exits
-2); a scenario that needs uav-sitl's vehicle-link control is refused by name (exits 1).
+2); a scenario that needs uav-sitl's control (vehicle-link, battery, gps-degrade) is refused by name (exits 1);
+an ``rc-mode`` is not: it is sent as the firmware's own DO_SET_MODE (tests/integration/test_arducopter_tap.py).
 """
 from __future__ import annotations
 
@@ -42,15 +43,20 @@ def test_the_arducopter_binary_and_defaults_are_checked_before_anything_starts(t
     assert setup.binary == exe and setup.defaults == tmp_path / "copter.parm"
 
 
-def test_a_vehicle_link_fault_is_refused_by_name_with_arducopter(tmp_path: Path) -> None:
+@pytest.mark.parametrize("event, action", [
+    ('action = "vehicle-link"\nuav = 1\nstate = "cut"', "vehicle-link"),
+    ('action = "battery"\nuav = 1\nremaining_pct = 14', "battery"),  # before: failed mid-run, "sitl" unreachable
+    ('action = "gps-degrade"\nuav = 1\neph_m = 8.0', "gps-degrade"),
+])
+def test_a_uav_sitl_control_event_is_refused_by_name_with_arducopter(tmp_path: Path, event: str, action: str) -> None:
     text = (ROOT / "configs" / "ardupilot-3uav.toml").read_text()
     path = tmp_path / "s.toml"
-    path.write_text(text + '\n[[events]]\nat_s = 25\naction = "vehicle-link"\nuav = 1\nstate = "cut"\n')
+    path.write_text(text + f'\n[[events]]\nat_s = 25\n{event}\n')
     exe = tmp_path / "arducopter"
     exe.write_text("#!/bin/sh\n")
     exe.chmod(0o755)
     (tmp_path / "copter.parm").write_text("")
-    with pytest.raises(LaunchError, match=r"vehicle-link.*25.*uav-sitl"):
+    with pytest.raises(LaunchError, match=rf"{action}.*25.*uav-sitl"):
         RealRun(load_scenario(path), tmp_path / "run", 1, arducopter=ArduPilotSetup.resolve(exe, None, {}))
 
 
