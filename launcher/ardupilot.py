@@ -16,7 +16,9 @@ boots the moment it is tapped, all within one second (their GPS clocks start at 
 time truncated to the second). The agent connects to SERIAL1. The tap asks for the position
 at 10 Hz on its own channel, stamps every report with the wall clock on arrival and writes
 the stream it hears to ``RUN/tlogs/vehicle-<SYSID>.tlog``; it never sends a HEARTBEAT, so
-the GCS failsafe keeps watching the agent alone.
+the GCS failsafe keeps watching the agent alone. A scenario's ``rc-mode`` is a DO_SET_MODE
+from the tap (``VehicleTap.set_mode``), and each vehicle's RC input carries a pilot's
+transmitter (``Transmitters``): throttle down to arm, centred before a switch to a hold mode.
 
 ``status()`` answers in the shape of ``uav-sitl``'s control ``status``, with
 ``time_unix_us`` the wall clock of the reply: the launcher's telemetry and separation read
