@@ -8,6 +8,7 @@ reply line per request, every reply has ``ok``::
     {"op": "ping"}      {"op": "status"}
     {"op": "freeze", "uav": 515}    {"op": "thaw", "uav": 515}
     {"op": "crash", "uav": 515, "restart_after_s": 10}
+    {"op": "rc_mode", "uav": 515, "mode": "LOITER"}    # ArduCopter SITL runs: the tap sets the mode
     {"op": "note", "event": {"kind": "fault", "action": "cut", "uav": 515}}   # shown as an event line
 
 Requests are served by a thread but carried out by the launcher's own loop (``serve``), so

@@ -12,7 +12,9 @@
     uav-fault status
 
 Radio faults go to the medium's control interface, vehicle-link faults and the vehicle's
-own events (a pilot's RC mode switch, the battery's charge, the GPS) to the sitl's, and
+own events (a pilot's RC mode switch, the battery's charge, the GPS) to the sitl's (on a run
+of ArduCopter SITL an RC mode switch goes to the launcher, whose tap sets the mode, and the
+other sitl controls are refused, exit 2), and
 companion-computer faults (freeze, thaw, crash: signals to an agent process) to the
 launcher's, which owns the agent processes. Where they are: ``--run RUN_DIR`` (the
 ``control.json`` that ``uav-launch`` writes there), or ``--control HOST:PORT`` /
@@ -450,9 +452,34 @@ def run(args: argparse.Namespace) -> str:
         raise
 
 
+SITL_ONLY = ("vehicle-link", "battery", "gps-degrade")  # uav-sitl controls ArduCopter SITL has no counterpart for
+
+
+def fault_request(e: Any, sysids: dict[int, int], arducopter: bool) -> tuple[str, dict]:
+    """event_request for the run's autopilot: on ArduCopter SITL a pilot's switch goes to the
+    launcher, whose tap sets the firmware's mode (the launcher's ``rc_mode``)."""
+    if arducopter and isinstance(e, RcModeEvent):
+        return "launcher", {"op": "rc_mode", "uav": e.uav, "mode": e.mode}
+    return event_request(e, sysids)
+
+
+def _flies_arducopter(run_dir: Path | None) -> bool:
+    """The run (control.json) flies ArduCopter SITL processes, not uav-sitl."""
+    if run_dir is None:
+        return False
+    try:
+        return "arducopter" in json.loads((run_dir / "control.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
 def _run(args: argparse.Namespace, at: dict[str, Address], run_dir: Path | None) -> str:
     if args.action == "stop":
         return swarm_stop(args, run_dir)
+    arducopter = _flies_arducopter(run_dir)
+    if arducopter and args.action in SITL_ONLY:
+        raise UsageError(f"{args.action}: a control of uav-sitl; run {run_dir} flies ArduCopter SITL, "
+                         f"which has none (docs/ardupilot.md)")
     medium_at, sitl_at = at["medium"], at["sitl"]
     status = _call(medium_at, "medium", {"op": "status"})
     uavs = [int(u) for u in status["uavs"]]
@@ -464,7 +491,7 @@ def _run(args: argparse.Namespace, at: dict[str, Address], run_dir: Path | None)
         return json.dumps({"medium": status, "sitl": sitl}) if getattr(args, "json", False) else _status(status, sitl, uavs)
     _check_uavs(args, uavs)
     e = _event(args)
-    target, req = event_request(e, sysid_map(uavs))
+    target, req = fault_request(e, sysid_map(uavs), arducopter)
     keys = _keys(args, run_dir)
     reply = _call(at[target], target, req, keys)
     _journal(run_dir, e)
@@ -474,7 +501,7 @@ def _run(args: argparse.Namespace, at: dict[str, Address], run_dir: Path | None)
         return json.dumps(reply)
     if target == "medium":
         return _status(reply, None, uavs)
-    if target == "launcher":
+    if target == "launcher" and not isinstance(e, RcModeEvent):
         return f"agent of UAV {e.uav}: {e.action}" + (f", restart in {e.restart_after_s:g} s" if getattr(e, "restart_after_s", None) is not None else "")
     if isinstance(e, VehicleLinkEvent):
         return f"vehicle link of UAV {e.uav}: {e.state}"

@@ -31,6 +31,7 @@ import socket
 import sys
 import threading
 import time
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -66,6 +67,7 @@ from mavkit.modes import CopterMode
 from sitl.control import request_sync
 
 HOST = "127.0.0.1"
+RC_MODES: tuple[str, ...] = typing.get_args(RcModeEvent.model_fields["mode"].annotation)  # the modes a pilot's switch sets
 BOOT_DELAY_S = 1.0
 SITL_CONTROL = 5750
 TELEMETRY_PERIOD_S = 1.0
@@ -545,8 +547,10 @@ class RealRun:
                     "t": round(self.now(), 3) if self.t0 is not None else None, "control": self.control.gate.status() if self.control is not None else None}
         if op == "note":
             return self._note(req.get("event"))
+        if op == "rc_mode":
+            return self._rc_mode(req)
         if op not in ("freeze", "thaw", "crash"):
-            raise ValueError(f"unknown op {op!r} (expected freeze, thaw, crash, note, status or ping)")
+            raise ValueError(f"unknown op {op!r} (expected freeze, thaw, crash, rc_mode, note, status or ping)")
         uav = req.get("uav")
         if uav not in self.uavs:
             raise ValueError(f"unknown UAV {uav!r}")
@@ -557,6 +561,22 @@ class RealRun:
         t = self.now()
         self._log(f"t={t:.1f}s {op} uav={uav} (uav-fault)")
         return {"ok": True, "t": round(t, 3), "frozen": sorted(self.frozen), "crashed": sorted(self.crashed)}
+
+    def _rc_mode(self, req: dict) -> dict:
+        """``uav-fault rc-mode`` on a run of ArduCopter SITL: the tap sets the mode, as for the scenario's event."""
+        if self.fleet is None:
+            raise ValueError("rc_mode: this run flies uav-sitl; its control carries the switch")
+        uav, mode = req.get("uav"), req.get("mode")
+        if uav not in self.uavs:
+            raise ValueError(f"unknown UAV {uav!r}")
+        if mode not in RC_MODES:
+            raise ValueError(f"rc_mode: mode {mode!r} (expected one of {', '.join(RC_MODES)})")
+        error = self.fleet.set_mode(self.sysids[uav], CopterMode[mode])
+        if error is not None:
+            raise ValueError(f"rc_mode: {error}")
+        t = self.now()
+        self._log(f"t={t:.1f}s rc-mode uav={uav} mode={mode} (uav-fault)")
+        return {"ok": True, "t": round(t, 3), "mode": mode}
 
     def _note(self, event: Any) -> dict:
         """A fault uav-fault made on the medium or the sitl: an event line like the scenario's

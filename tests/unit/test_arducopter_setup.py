@@ -6,14 +6,18 @@ an ``rc-mode`` is not: it is sent as the firmware's own DO_SET_MODE (tests/integ
 """
 from __future__ import annotations
 
+import json
+import re
 from pathlib import Path
 
 import pytest
 
 from launcher.ardupilot import ArduPilotError, ArduPilotSetup
 from launcher.cli import main as launch
+from launcher.fault import fault_request
+from launcher.fault import main as fault_main
 from launcher.real import LaunchError, RealRun
-from launcher.scenario import load_scenario
+from launcher.scenario import RcModeEvent, load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -89,3 +93,40 @@ def test_every_serial_port_of_an_instance_is_free_not_only_its_base(monkeypatch:
         assert {base, base + 2, base + 3, base + 10, base + 12, base + 13} <= taken
     finally:
         holder.close()
+
+
+def _arducopter_run(tmp_path: Path) -> Path:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "control.json").write_text(json.dumps({"arducopter": {"binary": "arducopter"}, "uavs": [1, 2, 3]}))
+    return run
+
+
+@pytest.mark.parametrize("argv", [["battery", "14", "2"], ["vehicle-link", "cut", "2"], ["gps-degrade", "2", "--eph", "8"]])
+def test_uav_fault_refuses_a_sitl_control_on_an_arducopter_run(tmp_path: Path, argv: list[str],
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """Before: sent to uav-sitl's default control address, another swarm's if one listened there."""
+    run = _arducopter_run(tmp_path)
+    assert fault_main(["--run", str(run), *argv]) == 2
+    err = capsys.readouterr().err
+    assert f"{argv[0]}: a control of uav-sitl" in err and "ArduCopter SITL" in err
+
+
+def test_uav_fault_sends_a_pilots_switch_on_an_arducopter_run_to_the_launcher() -> None:
+    e = RcModeEvent(at_s=0, action="rc-mode", uav=2, mode="LOITER")
+    assert fault_request(e, {2: 2}, arducopter=True) == ("launcher", {"op": "rc_mode", "uav": 2, "mode": "LOITER"})
+    assert fault_request(e, {2: 2}, arducopter=False) == ("sitl", {"op": "rc_mode", "uav": 2, "mode": "LOITER"})
+
+
+def test_the_launchers_rc_mode_names_a_bad_uav_mode_or_vehicle(tmp_path: Path) -> None:
+    exe = tmp_path / "arducopter"
+    exe.write_text("#!/bin/sh\n")
+    exe.chmod(0o755)
+    (tmp_path / "copter.parm").write_text("")
+    run = RealRun(load_scenario(ROOT / "configs" / "rc-loiter-ardupilot-3uav.toml"), tmp_path / "run", 1,
+                  arducopter=ArduPilotSetup.resolve(exe, None, {}))
+    for req, fragment in (({"uav": 9, "mode": "LOITER"}, "unknown UAV 9"),
+                          ({"uav": 2, "mode": "ACRO"}, "mode 'ACRO' (expected one of GUIDED, LOITER"),
+                          ({"uav": 2, "mode": "LOITER"}, "no vehicle with system ID 2")):  # not started: no tap
+        with pytest.raises(ValueError, match=re.escape(fragment)):
+            run._control_request({"op": "rc_mode", **req})
