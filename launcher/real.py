@@ -31,6 +31,7 @@ import socket
 import sys
 import threading
 import time
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -46,14 +47,27 @@ from launcher.medium import DEFAULT_CONTROL as MEDIUM_CONTROL
 from launcher.medium import sysid_map
 from launcher.procs import Child, ChildCrashed, Supervisor, free_port, free_port_block, prefer_port
 from launcher.rundir import TelemetryRow, copy_scenario, write_run
-from launcher.scenario import CrashEvent, EndEvent, FreezeEvent, InsertEvent, Scenario, VehicleLinkEvent, load_scenario
+from launcher.scenario import (
+    BatteryEvent,
+    CrashEvent,
+    EndEvent,
+    FreezeEvent,
+    GpsDegradeEvent,
+    InsertEvent,
+    RcModeEvent,
+    Scenario,
+    VehicleLinkEvent,
+    load_scenario,
+)
 from launcher.separation import REAL_RATE_HZ, SeparationMeter
 from launcher.summary import summarize
 from mavkit.control_auth import signed_now
 from mavkit.geo import Origin
+from mavkit.modes import CopterMode
 from sitl.control import request_sync
 
 HOST = "127.0.0.1"
+RC_MODES: tuple[str, ...] = typing.get_args(RcModeEvent.model_fields["mode"].annotation)  # the modes a pilot's switch sets
 BOOT_DELAY_S = 1.0
 SITL_CONTROL = 5750
 TELEMETRY_PERIOD_S = 1.0
@@ -215,9 +229,11 @@ class RealRun:
         self.clock_offsets: dict[int, float] = {}  # per UAV: its agent's GPS clock minus the wall clock, s
 
     def _refuse_sitl_only_events(self) -> None:
-        """A vehicle-link fault is carried out by uav-sitl; ArduCopter SITL has no such control."""
+        """A vehicle-link fault, a battery charge and a GPS degradation are carried out by
+        uav-sitl's control; ArduCopter SITL has no such control (an ``rc-mode`` it has: the tap
+        sets the mode, ArduCopterFleet.set_mode)."""
         for e in self.scn.events:
-            if isinstance(e, VehicleLinkEvent):
+            if isinstance(e, VehicleLinkEvent | BatteryEvent | GpsDegradeEvent):
                 raise LaunchError(f"{self.scn.path}: event {e.action!r} at {e.at_s} s needs uav-sitl's control "
                                   f"(not available with --autopilot arducopter)")
 
@@ -474,6 +490,10 @@ class RealRun:
         elif isinstance(e, FreezeEvent | CrashEvent):
             restart = e.restart_after_s if isinstance(e, CrashEvent) else None
             self.companion(e.action, e.uav, restart)
+        elif isinstance(e, RcModeEvent) and self.fleet is not None:
+            error = self.fleet.set_mode(self.sysids[e.uav], CopterMode[e.mode])
+            if error is not None:
+                raise LaunchError(f"event {e.action} at {e.at_s} s failed: {error}")
         else:
             target, req = event_request(e, self.sysids)
             req = signed_now(self.keys, req)  # the medium's and the sitl's control need the swarm key's tag
@@ -531,8 +551,10 @@ class RealRun:
                     "t": round(self.now(), 3) if self.t0 is not None else None, "control": self.control.gate.status() if self.control is not None else None}
         if op == "note":
             return self._note(req.get("event"))
+        if op == "rc_mode":
+            return self._rc_mode(req)
         if op not in ("freeze", "thaw", "crash"):
-            raise ValueError(f"unknown op {op!r} (expected freeze, thaw, crash, note, status or ping)")
+            raise ValueError(f"unknown op {op!r} (expected freeze, thaw, crash, rc_mode, note, status or ping)")
         uav = req.get("uav")
         if uav not in self.uavs:
             raise ValueError(f"unknown UAV {uav!r}")
@@ -543,6 +565,22 @@ class RealRun:
         t = self.now()
         self._log(f"t={t:.1f}s {op} uav={uav} (uav-fault)")
         return {"ok": True, "t": round(t, 3), "frozen": sorted(self.frozen), "crashed": sorted(self.crashed)}
+
+    def _rc_mode(self, req: dict) -> dict:
+        """``uav-fault rc-mode`` on a run of ArduCopter SITL: the tap sets the mode, as for the scenario's event."""
+        if self.fleet is None:
+            raise ValueError("rc_mode: this run flies uav-sitl; its control carries the switch")
+        uav, mode = req.get("uav"), req.get("mode")
+        if uav not in self.uavs:
+            raise ValueError(f"unknown UAV {uav!r}")
+        if mode not in RC_MODES:
+            raise ValueError(f"rc_mode: mode {mode!r} (expected one of {', '.join(RC_MODES)})")
+        error = self.fleet.set_mode(self.sysids[uav], CopterMode[mode])
+        if error is not None:
+            raise ValueError(f"rc_mode: {error}")
+        t = self.now()
+        self._log(f"t={t:.1f}s rc-mode uav={uav} mode={mode} (uav-fault)")
+        return {"ok": True, "t": round(t, 3), "mode": mode}
 
     def _note(self, event: Any) -> dict:
         """A fault uav-fault made on the medium or the sitl: an event line like the scenario's
