@@ -10,7 +10,7 @@ those paths on what the protocol already plans for (docs/agent.md, "Vehicle fail
   own blind-return slot above the safe layer (``KeepOutParams.slot_altitude_m`` of its
   rank): the altitude a cut-off UAV of that rank flies home at, which no other UAV uses;
 * the fence is a cylinder about the vehicle's home that holds the whole mission (homes,
-  target waypoints, obstacles, plus contact distance for avoidance detours) and reaches
+  target waypoints, obstacles, plus room for avoidance: at least 100 m) and reaches
   a layer above the highest slot.
 
 Pure: the mission and the configuration in, (name, value, why) out; the vehicle state
@@ -47,13 +47,19 @@ def slot_altitude_m(mission: Mission, cfg: ProtocolConfig, uav: int) -> float:
     return cfg.safe_altitude_m + (1 + rank) * 1.5 * cfg.layer_separation_m
 
 
+FENCE_ROOM_M = 100.0  # beyond the mission's farthest point, at the least: room for avoidance between many UAVs
+
+
 def fence_radius_m(mission: Mission, cfg: ProtocolConfig, uav: int) -> float:
-    """The farthest point of the mission from ``uav``'s home, plus contact distance."""
+    """The farthest point of the mission from ``uav``'s home, plus the larger of three contact
+    distances and FENCE_ROOM_M. Avoidance pushes UAVs out of each other's way, several at a
+    time in a small mission: a fence one contact distance out landed a UAV pushed past it
+    (three UAVs homed 8 m apart: a 24.5 m fence)."""
     hx, hy = mission.homes.get(uav, (0.0, 0.0))
     points = [*mission.homes.values(), *(p for t in mission.targets.values() for p in t.waypoints)]
     far = max((math.hypot(x - hx, y - hy) for x, y in points), default=0.0)
     far = max([far, *(math.hypot(x - hx, y - hy) + r for x, y, r in mission.obstacles)])
-    return far + 2 * (cfg.safety_radius_m + cfg.avoidance_margin_m)
+    return far + max(FENCE_ROOM_M, 3 * 2 * (cfg.safety_radius_m + cfg.avoidance_margin_m))
 
 
 def failsafe_params(mission: Mission, cfg: ProtocolConfig, uav: int) -> list[FailsafeParam]:
@@ -67,7 +73,7 @@ def failsafe_params(mission: Mission, cfg: ProtocolConfig, uav: int) -> list[Fai
         FailsafeParam("FENCE_TYPE", FENCE_TYPE_ALT_CIRCLE, "a maximum altitude and a circle about home"),
         FailsafeParam("FENCE_ALT_MAX", _up(top), "a layer above the highest blind-return slot"),
         FailsafeParam("FENCE_RADIUS", _up(fence_radius_m(mission, cfg, uav)),
-                      "the farthest home, waypoint or obstacle edge from home, plus contact distance for detours"),
+                      "the farthest home, waypoint or obstacle edge from home, plus room for avoidance (at least 100 m)"),
         FailsafeParam("FENCE_ACTION", FENCE_ACTION_LAND, "a breach lands where the vehicle is: the path a keep-out bounds"),
         FailsafeParam("BATT_FS_LOW_ACT", BATT_FS_LOW_ACT_LAND, "a low battery lands where the vehicle is, not a return across the layers"),
         FailsafeParam(BATT_LOW_OF_CAPACITY, BATT_LOW_PCT,

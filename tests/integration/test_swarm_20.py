@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from agent.protocol import heartbeat as hb
+
 pytestmark = [pytest.mark.integration, pytest.mark.slow(120)]  # an 80 s scenario in real time, 20 agents: 100 s measured
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[2]
@@ -42,7 +44,9 @@ def test_every_agent_detects_the_loss_and_it_is_replaced_and_recovered(summary: 
 
 def test_the_medium_reports_the_swarm_bandwidth(summary: dict) -> None:
     bw = summary["bandwidth"]
-    # 20 UAVs, full table, keyed, T = 0.5 s: one datagram of 22 + 16 + 20·50 bytes per period, 2076 B/s
-    # each (measured 2045: the medium's clock starts at the first datagram, before everyone sends)
-    assert 1800 <= bw["bytes_per_uav_s_mean"] <= 2200
+    # 20 UAVs, full table, keyed, T = 0.5 s: one datagram of header + tag + 20 entries per period
+    # (wire v1: 2076 B/s each, measured 2045: the medium's clock starts at the first datagram,
+    # before everyone sends; wire v2: 2236 B/s, measured 2238.5)
+    expected = (hb.HEADER_LEN + hb.TAG_LEN + 20 * hb.ENTRY_LEN) / 0.5
+    assert 0.85 * expected <= bw["bytes_per_uav_s_mean"] <= 1.05 * expected
     assert bw["bytes_total"] > 0
