@@ -2,7 +2,7 @@
 
 configs/ardupilot-3uav.toml is the six-UAV experiment's story on three vehicles: UAV 2 on the
 high-priority T0 is cut at 20 s, exactly one of the others takes T0, 2 is restored at 30 s
-and recovers onto the freed T2, and everyone lands at home after the end at 60 s. One run is
+and recovers onto the freed T2, and everyone lands at home after the end at 75 s. One run is
 flown for the module (the firmware needs ~40 s to become ready); every test reads its run
 directory. Positions are the firmware's own (its GLOBAL_POSITION_INT stream), and the firmware's
 GPS clock lags the wall clock by about a second, so the detection checks hold only if the
@@ -26,7 +26,7 @@ import pytest
 pytestmark = [
     pytest.mark.integration,
     pytest.mark.ardupilot,
-    pytest.mark.slow(170),  # ~45 s to ready and arm, a 60 s story, ~15 s home and down
+    pytest.mark.slow(185),  # ~45 s to ready and arm, a 75 s story, ~15 s home and down
     pytest.mark.allow_skip("needs real ArduCopter SITL: set UAV_ARDUCOPTER to its binary"),
 ]
 BIN = Path(sys.executable).parent
