@@ -144,14 +144,19 @@ def duration(text: str) -> float:
     return _time_span(text, "duration", "200ms, 0.2s", 10.0)
 
 
-def probability(text: str) -> float:
+def _within(text: str, lo: float, hi: float, lo_open: bool = False, unit: str = "") -> float:
+    """A finite number in [lo, hi] (or (lo, hi] when ``lo_open``), else a usage error that says which."""
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and 0.0 <= v <= 1.0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be within [0, 1]")
+    if not (math.isfinite(v) and (lo < v if lo_open else lo <= v) and v <= hi):
+        raise argparse.ArgumentTypeError(f"{text!r} must be within {'(' if lo_open else '['}{lo:g}, {hi:g}]{unit}")
     return v
+
+
+def probability(text: str) -> float:
+    return _within(text, 0.0, 1.0)
 
 
 def seconds(text: str) -> float:
@@ -247,23 +252,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def accuracy(text: str) -> float:
     """A horizontal accuracy in metres: above 0, at most 650 (GPS_RAW_INT's eph range)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and 0.0 < v <= 650.0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be within (0, 650] m")
-    return v
+    return _within(text, 0.0, 650.0, lo_open=True, unit=" m")
 
 
 def percent(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and 0.0 <= v <= 100.0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be within [0, 100]")
-    return v
+    return _within(text, 0.0, 100.0)
 
 
 # -- the command ------------------------------------------------------------------------
