@@ -129,3 +129,24 @@ def _reap(procs) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+
+
+def launch_on_arducopter(tmp_path_factory: pytest.TempPathFactory, scenario: Path, name: str) -> Path:
+    """One `uav-launch --autopilot arducopter` run of ``scenario`` on the binary in
+    $UAV_ARDUCOPTER, for a test module to share: its run directory (skipped, saying why, when
+    the variable is not set)."""
+    import os
+
+    binary = os.environ.get("UAV_ARDUCOPTER", "").strip()
+    if not binary:
+        pytest.skip("UAV_ARDUCOPTER is not set: no ArduCopter SITL binary to fly (docs/ardupilot.md)")
+    out = tmp_path_factory.mktemp(name) / "run"
+    r = subprocess.run([str(BIN / "uav-launch"), str(scenario), "--autopilot", "arducopter", "--arducopter", binary,
+                        "--out", str(out), "--no-plots"], capture_output=True, text=True, timeout=420)
+    assert r.returncode == 0, f"uav-launch with ArduCopter {binary} exited {r.returncode}:\n" + r.stdout[-3000:] + r.stderr[-3000:]
+    return out
+
+
+def run_events(run_dir: Path) -> list[dict]:
+    """A run directory's events.jsonl."""
+    return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]

@@ -16,12 +16,11 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+from tests.integration.swarmkit import launch_on_arducopter, run_events
 
 pytestmark = [
     pytest.mark.integration,
@@ -29,7 +28,6 @@ pytestmark = [
     pytest.mark.slow(185),  # ~45 s to ready and arm, a 75 s story, ~15 s home and down
     pytest.mark.allow_skip("needs real ArduCopter SITL: set UAV_ARDUCOPTER to its binary"),
 ]
-BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "configs" / "ardupilot-3uav.toml"
 CUT, RESTORE, CUT_UAV, TARGET = 20.0, 30.0, 2, 0
@@ -38,22 +36,11 @@ LANDED_WITHIN_M = 2.0
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    binary = os.environ.get("UAV_ARDUCOPTER", "").strip()
-    if not binary:
-        pytest.skip("UAV_ARDUCOPTER is not set: no ArduCopter SITL binary to fly (docs/ardupilot.md)")
-    out = tmp_path_factory.mktemp("ardupilot") / "run"
-    r = subprocess.run([str(BIN / "uav-launch"), str(SCENARIO), "--autopilot", "arducopter", "--arducopter", binary,
-                        "--out", str(out), "--no-plots"], capture_output=True, text=True, timeout=420)
-    assert r.returncode == 0, f"uav-launch with ArduCopter {binary} exited {r.returncode}:\n" + r.stdout[-3000:] + r.stderr[-3000:]
-    return out
+    return launch_on_arducopter(tmp_path_factory, SCENARIO, "ardupilot")
 
 
 def _summary(run_dir: Path) -> dict:
     return json.loads((run_dir / "summary.json").read_text())
-
-
-def _events(run_dir: Path) -> list[dict]:
-    return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
 
 
 def test_the_story_holds_on_real_firmware(run_dir: Path) -> None:
@@ -63,7 +50,7 @@ def test_the_story_holds_on_real_firmware(run_dir: Path) -> None:
     assert loss["uav"] == CUT_UAV and loss["target"] == TARGET and loss["restored_at_s"] == RESTORE
     assert loss["replacement"] is not None and loss["replacement"]["target"] == TARGET
     assert CUT < loss["replacement"]["decided_at_s"] <= loss["replacement"]["arrived_at_s"] < RESTORE
-    taken = [e for e in _events(run_dir) if e["kind"] == "target_taken" and e["target"] == TARGET and e["t"] > CUT]
+    taken = [e for e in run_events(run_dir) if e["kind"] == "target_taken" and e["target"] == TARGET and e["t"] > CUT]
     assert [e["uav"] for e in taken] == [loss["replacement"]["uav"]]  # one replacer, and only one
     assert loss["recovery"] is not None
     assert s["final_assignment"][str(TARGET)] == loss["replacement"]["uav"]
@@ -80,7 +67,7 @@ def test_detection_within_delta_plus_t_and_never_early(run_dir: Path) -> None:
     assert set(loss["detected_at_s"]) == {"1", "3"}
     for obs, t in loss["detected_at_s"].items():
         assert delta - period - 0.1 <= t - CUT <= delta + period, (obs, t - CUT)
-    lost = [e for e in _events(run_dir) if e["kind"] == "lost"]
+    lost = [e for e in run_events(run_dir) if e["kind"] == "lost"]
     # nobody but the cut-off UAV (which loses everyone it no longer hears) declares a live UAV lost
     assert all(e["subject"] == CUT_UAV or (e["uav"] == CUT_UAV and CUT < e["t"] < RESTORE + delta) for e in lost), lost
 

@@ -20,9 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
@@ -30,6 +27,7 @@ import pytest
 from pymavlink import mavutil
 
 from mavkit.modes import CopterMode
+from tests.integration.swarmkit import launch_on_arducopter, run_events
 
 pytestmark = [
     pytest.mark.integration,
@@ -38,7 +36,6 @@ pytestmark = [
     pytest.mark.slow(170),
     pytest.mark.allow_skip("needs real ArduCopter SITL: set UAV_ARDUCOPTER to its binary"),
 ]
-BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "configs" / "rc-loiter-ardupilot-3uav.toml"
 HOLDER, TARGET, FREED = 2, 0, 2  # UAV 2 holds the priority-1 T0; its replacer leaves T2 free
@@ -48,18 +45,7 @@ SEPARATION_M = 30.0
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    binary = os.environ.get("UAV_ARDUCOPTER", "").strip()
-    if not binary:
-        pytest.skip("UAV_ARDUCOPTER is not set: no ArduCopter SITL binary to fly (docs/ardupilot.md)")
-    out = tmp_path_factory.mktemp("ardupilot-rc") / "run"
-    r = subprocess.run([str(BIN / "uav-launch"), str(SCENARIO), "--autopilot", "arducopter", "--arducopter", binary,
-                        "--out", str(out), "--no-plots"], capture_output=True, text=True, timeout=420)
-    assert r.returncode == 0, f"uav-launch with ArduCopter {binary} exited {r.returncode}:\n" + r.stdout[-3000:] + r.stderr[-3000:]
-    return out
-
-
-def _events(run_dir: Path) -> list[dict]:
-    return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    return launch_on_arducopter(tmp_path_factory, SCENARIO, "ardupilot-rc")
 
 
 def _agent_log(run_dir: Path, uav: int) -> list[dict]:
@@ -84,7 +70,7 @@ def _modes(run_dir: Path, sysid: int) -> list[tuple[float, int]]:
 
 
 def test_the_agent_keeps_its_hands_off_and_the_firmware_stays_in_loiter(run_dir: Path) -> None:
-    ev = _events(run_dir)
+    ev = run_events(run_dir)
     (switch,) = [e for e in ev if e["kind"] == "fault" and e["action"] == "rc-mode" and e["mode"] == "LOITER"]
     assert [(e["uav"], e["mode"], e["target"]) for e in ev if e["kind"] == "hands_off"] == [(HOLDER, "LOITER", TARGET)]
     (off,) = [e for e in ev if e["kind"] == "hands_off"]
@@ -104,7 +90,7 @@ def test_the_agent_keeps_its_hands_off_and_the_firmware_stays_in_loiter(run_dir:
 
 
 def test_exactly_one_replacement_of_the_vacated_target(run_dir: Path) -> None:
-    ev = _events(run_dir)
+    ev = run_events(run_dir)
     taken = [e for e in ev if e["kind"] == "target_taken" and e["target"] == TARGET and e["t"] > SWITCH]
     assert len(taken) == 1 and taken[0]["uav"] != HOLDER, taken
     assert taken[0]["t"] < BACK  # while the pilot still has it
@@ -115,7 +101,7 @@ def test_exactly_one_replacement_of_the_vacated_target(run_dir: Path) -> None:
 
 
 def test_guided_by_hand_gives_it_back_and_it_recovers_to_the_freed_target(run_dir: Path) -> None:
-    ev = _events(run_dir)
+    ev = run_events(run_dir)
     assert [(e["uav"], e["by"]) for e in ev if e["kind"] == "hands_on"] == [(HOLDER, "guided")]
     (on,) = [e for e in ev if e["kind"] == "hands_on"]
     assert BACK <= on["t"] < BACK + 2.0
